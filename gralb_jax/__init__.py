@@ -1,0 +1,1 @@
+"""gralb_jax: GrBAL and ReBAL (Nagabandi et al., 2019) in JAX on MJX."""

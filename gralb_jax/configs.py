@@ -1,0 +1,195 @@
+"""Configs: one default per (env, algorithm) with named presets `small` (CPU) and `paper`.
+
+`paper` holds the appendix values (Tables 3-4 of the paper): LR, inner LR, epochs, K, M, batch
+size, tasks and time steps per iteration, T, n_A and H for training and testing. The paper does not
+give the number of iterations; `num_iterations` is set so that the data totals the "1.5-3 hours of
+real-world experience" of section 4.1 (HC: 10 x 64000 steps x 0.01 s = 1.8 h; ant: 12 x 24000 x
+0.02 s = 1.6 h for GrBAL). MPPI's temperature and noise are not given by the paper either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+from gralb_jax.errors import GralbError, did_you_mean
+
+ENVS = ("hc_disabled", "ant_crippled")
+ALGOS = ("grbal", "rebal", "mb", "mbde")
+PRESETS = ("small", "paper", "tiny")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: str = "hc_disabled"
+    algo: str = "grbal"
+    preset: str = "small"
+    seed: int = 0
+    # Algorithm 1
+    num_iterations: int = 3
+    episode_length: int = 100  # T
+    num_envs: int = 8  # rollouts per iteration (# TS/itr = num_envs * T)
+    num_tasks: int = 8  # tasks sampled per iteration; env i gets task i % num_tasks
+    epochs: int = 5
+    batch_size: int = 64  # windows (GrBAL/ReBAL) or transitions (MB)
+    lr: float = 1e-3
+    psi_lr: float = 1e-3  # eta, Algorithm 1 line 14
+    max_grad_norm: float = 10.0
+    # update rules
+    M: int = 16
+    K: int = 16
+    inner_lr: float = 0.01  # initial psi (GrBAL) or fixed DE step size (MB+DE)
+    first_order: bool = False
+    learn_psi: bool = True
+    hidden_sizes: tuple = (64, 64)
+    rnn_hidden: int = 64
+    rnn_cell: str = "gru"
+    # planning
+    planner: str = "mppi"
+    train_num_samples: int = 64
+    train_horizon: int = 5
+    test_num_samples: int = 128
+    test_horizon: int = 8
+    mppi_temperature: float = 1.0
+    mppi_noise_std: float = 0.5
+    mppi_iterations: int = 1
+    # evaluation at the end of training
+    eval_tasks: str = ""  # comma-separated letters; empty = all test tasks of the env
+    eval_episodes: int = 1
+    eval_episode_length: int = 0  # 0 = episode_length
+    # driver
+    split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
+    matmul_precision: str = "default"
+
+    def replace(self, **kw) -> "Config":
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise GralbError(f"config has unknown fields {sorted(unknown)}")
+        if "hidden_sizes" in d:
+            d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        return cls(**d)
+
+
+_PAPER = {
+    # Table 3 (half-cheetah)
+    ("hc_disabled", "grbal"): dict(lr=1e-3, inner_lr=0.01, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
+    ("hc_disabled", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
+    ("hc_disabled", "mb"): dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=64, num_envs=64, episode_length=1000),
+    # Table 4 (ant)
+    ("ant_crippled", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=10, M=16, batch_size=500, num_tasks=32, num_envs=48, episode_length=500),
+    ("ant_crippled", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=500, num_tasks=32, num_envs=64, episode_length=500),
+    ("ant_crippled", "mb"): dict(lr=1e-3, epochs=70, K=10, M=16, batch_size=500, num_tasks=10, num_envs=20, episode_length=500),
+}
+_PAPER_ENV = {
+    "hc_disabled": dict(num_iterations=10, train_num_samples=1000, train_horizon=10, test_num_samples=2500, test_horizon=15),
+    "ant_crippled": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
+}
+# Reference model sizes: MLP 3 x 512; LSTM 256.
+_PAPER_MODEL = dict(hidden_sizes=(512, 512, 512), rnn_hidden=256, rnn_cell="lstm", eval_episodes=4)
+
+_SMALL_ENV = {
+    "hc_disabled": dict(episode_length=100, M=16, K=16, inner_lr=0.01),
+    "ant_crippled": dict(episode_length=100, M=16, K=10, inner_lr=1e-3),
+}
+# A config for tests: compiles and runs in seconds on a CPU.
+_TINY = dict(
+    num_iterations=2, episode_length=24, num_envs=2, num_tasks=2, epochs=1, batch_size=8, M=4, K=4,
+    hidden_sizes=(16,), rnn_hidden=8, train_num_samples=8, train_horizon=3, test_num_samples=8,
+    test_horizon=3, eval_episodes=1,
+)
+
+
+def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Config:
+    """Default config of (env, algo) under `preset`, with field overrides."""
+    if env not in ENVS:
+        raise GralbError(f"unknown env {env!r}{did_you_mean(env, ENVS)}; choose from {list(ENVS)}")
+    if algo not in ALGOS:
+        raise GralbError(f"unknown algorithm {algo!r}{did_you_mean(algo, ALGOS)}; choose from {list(ALGOS)}")
+    if preset not in PRESETS:
+        raise GralbError(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
+    fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
+    if preset == "paper":
+        # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR.
+        table = dict(_PAPER[(env, "mb" if algo == "mbde" else algo)])
+        if algo == "mbde":
+            g = _PAPER[(env, "grbal")]
+            table.update(M=g["M"], inner_lr=g["inner_lr"])
+        fields.update(_PAPER_ENV[env], **_PAPER_MODEL, **table)
+    elif preset == "small":
+        fields.update(_SMALL_ENV[env])
+    else:
+        fields.update(_TINY)
+    cfg = Config(**fields)
+    return apply_overrides(cfg, overrides)
+
+
+def _coerce(name: str, value: Any, default: Any):
+    if not isinstance(value, str):
+        return value
+    try:
+        if isinstance(default, bool):
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if isinstance(default, int):
+            return int(value)
+        if isinstance(default, float):
+            return float(value)
+        if isinstance(default, tuple):
+            return tuple(int(v) for v in value.replace("x", ",").split(",") if v)
+    except ValueError:
+        raise GralbError(f"config field {name!r} expects {type(default).__name__}, got {value!r}") from None
+    return value
+
+
+def apply_overrides(cfg: Config, overrides: dict) -> Config:
+    names = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    out = {}
+    for k, v in overrides.items():
+        if k not in names:
+            raise GralbError(f"unknown config field {k!r}{did_you_mean(k, names)}")
+        out[k] = _coerce(k, v, names[k])
+    cfg = cfg.replace(**out)
+    validate(cfg)
+    return cfg
+
+
+def parse_overrides(items) -> dict:
+    """['a=1', 'b=x'] -> {'a': '1', 'b': 'x'}."""
+    out = {}
+    for item in items or ():
+        if "=" not in item:
+            raise GralbError(f"override {item!r} must look like field=value")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def validate(cfg: Config) -> None:
+    if cfg.episode_length < cfg.M + cfg.K + 1:
+        raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
+    if cfg.num_tasks < 1 or cfg.num_envs < 1 or cfg.num_iterations < 1:
+        raise GralbError("num_tasks, num_envs and num_iterations must be at least 1")
+    if cfg.planner not in ("mppi", "rs"):
+        raise GralbError(f"unknown planner {cfg.planner!r}; choose from ['mppi', 'rs']")
+    if cfg.rnn_cell not in ("gru", "lstm"):
+        raise GralbError(f"unknown rnn_cell {cfg.rnn_cell!r}; choose from ['gru', 'lstm']")
+    if cfg.matmul_precision not in ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32"):
+        raise GralbError(f"unknown matmul_precision {cfg.matmul_precision!r}")
+
+
+def dumps(cfg: Config) -> str:
+    return json.dumps(cfg.to_dict(), indent=1, sort_keys=True)

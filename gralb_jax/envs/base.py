@@ -1,0 +1,240 @@
+"""Shared environment machinery: tasks as data, the env state, and an MJX env base class.
+
+A *task* is a `Task` pytree: a schedule of `num_segments` parameter sets, each active from its
+`start_step` on. A constant task repeats one parameter set; test tasks such as (c) and (j) switch
+mid-episode. Every leaf is an array with a fixed leading `[num_segments]` axis, so one compiled
+`reset`/`step` serves every task and `jax.vmap` runs many tasks at once. A task can also be
+replaced mid-rollout: `state.replace(task=new_task)`.
+
+Conventions from the reference implementation (shared/reference_notes.md): one physics step per
+env step, actions in [-1, 1]^d mapped linearly to the actuator control range and clipped, reset
+noise qpos + 0.01 N(0,1) and qvel + 0.1 N(0,1), episodes never terminate early.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from gralb_jax.errors import GralbError
+
+NEVER = np.int32(2**30)  # start step of an unused schedule segment
+
+
+@struct.dataclass
+class Task:
+    """A schedule of physical task parameters.
+
+    start_step: [num_segments] int32, nondecreasing, start_step[0] == 0; segment s is active for
+      env steps t with start_step[s] <= t < start_step[s+1].
+    params: env-specific pytree (a flax dataclass), every leaf with leading axis [num_segments].
+    """
+
+    start_step: jax.Array
+    params: Any
+
+    def at(self, step: jax.Array) -> Any:
+        """Parameters active at env step `step` (a scalar)."""
+        idx = jnp.sum(step >= self.start_step) - 1
+        idx = jnp.clip(idx, 0, self.start_step.shape[0] - 1)
+        return jax.tree.map(lambda x: x[idx], self.params)
+
+    @property
+    def num_segments(self) -> int:
+        return self.start_step.shape[-1]
+
+
+def make_schedule(segments, num_segments: int) -> Task:
+    """Build a `Task` from a list of (start_step, params) pairs, padded to `num_segments`.
+
+    Padding repeats the last segment's parameters with a start step that is never reached, so
+    every task of an env has the same shapes and the same compiled program serves them all.
+    """
+    if not segments:
+        raise GralbError("a task schedule needs at least one segment")
+    if len(segments) > num_segments:
+        raise GralbError(f"task schedule has {len(segments)} segments; this env allows {num_segments}")
+    starts = [int(s) for s, _ in segments]
+    if starts[0] != 0 or any(b < a for a, b in zip(starts, starts[1:])):
+        raise GralbError(f"schedule start steps must begin at 0 and not decrease, got {starts}")
+    plist = [p for _, p in segments]
+    plist = plist + [plist[-1]] * (num_segments - len(plist))
+    starts = starts + [int(NEVER)] * (num_segments - len(starts))
+    params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *plist)
+    return Task(start_step=jnp.asarray(starts, jnp.int32), params=params)
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment (add a leading batch axis under vmap).
+
+    data: the MJX physics state. obs: [obs_size]. reward: scalar reward of the last step.
+    step: int32 number of steps taken since reset. task: the `Task` schedule.
+    """
+
+    data: mjx.Data
+    obs: jax.Array
+    reward: jax.Array
+    step: jax.Array
+    task: Task
+
+
+class MJXEnv:
+    """Base class: an MJX model, action scaling, reset noise and a pure `reset`/`step`.
+
+    Subclasses set `name`, build the MjModel in `_build_mj_model`, and implement
+    `_apply_task(model, params) -> model`, `_ctrl_mask(params) -> [nu]`, `observation(data)`
+    and the static `reward(obs, action, next_obs)` which the planner also uses.
+    """
+
+    name: str = "base"
+    num_segments: int = 4
+    reset_qpos_noise: float = 0.01
+    reset_qvel_noise: float = 0.1
+
+    def __init__(self):
+        self.mj_model: mujoco.MjModel = self._build_mj_model()
+        lo, hi = self.mj_model.actuator_ctrlrange.T
+        if not np.allclose(lo, -hi):
+            # A masked (disabled) actuator gets ctrl 0, which is zero force only for symmetric ranges.
+            raise GralbError(f"{self.name}: actuator control ranges must be symmetric")
+        self.model: mjx.Model = mjx.put_model(self.mj_model)
+        self._data0: mjx.Data = mjx.make_data(self.mj_model)
+        self._ctrl_lo = jnp.asarray(lo, jnp.float32)
+        self._ctrl_hi = jnp.asarray(hi, jnp.float32)
+
+    # ---- sizes -------------------------------------------------------------------------------
+    @property
+    def action_size(self) -> int:
+        return int(self.mj_model.nu)
+
+    @property
+    def observation_size(self) -> int:
+        return int(jax.eval_shape(self.observation, self._data0).shape[-1])
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep)
+
+    # ---- to be provided by subclasses --------------------------------------------------------
+    def _build_mj_model(self) -> mujoco.MjModel:
+        raise NotImplementedError
+
+    def default_params(self) -> Any:
+        raise NotImplementedError
+
+    def _apply_task(self, model: mjx.Model, params: Any) -> mjx.Model:
+        return model
+
+    def _ctrl_mask(self, params: Any) -> jax.Array:
+        return jnp.ones((self.action_size,), jnp.float32)
+
+    def observation(self, data: mjx.Data) -> jax.Array:
+        raise NotImplementedError
+
+    @staticmethod
+    def reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    # ---- tasks -------------------------------------------------------------------------------
+    def make_task(self, segments) -> Task:
+        """A `Task` from [(start_step, params), ...] padded to this env's `num_segments`."""
+        return make_schedule(segments, self.num_segments)
+
+    def constant_task(self, params=None) -> Task:
+        return self.make_task([(0, self.default_params() if params is None else params)])
+
+    def apply_task_to_mj_model(self, m: mujoco.MjModel, params: Any) -> None:
+        """Write the task's model fields into a C `MjModel` in place (for the C-engine reference)."""
+        mx = self._apply_task(self.model, params)
+        for field in self.task_model_fields:
+            getattr(m, field)[:] = np.asarray(getattr(mx, field))
+
+    task_model_fields: tuple[str, ...] = ()
+
+    # ---- dynamics ----------------------------------------------------------------------------
+    def action_to_ctrl(self, action: jax.Array, params: Any) -> jax.Array:
+        """Map a normalised action in [-1, 1]^nu to masked actuator controls."""
+        a = jnp.clip(action, -1.0, 1.0)
+        ctrl = self._ctrl_lo + (a + 1.0) * 0.5 * (self._ctrl_hi - self._ctrl_lo)
+        return ctrl * self._ctrl_mask(params)
+
+    def reset(self, key: jax.Array, task: Task) -> EnvState:
+        """Reset one env under `task`: qpos0 + 0.01 N(0,1), qvel 0.1 N(0,1)."""
+        self._check_task(task)
+        key_q, key_v = jax.random.split(key)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = self.model.qpos0 + self.reset_qpos_noise * jax.random.normal(key_q, (nq,))
+        qvel = self.reset_qvel_noise * jax.random.normal(key_v, (nv,))
+        model = self._apply_task(self.model, task.at(jnp.int32(0)))
+        data = self._data0.replace(qpos=qpos.astype(jnp.float32), qvel=qvel.astype(jnp.float32))
+        data = self._kinematics(model, data)
+        obs = self.observation(data)
+        return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        """One physics step under the task segment active at `state.step`; action [action_size]."""
+        if action.shape[-1:] != (self.action_size,):
+            raise GralbError(
+                f"{self.name}: action must have shape [{self.action_size}], got {tuple(action.shape)}"
+            )
+        params = state.task.at(state.step)
+        model = self._apply_task(self.model, params)
+        ctrl = self.action_to_ctrl(action.astype(jnp.float32), params)
+        data = mjx.step(model, state.data.replace(ctrl=ctrl))
+        # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
+        data = self._kinematics(model, data)
+        obs = self.observation(data)
+        reward = self.reward(state.obs, action, obs).astype(jnp.float32)
+        return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1)
+
+    @staticmethod
+    def _kinematics(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+        data = mjx.kinematics(model, data)
+        return mjx.com_pos(model, data)
+
+    def _check_task(self, task: Task) -> None:
+        if not isinstance(task, Task):
+            raise GralbError(f"{self.name}: expected a Task, got {type(task).__name__}")
+        ref = jax.tree.structure(self.constant_task().params)
+        if jax.tree.structure(task.params) != ref:
+            raise GralbError(f"{self.name}: task parameters have the wrong structure for this env")
+
+
+def body_id(m: mujoco.MjModel, name: str) -> int:
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+    if i < 0:
+        raise GralbError(f"body {name!r} not in model")
+    return i
+
+
+def geom_id(m: mujoco.MjModel, name: str) -> int:
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+    if i < 0:
+        raise GralbError(f"geom {name!r} not in model")
+    return i
+
+
+def brax_asset(filename: str) -> str:
+    """Path of an MJCF asset shipped inside the installed brax package."""
+    from etils import epath
+
+    path = epath.resource_path("brax") / "envs" / "assets" / filename
+    if not path.exists():
+        raise GralbError(f"brax asset {filename} not found at {path}; is brax installed?")
+    return str(path)
+
+
+def set_solver(spec: mujoco.MjSpec, timestep: float, integrator, iterations: int, ls_iterations: int):
+    """Solver settings chosen deliberately (see README, 'Physics settings')."""
+    spec.option.timestep = timestep
+    spec.option.integrator = integrator
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    spec.option.iterations = iterations
+    spec.option.ls_iterations = ls_iterations

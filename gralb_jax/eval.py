@@ -1,0 +1,140 @@
+"""Evaluation: Algorithm 2 on named test tasks with the test-time planner (n_A, H of Tables 3-4).
+
+`python -m gralb_jax.eval --checkpoint DIR [--tasks b,c] [--episodes N]` prints a table of return
+per task and the K-step model error before and after adaptation, and writes it as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+from gralb_jax import envs, online
+from gralb_jax.errors import GralbError
+
+
+def resolve_tasks(env, spec: str, episode_length: int) -> list[str]:
+    available = env.test_tasks(episode_length)
+    letters = [s.strip() for s in spec.split(",") if s.strip()] if spec else sorted(available)
+    for letter in letters:
+        envs.test_task(env, letter, episode_length)  # raises a clear error for unknown letters
+    return letters
+
+
+def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episode_length: int | None = None):
+    """Run every (task, episode) pair in one vmapped call; returns {letter: stats}."""
+    from gralb_jax.meta_train import planner_config
+
+    T = episode_length or cfg.eval_episode_length or cfg.episode_length
+    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
+    rollout = jax.jit(online.make_batched_rollout(env, learner, planner_config(cfg, test=True), cfg.M, cfg.K, T))
+    t0 = time.perf_counter()
+    roll = rollout(jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False))
+    roll = jax.device_get(roll)
+    seconds = time.perf_counter() - t0
+    out = {}
+    for i, letter in enumerate(letters):
+        sl = slice(i * episodes, (i + 1) * episodes)
+        ret = roll.reward[sl].sum(axis=-1)
+        valid = roll.err_valid[sl]
+        n = max(float(valid.sum()), 1.0)
+        out[letter] = {
+            "return_mean": float(ret.mean()),
+            "return_std": float(ret.std()),
+            "err_pre": float((roll.err_pre[sl] * valid).sum() / n),
+            "err_post": float((roll.err_post[sl] * valid).sum() / n),
+            "episodes": episodes,
+            "episode_length": T,
+            "description": env.test_tasks(T)[letter][0],
+        }
+    out["_seconds"] = seconds
+    return out
+
+
+def format_table(cfg, results: dict) -> str:
+    rows = [f"evaluation: env={cfg.env} algo={cfg.algo} preset={cfg.preset}",
+            f"{'task':<5}{'return':>12}{'+-':>9}{'K-err pre':>12}{'K-err post':>12}  description"]
+    for letter, r in results.items():
+        if letter.startswith("_"):
+            continue
+        rows.append(
+            f"({letter})  {r['return_mean']:12.2f}{r['return_std']:9.2f}{r['err_pre']:12.4f}{r['err_post']:12.4f}  {r['description']}"
+        )
+    return "\n".join(rows)
+
+
+def load(checkpoint: str):
+    """(cfg, env, learner, TrainState) from a workdir, its checkpoints/ folder or a step folder."""
+    from gralb_jax import checkpoint as ckpt
+    from gralb_jax.configs import Config
+    from gralb_jax.meta_train import Trainer
+    from gralb_jax.update_rules import make_learner
+
+    path = os.path.abspath(checkpoint)
+    step = None
+    if os.path.basename(path).isdigit() and os.path.basename(os.path.dirname(path)) == "checkpoints":
+        step, path = int(os.path.basename(path)), os.path.dirname(os.path.dirname(path))
+    elif os.path.basename(path) == "checkpoints":
+        path = os.path.dirname(path)
+    if not os.path.exists(path):
+        raise GralbError(f"checkpoint {checkpoint!r} does not exist")
+    _, meta = ckpt.read_meta(path, step)
+    try:
+        cfg = Config.from_dict(meta["config"])
+    except (TypeError, GralbError) as e:
+        raise GralbError(f"corrupt checkpoint {checkpoint}: bad config ({e})") from None
+    env = envs.make(cfg.env)
+    learner = make_learner(cfg, env.observation_size, env.action_size)
+    trainer = Trainer(cfg, env, learner)
+    abstract = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    _, state, _ = ckpt.restore(path, abstract, step)
+    return cfg, env, learner, state
+
+
+def main(argv=None):
+    from gralb_jax import runtime
+
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.eval", description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="training workdir (or its checkpoints/ or checkpoints/N)")
+    p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: config's eval_episodes)")
+    p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
+    args = p.parse_args(argv)
+    runtime.setup()
+    if args.episodes is not None and args.episodes < 1:
+        raise GralbError("--episodes must be at least 1")
+    cfg, env, learner, state = load(args.checkpoint)
+    T = args.episode_length or cfg.eval_episode_length or cfg.episode_length
+    if T < cfg.M + cfg.K + 1:
+        raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
+    letters = resolve_tasks(env, args.tasks, T)
+    episodes = args.episodes or cfg.eval_episodes
+    res = evaluate(cfg, env, learner, state.params, state.norm, letters, episodes, jax.random.PRNGKey(args.seed), T)
+    print(format_table(cfg, res))
+    out = args.out or os.path.join(_workdir_of(args.checkpoint), "eval.json")
+    with open(out, "w") as f:
+        json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
+    print(f"wrote {out}")
+
+
+def _workdir_of(checkpoint: str) -> str:
+    path = os.path.abspath(checkpoint)
+    while os.path.basename(path).isdigit() or os.path.basename(path) == "checkpoints":
+        path = os.path.dirname(path)
+    return path
+
+
+__all__ = ["evaluate", "format_table", "load", "main"]
+
+if __name__ == "__main__":
+    from gralb_jax.runtime import run_cli
+
+    run_cli(main)

@@ -1,0 +1,133 @@
+"""Algorithm 1: model-based meta-RL training, one compiled iteration.
+
+iteration(state) = meta_train(collect(state)):
+- collect: Algorithm 2 on `num_envs` parallel envs, each with a task sampled from the training
+  distribution (random actions at iteration 0), appended to the on-device dataset;
+  normalisation statistics refitted on all stored data.
+- meta_train: `epochs` passes over the data in windows of M + K transitions (MB: single
+  transitions); each step takes vmapped inner updates and one Adam step on theta and psi.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from gralb_jax import dataset as ds_lib
+from gralb_jax import online, planners
+from gralb_jax.models.normalizer import Normalizer
+
+
+@struct.dataclass
+class TrainState:
+    params: dict
+    opt_state: optax.OptState
+    norm: Normalizer
+    data: ds_lib.Dataset
+    iteration: jax.Array  # int32, completed iterations
+    key: jax.Array
+
+
+def make_optimizer(cfg, params) -> optax.GradientTransformation:
+    """Adam with lr on theta and psi_lr on psi, global-norm clipping, and a skip of non-finite steps."""
+    labels = {k: k for k in params}
+    inner = optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.multi_transform({"theta": optax.adam(cfg.lr), "psi": optax.adam(cfg.psi_lr)}, labels),
+    )
+    # NaN guard (the reference's ReBAL loss went to NaN): non-finite updates are dropped.
+    return optax.apply_if_finite(inner, max_consecutive_errors=1_000_000)
+
+
+def planner_config(cfg, test: bool) -> planners.PlannerConfig:
+    return planners.PlannerConfig(
+        kind=cfg.planner,
+        num_samples=cfg.test_num_samples if test else cfg.train_num_samples,
+        horizon=cfg.test_horizon if test else cfg.train_horizon,
+        temperature=cfg.mppi_temperature,
+        noise_std=cfg.mppi_noise_std,
+        num_iterations=cfg.mppi_iterations,
+    )
+
+
+class Trainer:
+    """Builds the pure functions of Algorithm 1 for one config: init, collect, meta_train, iteration."""
+
+    def __init__(self, cfg, env, learner):
+        self.cfg, self.env, self.learner = cfg, env, learner
+        self.rollout = online.make_batched_rollout(
+            env, learner, planner_config(cfg, test=False), cfg.M, cfg.K, cfg.episode_length
+        )
+
+    def init(self, key) -> TrainState:
+        cfg, env = self.cfg, self.env
+        key_params, key = jax.random.split(key)
+        params = self.learner.init(key_params)
+        opt_state = make_optimizer(cfg, params).init(params)
+        data = ds_lib.Dataset.create(
+            cfg.num_iterations * cfg.num_envs, cfg.episode_length, env.observation_size, env.action_size
+        )
+        norm = Normalizer.identity(env.observation_size, env.action_size)
+        return TrainState(params, opt_state, norm, data, jnp.int32(0), key)
+
+    def collect(self, state: TrainState):
+        """Algorithm 2 on num_envs training tasks; returns (state with data added, metrics)."""
+        cfg, env = self.cfg, self.env
+        key, key_task, key_roll = jax.random.split(state.key, 3)
+        task_pool = jax.vmap(env.sample_train_task)(jax.random.split(key_task, cfg.num_tasks))
+        tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], task_pool)
+        explore = state.iteration == 0
+        roll = self.rollout(jax.random.split(key_roll, cfg.num_envs), state.params, state.norm, tasks, explore)
+        data = ds_lib.add_paths(state.data, roll.obs, roll.act, roll.next_obs)
+        norm = ds_lib.fit(data)
+        valid = jnp.maximum(jnp.sum(roll.err_valid), 1.0)
+        metrics = {
+            "return": jnp.mean(jnp.sum(roll.reward, axis=-1)),
+            "collect_err_pre": jnp.sum(roll.err_pre * roll.err_valid) / valid,
+            "collect_err_post": jnp.sum(roll.err_post * roll.err_valid) / valid,
+            "explore": explore.astype(jnp.float32),
+        }
+        return state.replace(data=data, norm=norm, key=key), metrics
+
+    def meta_train(self, state: TrainState):
+        """`epochs` passes of meta-training over the dataset; returns (state, metrics)."""
+        cfg, learner = self.cfg, self.learner
+        opt = make_optimizer(cfg, state.params)
+        L = learner.train_window
+        num_steps = cfg.epochs * ds_lib.steps_per_epoch(state.data, cfg.batch_size, L)
+        key, key_train = jax.random.split(state.key)
+
+        def batch_loss(params, norm, windows):
+            loss, aux = jax.vmap(learner.train_loss, in_axes=(None, None, 0))(params, norm, windows)
+            return jnp.mean(loss), jax.tree.map(jnp.mean, aux)
+
+        def body(i, carry):
+            params, opt_state, sums = carry
+            windows = ds_lib.sample_windows(state.data, jax.random.fold_in(key_train, i), cfg.batch_size, L)
+            (_, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, state.norm, windows)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            sums = jax.tree.map(jnp.add, sums, aux)
+            return params, opt_state, sums
+
+        zero = {"loss_pre": jnp.float32(0.0), "loss_post": jnp.float32(0.0)}
+        params, opt_state, sums = jax.lax.fori_loop(0, num_steps, body, (state.params, state.opt_state, zero))
+        n = num_steps.astype(jnp.float32)
+        metrics = {
+            "train_loss_pre": sums["loss_pre"] / n,
+            "train_loss_post": sums["loss_post"] / n,
+            "train_steps": num_steps,
+            "skipped_nonfinite": opt_state.total_notfinite.astype(jnp.float32),
+            "data_size": state.data.num_transitions(),
+        }
+        if "psi" in params:
+            metrics["psi_mean"] = jnp.mean(jnp.stack(jax.tree.leaves(params["psi"])))
+        new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
+        return new, metrics
+
+    def iteration(self, state: TrainState):
+        state, m1 = self.collect(state)
+        state, m2 = self.meta_train(state)
+        return state, {**m1, **m2}

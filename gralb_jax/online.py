@@ -1,0 +1,122 @@
+"""Algorithm 2: online model adaptation, one jitted `lax.scan` over time steps.
+
+At every step t the model adapts on the last M transitions (the newest included), the planner
+picks an action with the adapted model, and the env steps. A ring buffer holds the last M + K
+transitions so that, per step, the K-step prediction error before and after adaptation is measured
+exactly as the meta-objective (Eq. 1): adapt on tau(t-K-M, t-K-1), evaluate on tau(t-K, t-1).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from gralb_jax import planners
+from gralb_jax.transitions import Transitions
+
+
+@struct.dataclass
+class History:
+    """Ring buffer of the last W transitions: obs/next_obs [W, obs], act [W, A], step [W] (-1 empty)."""
+
+    obs: jax.Array
+    act: jax.Array
+    next_obs: jax.Array
+    step: jax.Array
+    head: jax.Array
+
+    @classmethod
+    def create(cls, size: int, obs_size: int, action_size: int) -> "History":
+        z = jnp.zeros((size, obs_size), jnp.float32)
+        return cls(z, jnp.zeros((size, action_size), jnp.float32), z, -jnp.ones((size,), jnp.int32), jnp.int32(0))
+
+    def push(self, obs, act, next_obs, step) -> "History":
+        i = self.head
+        return History(
+            self.obs.at[i].set(obs),
+            self.act.at[i].set(act),
+            self.next_obs.at[i].set(next_obs),
+            self.step.at[i].set(step),
+            (i + 1) % self.step.shape[0],
+        )
+
+    def window(self, lo, hi) -> Transitions:
+        """Chronological transitions with lo <= step < hi (others masked out)."""
+        order = (self.head + jnp.arange(self.step.shape[0])) % self.step.shape[0]
+        step = self.step[order]
+        mask = (step >= jnp.maximum(lo, 0)) & (step < hi)
+        return Transitions(self.obs[order], self.act[order], self.next_obs[order], mask.astype(jnp.float32))
+
+
+@struct.dataclass
+class Rollout:
+    """One episode of Algorithm 2; every leaf [T, ...] (add a leading env axis when vmapped)."""
+
+    obs: jax.Array
+    act: jax.Array
+    next_obs: jax.Array
+    reward: jax.Array
+    err_pre: jax.Array  # K-step error of the unadapted model
+    err_post: jax.Array  # K-step error after adaptation on the M before
+    err_valid: jax.Array  # 1 where a full M + K history existed
+
+
+def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
+    """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
+
+    explore (a traced bool) replaces the planner by uniform random actions (iteration 0 of Alg. 1)
+    without changing the compiled program. vmap it over (key, task) to run many envs.
+    """
+    A, O = env.action_size, env.observation_size
+    W = M + K
+
+    def rollout(key, params, norm, task, explore) -> Rollout:
+        key_reset, key_steps = jax.random.split(key)
+        state = env.reset(key_reset, task)
+        hist = History.create(max(W, 1), O, A)
+        mean = planners.init_plan(planner_cfg, A)
+        pre_model = learner.unadapted(params)
+
+        def body(carry, key_t):
+            state, hist, mean = carry
+            t = state.step
+            # Adapt on the newest M transitions and plan with the adapted model.
+            adapted = learner.adapt(params, norm, hist.window(t - M, t))
+
+            def step_fn(c, obs, act):
+                return learner.predict(adapted.theta, norm, c, obs, act)
+
+            key_plan, key_rand = jax.random.split(key_t)
+
+            def do_plan(mean):
+                a, m, _ = planners.plan(key_plan, planner_cfg, step_fn, env.reward, state.obs, adapted.carry, mean)
+                return a, m
+
+            def do_random(mean):
+                return jax.random.uniform(key_rand, (A,), minval=-1.0, maxval=1.0), mean
+
+            action, mean = jax.lax.cond(explore, do_random, do_plan, mean)
+            # K-step errors of the meta-objective on the most recent K transitions.
+            future = hist.window(t - K, t)
+            lagged = learner.adapt(params, norm, hist.window(t - K - M, t - K))
+            err_post = learner.loss(lagged, norm, future)
+            err_pre = learner.loss(pre_model, norm, future)
+            nxt = env.step(state, action)
+            hist = hist.push(state.obs, action, nxt.obs, t)
+            out = (state.obs, action, nxt.obs, nxt.reward, err_pre, err_post, (t >= W).astype(jnp.float32))
+            return (nxt, hist, mean), out
+
+        _, outs = jax.lax.scan(body, (state, hist, mean), jax.random.split(key_steps, episode_length))
+        return Rollout(*outs)
+
+    return rollout
+
+
+def make_batched_rollout(env, learner, planner_cfg, M: int, K: int, episode_length: int):
+    """vmapped rollout: (keys [N], params, norm, tasks [N], explore) -> Rollout [N, T, ...]."""
+    one = make_rollout(env, learner, planner_cfg, M, K, episode_length)
+    return jax.vmap(one, in_axes=(0, None, None, 0, None))
+
+
+__all__ = ["History", "Rollout", "make_batched_rollout", "make_rollout"]

@@ -1,0 +1,76 @@
+"""Planners over a learned model: MPPI (Williams et al.) and random shooting (paper section 3).
+
+A planner sees only observations. `step_fn(carry, obs, act) -> (next_obs, carry)` is the (adapted)
+model and `reward_fn(obs, act, next_obs)` the env's reward on predicted observations. Rollouts of
+all candidate action sequences are one `lax.scan` over the horizon, vmapped over samples; vmap
+the planner over environments so each plans with its own adapted model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from gralb_jax.errors import GralbError
+
+PLANNERS = ("mppi", "rs")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    kind: str = "mppi"  # 'mppi' or 'rs' (random shooting)
+    num_samples: int = 1000  # n_A
+    horizon: int = 10  # H
+    temperature: float = 1.0  # MPPI lambda, in units of return
+    noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
+    num_iterations: int = 1  # MPPI refinement iterations per control step
+
+    def __post_init__(self):
+        if self.kind not in PLANNERS:
+            raise GralbError(f"unknown planner {self.kind!r}; choose from {list(PLANNERS)}")
+
+
+def rollout_returns(step_fn, reward_fn, obs0, carry0, actions):
+    """Sum of predicted rewards of each action sequence; actions [N, H, A] -> returns [N]."""
+
+    def one(seq):
+        def body(c, a):
+            obs, carry = c
+            nxt, carry = step_fn(carry, obs, a)
+            return (nxt, carry), reward_fn(obs, a, nxt)
+
+        _, rewards = jax.lax.scan(body, (obs0, carry0), seq)
+        return jnp.sum(rewards)
+
+    return jax.vmap(one)(actions)
+
+
+def init_plan(cfg: PlannerConfig, action_size: int):
+    """Initial warm-start mean [H, A]."""
+    return jnp.zeros((cfg.horizon, action_size), jnp.float32)
+
+
+def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
+    """One control step. mean [H, A] is the warm start; returns (action [A], next mean [H, A], best return)."""
+    H, A = mean.shape
+    if cfg.kind == "rs":
+        acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
+        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts)
+        best = jnp.argmax(ret)
+        return acts[best, 0], mean, ret[best]
+
+    def iterate(mean, k):
+        eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
+        eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
+        acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
+        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts)
+        w = jax.nn.softmax((ret - jnp.max(ret)) / cfg.temperature)
+        return jnp.einsum("n,nha->ha", w, acts), jnp.max(ret)
+
+    mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations))
+    action = mean[0]
+    # Warm start for the next step: shift by one, append zeros.
+    next_mean = jnp.concatenate([mean[1:], jnp.zeros_like(mean[:1])], axis=0)
+    return action, next_mean, best[-1]

@@ -1,0 +1,44 @@
+"""Process-level set-up for entry points only: compilation cache, matmul precision, warnings."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import warnings
+
+
+def setup(matmul_precision: str = "default") -> None:
+    import jax
+
+    cache = os.environ.get("GRALB_JAX_CACHE", os.path.join(os.getcwd(), ".jax_cache"))
+    if cache and cache != "0":
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if matmul_precision != "default":
+        jax.config.update("jax_default_matmul_precision", matmul_precision)
+    quiet()
+
+
+def quiet() -> None:
+    # MuJoCo warns on every brax asset compile; MJX logs its optional warp import.
+    warnings.filterwarnings("ignore", message=".*settotalmass.*")
+    warnings.filterwarnings("ignore", category=UserWarning, module="brax")
+    logging.getLogger("absl").setLevel(logging.ERROR)
+    for name in ("mujoco", "mujoco.mjx", "jax._src.xla_bridge"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def run_cli(main_fn) -> None:
+    """Run main_fn(); user errors become one line on stderr and exit status 2."""
+    from gralb_jax.errors import GralbError
+
+    try:
+        main_fn()
+    except GralbError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted; the last completed iteration's checkpoint is kept", file=sys.stderr)
+        sys.exit(130)

@@ -1,0 +1,138 @@
+"""Training driver for Algorithm 1 (MB, MB+DE, GrBAL, ReBAL): a Python loop around one compiled
+iteration, with a progress bar, an orbax checkpoint after every iteration, `--resume`, and metrics
+as JSON lines and TensorBoard events. Ends by evaluating on the env's test tasks.
+
+    python -m gralb_jax.train --env ant_crippled --algo grbal --preset small [field=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from gralb_jax import checkpoint as ckpt
+from gralb_jax import envs
+from gralb_jax.configs import ALGOS, ENVS, PRESETS, Config, get_config, parse_overrides
+from gralb_jax.errors import GralbError
+from gralb_jax.meta_train import Trainer
+from gralb_jax.update_rules import make_learner
+
+
+def _host(metrics) -> dict:
+    return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
+
+
+def _compile(fn, state):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, donate_argnums=0).lower(state).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None):
+    """Run Algorithm 1 under cfg in workdir; returns (final TrainState, list of per-iteration metrics)."""
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    env = envs.make(cfg.env)
+    learner = make_learner(cfg, env.observation_size, env.action_size)
+    trainer = Trainer(cfg, env, learner)
+    os.makedirs(workdir, exist_ok=True)
+    mngr = ckpt.manager(workdir)
+    state = trainer.init(jax.random.PRNGKey(cfg.seed))
+    start = 0
+    if resume:
+        start, restored, meta = ckpt.restore(workdir, state)
+        saved = Config.from_dict(meta["config"])
+        if saved.replace(num_iterations=cfg.num_iterations) != cfg:
+            diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
+            raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
+        if cfg.num_iterations != saved.num_iterations:
+            raise GralbError("--resume cannot change num_iterations (the dataset capacity depends on it)")
+        state = restored
+    elif mngr.all_steps():
+        raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
+
+    if cfg.split_timing:
+        collect, c1 = _compile(trainer.collect, state)
+        abstract = jax.eval_shape(trainer.collect, state)[0]
+        meta_train, c2 = _compile(trainer.meta_train, abstract)
+        compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
+    else:
+        iteration, c = _compile(trainer.iteration, state)
+        compile_s = {"compile_s": c}
+
+    history = []
+    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    bar = tqdm(range(start, cfg.num_iterations), initial=start, total=cfg.num_iterations, disable=not progress,
+               desc=f"{cfg.env}/{cfg.algo}")
+    with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
+        for it in bar:
+            t0 = time.perf_counter()
+            if cfg.split_timing:
+                state, m1 = collect(state)
+                jax.block_until_ready(state)
+                t1 = time.perf_counter()
+                state, m2 = meta_train(state)
+                metrics = _host({**m1, **m2})
+                t2 = time.perf_counter()
+                timing = {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
+            else:
+                state, metrics = iteration(state)
+                metrics = _host(metrics)
+                timing = {"iteration_s": time.perf_counter() - t0}
+            row = {"iteration": it, **metrics, **timing, **(compile_s if it == start else {})}
+            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row})
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            for k, v in row.items():
+                writer.add_scalar(k, v, it)
+            writer.flush()
+            history.append(row)
+            bar.set_postfix(ret=f"{metrics['return']:.1f}", pre=f"{metrics['train_loss_pre']:.3f}",
+                            post=f"{metrics['train_loss_post']:.3f}")
+            if log_fn:
+                log_fn(row)
+    writer.close()
+    return state, history, (env, learner)
+
+
+def main(argv=None):
+    from gralb_jax import runtime
+    from gralb_jax.eval import evaluate, format_table, resolve_tasks
+
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="hc_disabled", help=f"one of {list(ENVS)}")
+    p.add_argument("--algo", default="grbal", help=f"one of {list(ALGOS)}")
+    p.add_argument("--preset", default="small", help=f"one of {list(PRESETS)}")
+    p.add_argument("--workdir", default=None, help="default: runs/<env>_<algo>_<preset>_s<seed>")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
+    p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("overrides", nargs="*", help="config overrides, field=value")
+    args = p.parse_args(argv)
+    cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
+    runtime.setup(cfg.matmul_precision)
+    workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_s{cfg.seed}")
+    print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
+    state, history, (env, learner) = train(cfg, workdir, resume=args.resume, progress=not args.no_progress)
+    for row in history:
+        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+    if args.no_eval:
+        return
+    T = cfg.eval_episode_length or cfg.episode_length
+    letters = resolve_tasks(env, cfg.eval_tasks, T)
+    res = evaluate(cfg, env, learner, state.params, state.norm, letters, cfg.eval_episodes, jax.random.PRNGKey(cfg.seed + 1), T)
+    print(format_table(cfg, res))
+    with open(os.path.join(workdir, "eval.json"), "w") as f:
+        json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
+
+
+if __name__ == "__main__":
+    from gralb_jax.runtime import run_cli
+
+    run_cli(main)

@@ -1,0 +1,198 @@
+"""Update rules u_psi (paper section 2): how a model adapts to its last M transitions.
+
+Each learner is a bundle of pure functions over pytrees:
+
+- `init(key) -> params`: {'theta': network weights, 'psi': learned step sizes (GrBAL only)}.
+- `adapt(params, norm, window) -> Adapted`: theta' = u_psi(tau(t-M, t-1), theta).
+- `loss(adapted, norm, window) -> scalar`: masked one-step MSE on normalised state changes, i.e. the
+  negative log-likelihood of Eq. 2 under a fixed-variance Gaussian (up to constants).
+- `train_loss(params, norm, window[M+K]) -> (loss, aux)`: the meta-objective of Eq. 1 for one
+  window: adapt on the first M transitions, evaluate on the next K.
+- `predict(theta, norm, carry, obs, act) -> (next_obs, carry)`: one model step, for the planner.
+
+GrBAL: one gradient step, Eq. 3, with a learnable per-tensor step size psi (Algorithm 1, line 14),
+second order by default. ReBAL: a recurrent model whose hidden state after the window is the
+adaptation, trained by truncated backpropagation through the M + K window. MB: no adaptation.
+MB+DE: MB's training; at test time one gradient step with a fixed step size on the last M.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from gralb_jax.models.dynamics import init_mlp, init_recurrent
+from gralb_jax.models.normalizer import Normalizer
+from gralb_jax.transitions import Transitions
+
+ALGOS = ("grbal", "rebal", "mb", "mbde")
+
+
+@struct.dataclass
+class Adapted:
+    """Adapted model: weights theta' and the recurrent state after the window (() for MLPs)."""
+
+    theta: Any
+    carry: Any
+
+
+class Learner(NamedTuple):
+    name: str
+    init: Callable
+    adapt: Callable
+    loss: Callable
+    train_loss: Callable
+    predict: Callable
+    unadapted: Callable  # params -> Adapted with no adaptation (the pre-update model)
+    meta_split: int  # M: transitions of a training window used for adaptation (0 for MB)
+    train_window: int  # M + K (MB: 1)
+
+
+def masked_mean(err, mask):
+    """sum(mask * err) / max(sum(mask), 1) over the last axis."""
+    return jnp.sum(err * mask, axis=-1) / jnp.maximum(jnp.sum(mask, axis=-1), 1.0)
+
+
+def _mlp_fns(model):
+    def predict_delta(theta, norm: Normalizer, obs, act):
+        return model.apply({"params": theta}, norm.inputs(obs, act))
+
+    def loss(adapted: Adapted, norm: Normalizer, tr: Transitions):
+        pred = predict_delta(adapted.theta, norm, tr.obs, tr.act)
+        err = jnp.mean(jnp.square(pred - norm.delta(tr.obs, tr.next_obs)), axis=-1)
+        return masked_mean(err, tr.mask)
+
+    def predict(theta, norm, carry, obs, act):
+        return norm.next_obs(obs, predict_delta(theta, norm, obs, act)), carry
+
+    return loss, predict
+
+
+def gradient_step(loss_fn, theta, step_sizes, norm, tr, first_order: bool):
+    """theta - psi * grad L_M(theta) (Eq. 3 as descent on the MSE), psi per weight tensor."""
+    grads = jax.grad(lambda th: loss_fn(Adapted(th, ()), norm, tr))(theta)
+    if first_order:
+        grads = jax.lax.stop_gradient(grads)
+    return jax.tree.map(lambda p, g, s: p - s * g, theta, grads, step_sizes)
+
+
+def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True) -> Learner:
+    """GrBAL: MAML-style one-step adaptation with learned step sizes psi."""
+    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes)
+    loss, predict = _mlp_fns(model)
+
+    def init(key):
+        _, theta = init_mlp(key, obs_size, action_size, hidden_sizes)
+        psi = jax.tree.map(lambda _: jnp.asarray(inner_lr, jnp.float32), theta)
+        return {"theta": theta, "psi": psi}
+
+    def step_sizes(params):
+        psi = params["psi"]
+        return psi if learn_psi else jax.lax.stop_gradient(psi)
+
+    def adapt(params, norm, tr):
+        theta = gradient_step(loss, params["theta"], step_sizes(params), norm, tr, first_order)
+        return Adapted(theta, ())
+
+    def unadapted(params):
+        return Adapted(params["theta"], ())
+
+    def train_loss(params, norm, window: Transitions):
+        past, future = window[:M], window[M:]
+        post = loss(adapt(params, norm, past), norm, future)
+        pre = jax.lax.stop_gradient(loss(unadapted(params), norm, future))
+        return post, {"loss_pre": pre, "loss_post": post}
+
+    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
+
+
+def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0) -> Learner:
+    """MB (no adaptation) or, with dynamic_eval, MB+DE: same training, a fixed-size test-time step.
+
+    Training samples single transitions (a window of 1), so `batch_size` counts transitions.
+    """
+    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes)
+    loss, predict = _mlp_fns(model)
+
+    def init(key):
+        _, theta = init_mlp(key, obs_size, action_size, hidden_sizes)
+        return {"theta": theta}
+
+    def unadapted(params):
+        return Adapted(params["theta"], ())
+
+    def adapt(params, norm, tr):
+        if not dynamic_eval:
+            return unadapted(params)
+        sizes = jax.tree.map(lambda _: jnp.float32(inner_lr), params["theta"])
+        return Adapted(gradient_step(loss, params["theta"], sizes, norm, tr, True), ())
+
+    def train_loss(params, norm, window):
+        value = loss(unadapted(params), norm, window)
+        return value, {"loss_pre": value, "loss_post": value}
+
+    name = "mbde" if dynamic_eval else "mb"
+    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 0, 1)
+
+
+def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
+    """ReBAL: the recurrent hidden state after the last M transitions is the adapted model."""
+    model, _ = init_recurrent(jax.random.PRNGKey(0), obs_size, action_size, hidden_size, cell)
+    carry0 = model.initial_carry()
+
+    def init(key):
+        _, theta = init_recurrent(key, obs_size, action_size, hidden_size, cell)
+        return {"theta": theta}
+
+    def run(theta, norm, carry, tr: Transitions):
+        """Teacher-forced scan over the window; masked entries leave the carry unchanged."""
+
+        def body(c, x):
+            obs, act, nxt, m = x
+            c_new, pred = model.apply({"params": theta}, c, norm.inputs(obs, act))
+            c = jax.tree.map(lambda a, b: jnp.where(m > 0, a, b), c_new, c)
+            err = jnp.mean(jnp.square(pred - norm.delta(obs, nxt)))
+            return c, err
+
+        return jax.lax.scan(body, carry, (tr.obs, tr.act, tr.next_obs, tr.mask))
+
+    def adapt(params, norm, tr):
+        carry, _ = run(params["theta"], norm, carry0, tr)
+        return Adapted(params["theta"], carry)
+
+    def unadapted(params):
+        return Adapted(params["theta"], carry0)
+
+    def loss(adapted, norm, tr):
+        _, err = run(adapted.theta, norm, adapted.carry, tr)
+        return masked_mean(err, tr.mask)
+
+    def train_loss(params, norm, window):
+        past, future = window[:M], window[M:]
+        post = loss(adapt(params, norm, past), norm, future)
+        pre = jax.lax.stop_gradient(loss(unadapted(params), norm, future))
+        return post, {"loss_pre": pre, "loss_post": post}
+
+    def predict(theta, norm, carry, obs, act):
+        carry, delta = model.apply({"params": theta}, carry, norm.inputs(obs, act))
+        return norm.next_obs(obs, delta), carry
+
+    return Learner("rebal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
+
+
+def make_learner(cfg, obs_size: int, action_size: int) -> Learner:
+    """The learner selected by cfg.algo (grbal, rebal, mb, mbde)."""
+    if cfg.algo == "grbal":
+        return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order, cfg.learn_psi)
+    if cfg.algo == "rebal":
+        return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K)
+    if cfg.algo == "mb":
+        return make_mb(obs_size, action_size, cfg.hidden_sizes)
+    if cfg.algo == "mbde":
+        return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr)
+    from gralb_jax.errors import GralbError, did_you_mean
+
+    raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")
