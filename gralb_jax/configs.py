@@ -120,9 +120,9 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         raise GralbError(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
     fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
     if preset == "paper":
-        # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR.
+        # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR (unused by MB).
         table = dict(_PAPER[(env, "mb" if algo == "mbde" else algo)])
-        if algo == "mbde":
+        if algo in ("mb", "mbde"):
             g = _PAPER[(env, "grbal")]
             table.update(M=g["M"], inner_lr=g["inner_lr"])
         fields.update(_PAPER_ENV[env], **_PAPER_MODEL, **table)

@@ -105,6 +105,7 @@ def main(argv=None):
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: config's eval_episodes)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
+    p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
     args = p.parse_args(argv)
@@ -112,6 +113,14 @@ def main(argv=None):
     if args.episodes is not None and args.episodes < 1:
         raise GralbError("--episodes must be at least 1")
     cfg, env, learner, state = load(args.checkpoint)
+    if args.algo and args.algo != cfg.algo:
+        # MB and MB+DE share training; they differ only in the test-time update.
+        if {args.algo, cfg.algo} != {"mb", "mbde"}:
+            raise GralbError(f"--algo {args.algo} cannot evaluate a {cfg.algo} checkpoint (only mb <-> mbde)")
+        from gralb_jax.update_rules import make_learner
+
+        cfg = cfg.replace(algo=args.algo)
+        learner = make_learner(cfg, env.observation_size, env.action_size)
     T = args.episode_length or cfg.eval_episode_length or cfg.episode_length
     if T < cfg.M + cfg.K + 1:
         raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
@@ -119,7 +128,7 @@ def main(argv=None):
     episodes = args.episodes or cfg.eval_episodes
     res = evaluate(cfg, env, learner, state.params, state.norm, letters, episodes, jax.random.PRNGKey(args.seed), T)
     print(format_table(cfg, res))
-    out = args.out or os.path.join(_workdir_of(args.checkpoint), "eval.json")
+    out = args.out or os.path.join(_workdir_of(args.checkpoint), f"eval_{cfg.algo}.json" if args.algo else "eval.json")
     with open(out, "w") as f:
         json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
     print(f"wrote {out}")

@@ -33,8 +33,14 @@ def _compile(fn, state):
     return compiled, time.perf_counter() - t0
 
 
-def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None):
-    """Run Algorithm 1 under cfg in workdir; returns (final TrainState, list of per-iteration metrics)."""
+def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
+          time_budget_s: float | None = None):
+    """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, (env, learner)).
+
+    stop_after: end after this many iterations of this call (as if killed after a checkpoint).
+    time_budget_s: start no iteration that would end past this many seconds of the loop (a shortened
+      run; every finished iteration is checkpointed and `--resume` continues it).
+    """
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -68,11 +74,17 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
 
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))
-    bar = tqdm(range(start, cfg.num_iterations), initial=start, total=cfg.num_iterations, disable=not progress,
+    end = cfg.num_iterations if stop_after is None else min(cfg.num_iterations, start + stop_after)
+    bar = tqdm(range(start, end), initial=start, total=cfg.num_iterations, disable=not progress,
                desc=f"{cfg.env}/{cfg.algo}")
+    loop_start = time.perf_counter()
     with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
         for it in bar:
             t0 = time.perf_counter()
+            if time_budget_s is not None and history:
+                if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
+                    print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
+                    break
             if cfg.split_timing:
                 state, m1 = collect(state)
                 jax.block_until_ready(state)
@@ -113,13 +125,15 @@ def main(argv=None):
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds; stop starting new iterations after it")
     p.add_argument("overrides", nargs="*", help="config overrides, field=value")
     args = p.parse_args(argv)
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
     runtime.setup(cfg.matmul_precision)
     workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_s{cfg.seed}")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
-    state, history, (env, learner) = train(cfg, workdir, resume=args.resume, progress=not args.no_progress)
+    state, history, (env, learner) = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
+                                           time_budget_s=args.time_budget)
     for row in history:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
     if args.no_eval:

@@ -52,8 +52,8 @@ class AntEnv(base.MJXEnv):
         self._torso = base.body_id(self.mj_model, "torso")
         # Geometry of [healthy, leg 0, leg 1, leg 2, leg 3]: [5, ngeom, 3].
         variants = [self.mj_model] + [self._build_mj_model(crippled_leg=k) for k in range(4)]
-        self._leg_geom_size = jnp.asarray(np.stack([m.geom_size for m in variants]), jnp.float32)
-        self._leg_geom_pos = jnp.asarray(np.stack([m.geom_pos for m in variants]), jnp.float32)
+        self._leg_geom_size = jnp.asarray(np.stack([m.geom_size for m in variants]), self.model.geom_size.dtype)
+        self._leg_geom_pos = jnp.asarray(np.stack([m.geom_pos for m in variants]), self.model.geom_pos.dtype)
 
     def _build_mj_model(self, crippled_leg: int | None = None):
         spec = mujoco.MjSpec.from_file(base.brax_asset("ant.xml"))

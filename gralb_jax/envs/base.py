@@ -106,8 +106,8 @@ class MJXEnv:
             raise GralbError(f"{self.name}: actuator control ranges must be symmetric")
         self.model: mjx.Model = mjx.put_model(self.mj_model)
         self._data0: mjx.Data = mjx.make_data(self.mj_model)
-        self._ctrl_lo = jnp.asarray(lo, jnp.float32)
-        self._ctrl_hi = jnp.asarray(hi, jnp.float32)
+        self._ctrl_lo = jnp.asarray(lo, self.model.actuator_ctrlrange.dtype)
+        self._ctrl_hi = jnp.asarray(hi, self.model.actuator_ctrlrange.dtype)
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -173,7 +173,8 @@ class MJXEnv:
         qpos = self.model.qpos0 + self.reset_qpos_noise * jax.random.normal(key_q, (nq,))
         qvel = self.reset_qvel_noise * jax.random.normal(key_v, (nv,))
         model = self._apply_task(self.model, task.at(jnp.int32(0)))
-        data = self._data0.replace(qpos=qpos.astype(jnp.float32), qvel=qvel.astype(jnp.float32))
+        dtype = self._data0.qpos.dtype  # float64 under jax_enable_x64 (used by the C-engine parity test)
+        data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
         data = self._kinematics(model, data)
         obs = self.observation(data)
         return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
@@ -186,7 +187,7 @@ class MJXEnv:
             )
         params = state.task.at(state.step)
         model = self._apply_task(self.model, params)
-        ctrl = self.action_to_ctrl(action.astype(jnp.float32), params)
+        ctrl = self.action_to_ctrl(action.astype(self._ctrl_lo.dtype), params)
         data = mjx.step(model, state.data.replace(ctrl=ctrl))
         # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
         data = self._kinematics(model, data)

@@ -1,0 +1,191 @@
+"""Environments: parity with MuJoCo's C engine, task effects, batching, no recompilation."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from gralb_jax import envs
+from gralb_jax.errors import GralbError
+
+STEPS = 100
+# Tolerances of |MJX - C| over 100 steps (qpos, qvel), same model, solver settings and task.
+# float64 measures the implementation (measured: ant 8e-8 / 7e-7; half-cheetah 2e-5 / 2e-3, where
+# one contact event's 4-iteration Newton solve ends slightly differently in MJX and C).
+# float32 adds rounding that contacts amplify (measured: hc 1.2e-3 / 6e-2, ant 5e-4 / 4e-3).
+TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5)}
+TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2)}
+
+
+def _actions(nu, steps=STEPS):
+    t = np.arange(steps)[:, None]
+    return (0.8 * np.sin(0.1 * t + np.arange(nu)[None])).astype(np.float32)
+
+
+def _c_engine_rollout(env, params, qpos, qvel, actions):
+    """Reference: mujoco.mj_step on the same MjModel with the task's fields written in."""
+    m = env._build_mj_model()
+    env.apply_task_to_mj_model(m, params)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mask = np.asarray(params.action_mask)
+    lo, hi = m.actuator_ctrlrange.T
+    out = []
+    for a in actions:
+        d.ctrl[:] = (lo + (np.clip(a, -1, 1) + 1) * 0.5 * (hi - lo)) * mask
+        mujoco.mj_step(m, d)
+        out.append(np.concatenate([d.qpos, d.qvel]))
+    return np.array(out)
+
+
+def _mjx_rollout(env, task, key, actions):
+    def body(s, a):
+        s = env.step(s, a)
+        return s, jnp.concatenate([s.data.qpos, s.data.qvel])
+
+    s0 = jax.jit(env.reset)(key, task)
+    _, traj = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(s0, jnp.asarray(actions))
+    return s0, np.asarray(traj)
+
+
+CASES = [("hc_disabled", envs.HalfCheetahEnv, lambda e: e.disabled_joint(2)),
+         ("ant_crippled", envs.AntEnv, lambda e: e.crippled_leg(1))]
+
+
+def _parity(env, params):
+    actions = _actions(env.action_size)
+    s0, traj = _mjx_rollout(env, env.constant_task(params), jax.random.PRNGKey(3), actions)
+    ref = _c_engine_rollout(env, params, np.asarray(s0.data.qpos), np.asarray(s0.data.qvel), actions)
+    nq = env.mj_model.nq
+    err = np.abs(traj - ref)
+    assert np.abs(ref[-1] - ref[0]).max() > 0.1  # the trajectory is not trivially at rest
+    return err[:, :nq].max(), err[:, nq:].max(), traj.dtype
+
+
+@pytest.mark.parametrize("name,cls,params_fn", CASES)
+def test_matches_c_engine_float64(name, cls, params_fn):
+    with jax.enable_x64(True):
+        env = cls()
+        eq, ev, dtype = _parity(env, params_fn(env))
+    assert dtype == np.float64
+    assert eq < TOL64[name][0] and ev < TOL64[name][1], (eq, ev)
+
+
+@pytest.mark.parametrize("name,cls,params_fn", CASES)
+def test_matches_c_engine_float32(name, cls, params_fn):
+    env = envs.make(name)
+    eq, ev, dtype = _parity(env, params_fn(env))
+    assert dtype == np.float32
+    assert eq < TOL32[name][0] and ev < TOL32[name][1], (eq, ev)
+
+
+def test_observation_and_reward_match_definition(hc):
+    s = jax.jit(hc.reset)(jax.random.PRNGKey(0), hc.constant_task())
+    a = jnp.full((6,), 0.5)
+    s2 = jax.jit(hc.step)(s, a)
+    assert s.obs.shape == (20,) and s.obs.dtype == jnp.float32
+    np.testing.assert_allclose(s2.obs[:8], s2.data.qpos[1:])
+    np.testing.assert_allclose(s2.obs[8:17], s2.data.qvel)
+    expected = (s2.obs[-3] - s.obs[-3]) / 0.01 - 0.05 * jnp.sum(a**2)
+    np.testing.assert_allclose(s2.reward, expected, rtol=1e-5)
+
+
+def test_ant_observation_size(ant):
+    s = jax.eval_shape(ant.reset, jax.random.PRNGKey(0), ant.constant_task())
+    assert s.obs.shape == (41,)
+    assert ant.dt == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize("name,params_fn,idx", [
+    ("hc_disabled", lambda e: e.disabled_joint(3), [3]),
+    ("ant_crippled", lambda e: e.crippled_leg(2), [4, 5]),
+])
+def test_disabled_actuator_has_no_effect(name, params_fn, idx):
+    env = envs.make(name)
+    task = env.constant_task(params_fn(env))
+    reset = jax.jit(env.reset)
+    s = reset(jax.random.PRNGKey(1), task)
+    a = jnp.linspace(-0.9, 0.9, env.action_size)
+    b = a.at[jnp.asarray(idx)].set(-a[jnp.asarray(idx)] + 0.3)
+    step = jax.jit(env.step)
+    sa, sb = s, s
+    for _ in range(5):
+        sa, sb = step(sa, a), step(sb, b)
+    np.testing.assert_array_equal(np.asarray(sa.obs), np.asarray(sb.obs))
+    # The same change on a healthy env does change the motion.
+    h = reset(jax.random.PRNGKey(1), env.constant_task())
+    ha, hb = step(h, a), step(h, b)
+    assert np.abs(np.asarray(ha.obs) - np.asarray(hb.obs)).max() > 1e-4
+
+
+def test_vmapped_tasks_differ_and_no_recompile(ant):
+    traces = []
+
+    def roll(key, task, actions):
+        traces.append(1)
+        s = ant.reset(key, task)
+        def body(s, a):
+            s = ant.step(s, a)
+            return s, s.obs
+
+        return jax.lax.scan(body, s, actions)[1]
+
+    f = jax.jit(jax.vmap(roll, in_axes=(None, 0, None)))
+    tasks = [ant.constant_task(ant.crippled_leg(k)) for k in (None, 0, 3)]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
+    acts = jnp.asarray(_actions(8, 20))
+    out = np.asarray(f(jax.random.PRNGKey(0), batch, acts))
+    assert np.abs(out[0] - out[1]).max() > 1e-3 and np.abs(out[1] - out[2]).max() > 1e-3
+    # New task values (other legs): same compiled program.
+    batch2 = jax.tree.map(lambda *x: jnp.stack(x), *[ant.constant_task(ant.crippled_leg(k)) for k in (1, 2, 2)])
+    f(jax.random.PRNGKey(0), batch2, acts)
+    assert len(traces) == 1
+
+
+def test_schedule_switches_mid_rollout(ant):
+    T = 40
+    task_j = envs.test_task(ant, "j", T)
+    assert task_j.num_segments == ant.num_segments
+    np.testing.assert_array_equal(np.asarray(task_j.at(jnp.int32(19)).action_mask), np.ones(8))
+    np.testing.assert_array_equal(np.asarray(task_j.at(jnp.int32(20)).action_mask), [1, 1, 1, 1, 0, 0, 1, 1])
+    # Replacing the task mid-rollout by state.replace equals running under the schedule.
+    acts = jnp.asarray(_actions(8, T))
+    step = jax.jit(ant.step)
+    reset = jax.jit(ant.reset)
+    s = reset(jax.random.PRNGKey(2), task_j)
+    r = reset(jax.random.PRNGKey(2), ant.constant_task())
+    for t in range(T):
+        if t == 20:
+            r = r.replace(task=ant.constant_task(ant.crippled_leg(2)))
+        s, r = step(s, acts[t]), step(r, acts[t])
+    np.testing.assert_allclose(np.asarray(s.obs), np.asarray(r.obs), atol=1e-5)
+
+
+def test_hc_switching_task_c(hc):
+    task = envs.test_task(hc, "c", 30)
+    masks = [np.asarray(task.at(jnp.int32(t)).action_mask) for t in (0, 10, 20, 29)]
+    assert [int(np.argmin(m)) for m in masks] == [5, 1, 3, 3]
+
+
+def test_bad_inputs(hc):
+    with pytest.raises(GralbError, match="unknown env 'hc_disable'.*did you mean 'hc_disabled'"):
+        envs.make("hc_disable")
+    s = jax.eval_shape(hc.reset, jax.random.PRNGKey(0), hc.constant_task())
+    with pytest.raises(GralbError, match=r"action must have shape \[6\]"):
+        jax.eval_shape(hc.step, s, jnp.zeros(5))
+    with pytest.raises(GralbError, match="unknown test task 'z'"):
+        envs.test_task(hc, "z", 100)
+    with pytest.raises(GralbError, match="at least one segment"):
+        hc.make_task([])
+
+
+def test_registry_prints(capsys):
+    from gralb_jax.envs.__main__ import main
+
+    main(episode_length=1000)
+    out = capsys.readouterr().out
+    assert "hc_disabled" in out and "observation_size=20 action_size=6" in out
+    assert "ant_crippled" in out and "observation_size=41 action_size=8" in out
+    for letter in "abchij":
+        assert f"({letter})" in out

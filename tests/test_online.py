@@ -1,0 +1,101 @@
+"""Algorithm 2: the scanned rollout equals a Python-loop oracle; repeated calls compile nothing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gralb_jax import online, planners
+from gralb_jax.configs import get_config
+from gralb_jax.meta_train import planner_config
+from gralb_jax.models.normalizer import Normalizer
+from gralb_jax.transitions import Transitions
+from gralb_jax.update_rules import make_learner
+
+T = 12
+
+
+def _setup(hc, algo="grbal"):
+    cfg = get_config("hc_disabled", algo, "tiny")
+    learner = make_learner(cfg, hc.observation_size, hc.action_size)
+    params = learner.init(jax.random.PRNGKey(0))
+    norm = Normalizer.identity(hc.observation_size, hc.action_size)
+    return cfg, learner, params, norm
+
+
+def _oracle(hc, cfg, learner, params, norm, key, task):
+    """Algorithm 2 written as a plain Python loop over a Python list of transitions."""
+    pcfg = planner_config(cfg, test=False)
+    M, K = cfg.M, cfg.K
+    key_reset, key_steps = jax.random.split(key)
+    state = jax.jit(hc.reset)(key_reset, task)
+    step = jax.jit(hc.step)
+    past = []
+    mean = planners.init_plan(pcfg, hc.action_size)
+    actions, errs = [], []
+
+    def window(items):
+        pad = M + K - len(items)
+        O, A = hc.observation_size, hc.action_size
+        obs = jnp.stack([x[0] for x in items] + [jnp.zeros(O)] * 0) if items else jnp.zeros((0, O))
+        act = jnp.stack([x[1] for x in items]) if items else jnp.zeros((0, A))
+        nxt = jnp.stack([x[2] for x in items]) if items else jnp.zeros((0, O))
+        z = lambda d: jnp.zeros((pad, d))
+        return Transitions(jnp.concatenate([z(O), obs]), jnp.concatenate([z(A), act]), jnp.concatenate([z(O), nxt]),
+                           jnp.concatenate([jnp.zeros(pad), jnp.ones(len(items))]))
+
+    for key_t in jax.random.split(key_steps, T):
+        adapted = learner.adapt(params, norm, window(past[-M:] if M else []))
+        key_plan, _ = jax.random.split(key_t)
+        a, mean, _ = planners.plan(key_plan, pcfg, lambda c, o, u: learner.predict(adapted.theta, norm, c, o, u),
+                                   hc.reward, state.obs, adapted.carry, mean)
+        recent = past[-K:]
+        older = past[:-K][-M:] if len(past) > K else []
+        lagged = learner.adapt(params, norm, window(older))
+        errs.append(float(learner.loss(lagged, norm, window(recent))))
+        nxt = step(state, a)
+        past.append((state.obs, a, nxt.obs))
+        actions.append(np.asarray(a))
+        state = nxt
+    return np.array(actions), np.array(errs)
+
+
+def test_rollout_equals_python_loop(hc):
+    cfg, learner, params, norm = _setup(hc)
+    task = hc.constant_task(hc.disabled_joint(2))
+    rollout = jax.jit(online.make_rollout(hc, learner, planner_config(cfg, test=False), cfg.M, cfg.K, T))
+    out = rollout(jax.random.PRNGKey(5), params, norm, task, jnp.bool_(False))
+    assert out.obs.shape == (T, 20) and out.act.shape == (T, 6) and out.err_post.shape == (T,)
+    acts, errs = _oracle(hc, cfg, learner, params, norm, jax.random.PRNGKey(5), task)
+    np.testing.assert_allclose(np.asarray(out.act), acts, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out.err_post), errs, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out.err_valid), (np.arange(T) >= cfg.M + cfg.K).astype(np.float32))
+
+
+def test_history_window_is_chronological():
+    h = online.History.create(4, 1, 1)
+    for t in range(6):
+        h = h.push(jnp.array([float(t)]), jnp.array([0.0]), jnp.array([t + 1.0]), t)
+    w = h.window(3, 6)
+    np.testing.assert_array_equal(np.asarray(w.obs[:, 0]), [2, 3, 4, 5])
+    np.testing.assert_array_equal(np.asarray(w.mask), [0, 1, 1, 1])
+
+
+def test_batched_rollout_compiles_once(hc):
+    cfg, learner, params, norm = _setup(hc, "rebal")
+    traces = []
+    inner = online.make_batched_rollout(hc, learner, planner_config(cfg, test=True), cfg.M, cfg.K, T)
+
+    def counted(*args):
+        traces.append(1)
+        return inner(*args)
+
+    f = jax.jit(counted)
+    tasks = [hc.constant_task(hc.disabled_joint(j)) for j in (0, 3)]
+    for i in range(3):
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks[i % 2:] + tasks[:i % 2])
+        params = jax.tree.map(lambda p: p * 1.01, params)
+        out = f(jax.random.split(jax.random.PRNGKey(i), 2), params, norm, batch, jnp.bool_(i == 0))
+        jax.block_until_ready(out)
+    assert len(traces) == 1
+    assert out.reward.shape == (2, T)
+    assert np.isfinite(np.asarray(out.err_post)).all()

@@ -1,0 +1,84 @@
+"""Planners: scan rollouts against a Python loop, MPPI against the optimum of a linear-quadratic
+problem, random shooting against brute force over its own candidates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gralb_jax import planners
+
+A_MAT = jnp.array([[1.0, 0.1], [0.0, 1.0]])
+B_MAT = jnp.array([[0.0], [0.5]])
+Q, R = jnp.diag(jnp.array([1.0, 0.1])), 0.5
+X0 = jnp.array([1.0, -0.5])
+H = 6
+
+
+def lq_step(carry, x, u):
+    return A_MAT @ x + B_MAT @ u, carry
+
+
+def lq_reward(x, u, x_next):
+    return -(x_next @ Q @ x_next) - R * jnp.sum(u**2)
+
+
+def lq_optimum(x0, horizon):
+    """Closed-form open-loop optimum: stack x_{t+1} = Phi_t x0 + sum_s Gamma_ts u_s, solve the QP."""
+    A, B = np.asarray(A_MAT), np.asarray(B_MAT)
+    n, m = B.shape
+    Phi = np.zeros((horizon * n, n))
+    G = np.zeros((horizon * n, horizon * m))
+    for t in range(horizon):
+        Phi[t * n:(t + 1) * n] = np.linalg.matrix_power(A, t + 1)
+        for s in range(t + 1):
+            G[t * n:(t + 1) * n, s * m:(s + 1) * m] = np.linalg.matrix_power(A, t - s) @ B
+    Qb = np.kron(np.eye(horizon), np.asarray(Q))
+    Rb = R * np.eye(horizon * m)
+    u = -np.linalg.solve(G.T @ Qb @ G + Rb, G.T @ Qb @ Phi @ np.asarray(x0))
+    return u.reshape(horizon, m)
+
+
+def test_rollout_returns_equals_python_loop():
+    acts = jax.random.uniform(jax.random.PRNGKey(0), (5, H, 1), minval=-1, maxval=1)
+    got = planners.rollout_returns(lq_step, lq_reward, X0, (), acts)
+    for i in range(5):
+        x, total = X0, 0.0
+        for t in range(H):
+            xn, _ = lq_step((), x, acts[i, t])
+            total += float(lq_reward(x, acts[i, t], xn))
+            x = xn
+        np.testing.assert_allclose(got[i], total, rtol=1e-5)
+
+
+def test_mppi_approaches_lq_optimum():
+    u_star = lq_optimum(X0, H)
+    assert np.abs(u_star).max() < 1.0  # inside the action bounds, so the optimum is feasible
+    best = float(planners.rollout_returns(lq_step, lq_reward, X0, (), jnp.asarray(u_star)[None])[0])
+    zero = float(planners.rollout_returns(lq_step, lq_reward, X0, (), jnp.zeros((1, H, 1)))[0])
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=2000, horizon=H, temperature=0.01, noise_std=0.3, num_iterations=8)
+    mean = planners.init_plan(cfg, 1)
+    action, next_mean, _ = jax.jit(lambda k, m: planners.plan(k, cfg, lq_step, lq_reward, X0, (), m))(jax.random.PRNGKey(1), mean)
+    # next_mean is the plan shifted by one; rebuild the full plan to score it.
+    plan = jnp.concatenate([action[None], next_mean[:-1]], axis=0)
+    got = float(planners.rollout_returns(lq_step, lq_reward, X0, (), plan[None])[0])
+    assert (best - got) < 0.02 * (best - zero), (best, got, zero)
+    np.testing.assert_allclose(np.asarray(action), u_star[0], atol=0.05)
+
+
+def test_mppi_warm_start_shifts():
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=64, horizon=H, temperature=1.0, noise_std=0.0)
+    mean = jnp.arange(H, dtype=jnp.float32)[:, None] / 10
+    action, nxt, _ = planners.plan(jax.random.PRNGKey(0), cfg, lq_step, lq_reward, X0, (), mean)
+    np.testing.assert_allclose(action, mean[0], atol=1e-6)  # zero noise: every sample is the mean
+    np.testing.assert_allclose(nxt[:-1], mean[1:], atol=1e-6)
+    np.testing.assert_allclose(nxt[-1], 0.0)
+
+
+def test_random_shooting_picks_best_candidate():
+    cfg = planners.PlannerConfig(kind="rs", num_samples=300, horizon=H)
+    key = jax.random.PRNGKey(4)
+    action, _, best = planners.plan(key, cfg, lq_step, lq_reward, X0, (), planners.init_plan(cfg, 1))
+    cands = jax.random.uniform(key, (300, H, 1), minval=-1.0, maxval=1.0)
+    rets = np.asarray(planners.rollout_returns(lq_step, lq_reward, X0, (), cands))
+    assert float(best) == rets.max()
+    np.testing.assert_allclose(action, cands[rets.argmax(), 0])

@@ -1,0 +1,137 @@
+"""Algorithm 1 and the entry points: no recompilation across iterations, checkpoint round trip,
+resume after a stop, train-then-eval through the CLI, and one-line errors for bad input."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gralb_jax import eval as eval_lib
+from gralb_jax import planners
+from gralb_jax.configs import get_config
+from gralb_jax.errors import GralbError
+from gralb_jax.meta_train import Trainer, planner_config
+from gralb_jax.train import train
+from gralb_jax.update_rules import make_learner
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    cfg = get_config("hc_disabled", "grbal", "tiny")
+    workdir = str(tmp_path_factory.mktemp("run"))
+    state, history, _ = train(cfg, workdir, progress=False)
+    return cfg, workdir, state, history
+
+
+def test_iteration_compiles_once(hc):
+    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=3)
+    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    traces = []
+
+    def counted(state):
+        traces.append(1)
+        return trainer.iteration(state)
+
+    f = jax.jit(counted)
+    state = trainer.init(jax.random.PRNGKey(0))
+    sizes = []
+    for _ in range(3):
+        state, m = f(state)
+        sizes.append(int(m["data_size"]))
+    assert len(traces) == 1
+    assert sizes == [cfg.num_envs * cfg.episode_length * (i + 1) for i in range(3)]
+    assert int(state.iteration) == 3
+
+
+def test_training_metrics_and_files(trained):
+    cfg, workdir, state, history = trained
+    assert [h["iteration"] for h in history] == list(range(cfg.num_iterations))
+    for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "iteration_s", "collect_err_post"):
+        assert np.isfinite(history[-1][key])
+    assert "compile_s" in history[0]
+    lines = open(os.path.join(workdir, "metrics.jsonl")).read().splitlines()
+    assert len(lines) == cfg.num_iterations and json.loads(lines[0])["iteration"] == 0
+    assert any(f.startswith("events") for f in os.listdir(os.path.join(workdir, "tb")))
+    assert history[0]["explore"] == 1.0 and history[1]["explore"] == 0.0
+
+
+def test_checkpoint_round_trip_gives_identical_actions(trained):
+    cfg, workdir, state, _ = trained
+    cfg2, env, learner, restored = eval_lib.load(workdir)
+    assert cfg2 == cfg
+    pcfg = planner_config(cfg, test=True)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (env.observation_size,))
+
+    def act(params, norm):
+        adapted = learner.unadapted(params)
+        fn = lambda c, o, a: learner.predict(adapted.theta, norm, c, o, a)
+        return planners.plan(jax.random.PRNGKey(1), pcfg, fn, env.reward, obs, adapted.carry,
+                             planners.init_plan(pcfg, env.action_size))[0]
+
+    np.testing.assert_array_equal(np.asarray(act(state.params, state.norm)), np.asarray(act(restored.params, restored.norm)))
+    assert int(restored.data.num_paths) == int(state.data.num_paths)
+
+
+def test_resume_after_stop_equals_uninterrupted(trained, tmp_path):
+    cfg, _, state, _ = trained
+    workdir = str(tmp_path / "resumed")
+    train(cfg, workdir, progress=False, stop_after=1)
+    with pytest.raises(GralbError, match="already holds checkpoints"):
+        train(cfg, workdir, progress=False)
+    resumed, history, _ = train(cfg, workdir, resume=True, progress=False)
+    assert [h["iteration"] for h in history] == [1]
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6),
+                 resumed.params, state.params)
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+
+
+def test_cli_train_then_eval(tmp_path):
+    wd = str(tmp_path / "cli")
+    r = _cli("gralb_jax.train", "--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--workdir", wd,
+             "--no-progress", "eval_tasks=a")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "evaluation: env=hc_disabled algo=mb" in r.stdout and "(a)" in r.stdout
+    r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
+    res = json.load(open(os.path.join(wd, "eval_mbde.json")))["results"]
+    assert set(k for k in res if not k.startswith("_")) == {"b", "c"} and res["b"]["episodes"] == 2
+
+
+def _one_line_error(r, pattern):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and pattern in lines[0], r.stderr[-2000:]
+
+
+def test_bad_inputs_give_one_line_errors(trained, tmp_path):
+    _, workdir, _, _ = trained
+    _one_line_error(_cli("gralb_jax.train", "--env", "hc_disabld", "--preset", "tiny"), "unknown env 'hc_disabld'")
+    _one_line_error(_cli("gralb_jax.train", "--algo", "grball", "--preset", "tiny"), "unknown algorithm 'grball'")
+    _one_line_error(_cli("gralb_jax.train", "--preset", "tiny", "lerning_rate=1"), "unknown config field 'lerning_rate'")
+    _one_line_error(_cli("gralb_jax.train", "--preset", "tiny", "epochs=many"), "expects int")
+    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(tmp_path / "nope")), "does not exist")
+    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
+    # A corrupt checkpoint: garbage over the saved metadata and state files.
+    bad = tmp_path / "corrupt"
+    import shutil
+
+    shutil.copytree(workdir, bad)
+    step = max(int(d) for d in os.listdir(bad / "checkpoints") if d.isdigit())
+    for root, _, files in os.walk(bad / "checkpoints" / str(step)):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"\x00garbage\xff" * 3)
+    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(bad)), "corrupt checkpoint")
