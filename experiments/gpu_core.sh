@@ -13,12 +13,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ||
 for ALGO in grbal mb; do
   WD=runs/gpu/${ENVNAME}_${ALGO}
   rm -rf "$WD"
-  timeout 560 python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset paper --workdir "$WD" \
+  timeout $((BUDGET+170)) python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset paper --workdir "$WD" \
     --no-progress --no-eval --time-budget "$BUDGET" split_timing=true "$@" 2>&1 | grep -v -i warp | tail -25
   cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}_metrics.jsonl" 2>/dev/null
 done
 for SPEC in grbal:grbal mb:mb mb:mbde; do
   SRC=${SPEC%%:*}; AS=${SPEC##*:}
-  timeout 300 python3 -m gralb_jax.eval --checkpoint runs/gpu/${ENVNAME}_${SRC} --algo $AS \
+  timeout 170 python3 -m gralb_jax.eval --checkpoint runs/gpu/${ENVNAME}_${SRC} --algo $AS \
     --out "$OUTDIR/${ENVNAME}_${AS}_eval.json" 2>&1 | grep -v -i warp | tail -8
 done

@@ -98,9 +98,12 @@ _PAPER_ENV = {
 # Reference model sizes: MLP 3 x 512; LSTM 256.
 _PAPER_MODEL = dict(hidden_sizes=(512, 512, 512), rnn_hidden=256, rnn_cell="lstm", eval_episodes=4)
 
+# CPU-friendly: `make train ENV=ant_crippled` finishes in a few minutes on 2 cores.
+_SMALL = dict(num_iterations=8, num_envs=16, num_tasks=8, epochs=20, batch_size=64, hidden_sizes=(64, 64),
+              train_num_samples=128, train_horizon=8, test_num_samples=256, test_horizon=10, eval_episodes=2)
 _SMALL_ENV = {
-    "hc_disabled": dict(episode_length=100, M=16, K=16, inner_lr=0.01),
-    "ant_crippled": dict(episode_length=100, M=16, K=10, inner_lr=1e-3),
+    "hc_disabled": dict(episode_length=150, M=16, K=16, inner_lr=0.01),
+    "ant_crippled": dict(episode_length=150, M=16, K=10, inner_lr=1e-3),
 }
 # A config for tests: compiles and runs in seconds on a CPU.
 _TINY = dict(
@@ -127,7 +130,7 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
             table.update(M=g["M"], inner_lr=g["inner_lr"])
         fields.update(_PAPER_ENV[env], **_PAPER_MODEL, **table)
     elif preset == "small":
-        fields.update(_SMALL_ENV[env])
+        fields.update(_SMALL, **_SMALL_ENV[env])
     else:
         fields.update(_TINY)
     cfg = Config(**fields)

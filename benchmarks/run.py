@@ -1,0 +1,206 @@
+"""`make bench`: planner, model-training and physics throughput with ratios against references
+measured in the same run (dense matmul rate, brax's own MJX env, plain MuJoCo on the CPU).
+
+    python -m benchmarks.run [--size small|paper] [--out FILE]
+
+`small` (default on CPU) shrinks sample counts and batches so the run takes a minute or two;
+`paper` (default on GPU) uses the paper's test settings: half-cheetah n_A = 2500, H = 15; ant
+n_A = 1000, H = 15; MLP 3 x 512; GrBAL batch 500 windows. Timing: warm-up, block_until_ready,
+median of repeats; compile time reported apart. Nothing here is asserted in tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def timed(fn, *args, repeats=5):
+    """(compile_s, median run seconds) of a jitted fn."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - t)
+    return compile_s, statistics.median(runs)
+
+
+def matmul_rate(n: int) -> float:
+    """Dense float32 matmul FLOP/s at the default precision: the planner's hardware floor."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    a, b = jax.random.normal(k1, (n, n)), jax.random.normal(k2, (n, n))
+    _, s = timed(lambda x, y: x @ y, a, b, repeats=10)
+    return 2 * n**3 / s
+
+
+def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows):
+    from gralb_jax import envs, planners
+    from gralb_jax.models.dynamics import count_macs
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.update_rules import make_grbal
+
+    env = envs.make(env_name)
+    O, A = env.observation_size, env.action_size
+    learner = make_grbal(O, A, hidden, 16, 16, 0.01)
+    params = learner.init(jax.random.PRNGKey(0))
+    norm = Normalizer.identity(O, A)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon)
+    macs = count_macs(hidden, O, A)
+
+    def plan_batch(keys, obs, means):
+        def one(k, o, m):
+            fn = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
+            return planners.plan(k, cfg, fn, env.reward, o, (), m)[:2]
+
+        return jax.vmap(one)(keys, obs, means)
+
+    for b in batches:
+        keys = jax.random.split(jax.random.PRNGKey(1), b)
+        obs = jax.random.normal(jax.random.PRNGKey(2), (b, O))
+        means = jnp.zeros((b, horizon, A))
+        c, s = timed(plan_batch, keys, obs, means)
+        flops = 2.0 * macs * num_samples * horizon * b
+        rows.append({"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
+                     "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
+                     "fraction_of_matmul": flops / s / rate, "compile_s": c})
+
+
+def bench_meta_step(batch, hidden, M, K, rows):
+    """One GrBAL second-order meta-training step (vmapped inner steps + Adam) on half-cheetah sizes."""
+    import optax
+
+    from gralb_jax.models.dynamics import count_macs
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.transitions import Transitions
+    from gralb_jax.update_rules import make_grbal
+
+    O, A = 20, 6
+    learner = make_grbal(O, A, hidden, M, K, 0.01)
+    params = learner.init(jax.random.PRNGKey(0))
+    opt = optax.adam(1e-3)
+    opt_state = opt.init(params)
+    norm = Normalizer.identity(O, A)
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    win = Transitions(jax.random.normal(k[0], (batch, M + K, O)), jax.random.normal(k[1], (batch, M + K, A)),
+                      jax.random.normal(k[2], (batch, M + K, O)), jnp.ones((batch, M + K)))
+
+    def step(params, opt_state):
+        def loss(p):
+            return jnp.mean(jax.vmap(learner.train_loss, in_axes=(None, None, 0))(p, norm, win)[0])
+
+        g = jax.grad(loss)(params)
+        u, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, u), opt_state
+
+    c, s = timed(step, params, opt_state)
+    rows.append({"bench": "grbal_meta_step", "batch_windows": batch, "M": M, "K": K, "steps_per_s": 1 / s,
+                 "ms_per_step": 1e3 * s, "model_macs": count_macs(hidden, O, A), "compile_s": c})
+
+
+def bench_physics(env_name, brax_name, batches, steps, rows):
+    """Physics steps/s: our env vs brax's own MJX env (same robot, its own solver settings) vs C MuJoCo."""
+    import mujoco
+
+    from gralb_jax import envs
+
+    env = envs.make(env_name)
+    A = env.action_size
+
+    def ours(keys, acts):
+        def one(k, a_seq):
+            s = env.reset(k, env.constant_task())
+            return jax.lax.scan(lambda s, a: (env.step(s, a), ()), s, a_seq)[0].obs
+
+        return jax.vmap(one)(keys, acts)
+
+    try:
+        from brax import envs as brax_envs
+
+        benv = brax_envs.get_environment(brax_name, backend="mjx")
+
+        def theirs(keys, acts):
+            def one(k, a_seq):
+                s = benv.reset(k)
+                return jax.lax.scan(lambda s, a: (benv.step(s, a), ()), s, a_seq)[0].obs
+
+            return jax.vmap(one)(keys, acts)
+    except Exception as e:  # brax missing or its env failing: report, don't stop
+        theirs, brax_error = None, f"{type(e).__name__}: {e}"
+
+    for b in batches:
+        keys = jax.random.split(jax.random.PRNGKey(0), b)
+        acts = jax.random.uniform(jax.random.PRNGKey(1), (b, steps, A), minval=-1, maxval=1)
+        c, s = timed(ours, keys, acts, repeats=3)
+        row = {"bench": "physics", "env": env_name, "batch": b, "steps_per_s": b * steps / s, "compile_s": c}
+        if theirs is not None:
+            # brax's env step runs n_frames=5 physics steps per env step.
+            bc, bs = timed(theirs, keys, acts, repeats=3)
+            n_frames = getattr(benv, "_n_frames", 1)
+            row.update(brax_physics_steps_per_s=b * steps * n_frames / bs, brax_n_frames=n_frames, brax_compile_s=bc,
+                       ratio_ours_over_brax=(b * steps / s) / (b * steps * n_frames / bs))
+        else:
+            row["brax"] = brax_error
+        rows.append(row)
+    # Plain MuJoCo on the CPU, one env: the single-env reference.
+    m = env._build_mj_model()
+    d = mujoco.MjData(m)
+    acts = np.random.default_rng(0).uniform(-1, 1, (2000, A))
+    t = time.perf_counter()
+    for a in acts:
+        d.ctrl[:] = a
+        mujoco.mj_step(m, d)
+    rows.append({"bench": "physics_c_mujoco", "env": env_name, "batch": 1, "steps_per_s": len(acts) / (time.perf_counter() - t)})
+
+
+def main(argv=None):
+    from gralb_jax import runtime
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.run")
+    p.add_argument("--size", choices=["small", "paper"], default=None)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    runtime.setup()
+    dev = jax.devices()[0]
+    on_gpu = dev.platform == "gpu"
+    size = args.size or ("paper" if on_gpu else "small")
+    paper = size == "paper"
+    rows = []
+    rate = matmul_rate(8192 if on_gpu else 1024)
+    rows.append({"bench": "matmul_floor", "tflops": rate / 1e12})
+    hidden = (512, 512, 512) if paper else (128, 128)
+    bench_planner("hc_disabled", 2500 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
+    bench_planner("ant_crippled", 1000 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
+    bench_meta_step(500 if paper else 16, hidden, 32, 32, rows)
+    batches = (1, 1024, 8192) if paper else (1, 16)
+    bench_physics("hc_disabled", "halfcheetah", batches, 100 if paper else 20, rows)
+    bench_physics("ant_crippled", "ant", batches, 100 if paper else 20, rows)
+    import mujoco
+
+    result = {"device": dev.device_kind, "platform": dev.platform, "size": size,
+              "date": datetime.date.today().isoformat(), "jax": jax.__version__, "mujoco": mujoco.__version__,
+              "python": platform.python_version(), "rows": rows}
+    for r in rows:
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
+    name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
+    out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
