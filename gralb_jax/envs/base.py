@@ -61,7 +61,7 @@ def make_schedule(segments, num_segments: int) -> Task:
     if len(segments) > num_segments:
         raise GralbError(f"task schedule has {len(segments)} segments; this env allows {num_segments}")
     starts = [int(s) for s, _ in segments]
-    if starts[0] != 0 or any(b < a for a, b in zip(starts, starts[1:])):
+    if starts[0] != 0 or any(b < a for a, b in zip(starts, starts[1:], strict=False)):
         raise GralbError(f"schedule start steps must begin at 0 and not decrease, got {starts}")
     plist = [p for _, p in segments]
     plist = plist + [plist[-1]] * (num_segments - len(plist))

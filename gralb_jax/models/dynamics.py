@@ -70,6 +70,6 @@ def init_recurrent(key, obs_size: int, action_size: int, hidden_size: int, cell:
 def count_macs(hidden_sizes, obs_size: int, action_size: int) -> int:
     """Multiply-adds of one MLP forward pass for one input."""
     sizes = [obs_size + action_size, *hidden_sizes, obs_size]
-    return int(sum(a * b for a, b in zip(sizes[:-1], sizes[1:])))
+    return int(sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True)))
 
 
