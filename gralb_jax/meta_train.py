@@ -17,6 +17,7 @@ from flax import struct
 
 from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
+from gralb_jax import sharding as shd
 from gralb_jax.models.normalizer import Normalizer
 
 
@@ -53,10 +54,16 @@ def planner_config(cfg, test: bool) -> planners.PlannerConfig:
 
 
 class Trainer:
-    """Builds the pure functions of Algorithm 1 for one config: init, collect, meta_train, iteration."""
+    """Builds the pure functions of Algorithm 1 for one config: init, collect, meta_train, iteration.
 
-    def __init__(self, cfg, env, learner):
+    mesh: devices to spread the env batch and the window batch over (default: all visible).
+    """
+
+    def __init__(self, cfg, env, learner, mesh=None):
         self.cfg, self.env, self.learner = cfg, env, learner
+        self.mesh = mesh if mesh is not None else shd.data_mesh()
+        shd.check_divisible("num_envs", cfg.num_envs, self.mesh)
+        shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
         self.rollout = online.make_batched_rollout(
             env, learner, planner_config(cfg, test=False), cfg.M, cfg.K, cfg.episode_length
         )
@@ -70,7 +77,10 @@ class Trainer:
             cfg.num_iterations * cfg.num_envs, cfg.episode_length, env.observation_size, env.action_size
         )
         norm = Normalizer.identity(env.observation_size, env.action_size)
-        return TrainState(params, opt_state, norm, data, jnp.int32(0), key)
+        state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
+        if isinstance(key, jax.core.Tracer):  # under jit / eval_shape: placement is the caller's
+            return state
+        return shd.replicate(state, self.mesh)
 
     def collect(self, state: TrainState):
         """Algorithm 2 on num_envs training tasks; returns (state with data added, metrics)."""
@@ -78,8 +88,9 @@ class Trainer:
         key, key_task, key_roll = jax.random.split(state.key, 3)
         task_pool = jax.vmap(env.sample_train_task)(jax.random.split(key_task, cfg.num_tasks))
         tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], task_pool)
+        keys, tasks = shd.shard_leading((jax.random.split(key_roll, cfg.num_envs), tasks), self.mesh)
         explore = state.iteration == 0
-        roll = self.rollout(jax.random.split(key_roll, cfg.num_envs), state.params, state.norm, tasks, explore)
+        roll = self.rollout(keys, state.params, state.norm, tasks, explore)
         data = ds_lib.add_paths(state.data, roll.obs, roll.act, roll.next_obs)
         norm = ds_lib.fit(data)
         valid = jnp.maximum(jnp.sum(roll.err_valid), 1.0)
@@ -106,6 +117,7 @@ class Trainer:
         def body(i, carry):
             params, opt_state, sums = carry
             windows = ds_lib.sample_windows(state.data, jax.random.fold_in(key_train, i), cfg.batch_size, L)
+            windows = shd.shard_leading(windows, self.mesh)
             (_, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, state.norm, windows)
             updates, opt_state = opt.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)

@@ -1,0 +1,57 @@
+"""Data parallelism: 1 and 4 (forced host) devices give the same collection and training step,
+and nothing recompiles across iterations."""
+
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+SCRIPT = r"""
+import json, sys, jax, numpy as np
+from gralb_jax import envs, runtime
+from gralb_jax.configs import get_config
+from gralb_jax.meta_train import Trainer
+from gralb_jax.update_rules import make_learner
+runtime.quiet()
+ndev = int(sys.argv[1])
+assert len(jax.devices()) >= ndev
+cfg = get_config("hc_disabled", "grbal", "tiny", num_envs=4, batch_size=8, num_iterations=3)
+env = envs.make("hc_disabled")
+from gralb_jax.sharding import data_mesh
+trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size), mesh=data_mesh(jax.devices()[:ndev]))
+traces = []
+def it(s):
+    traces.append(1)
+    return trainer.iteration(s)
+f = jax.jit(it)
+state = trainer.init(jax.random.PRNGKey(0))
+out = {}
+for i in range(3):
+    state, m = f(state)
+    out[f"return_{i}"] = float(m["return"]); out[f"loss_{i}"] = float(m["train_loss_post"])
+leaf = jax.tree.leaves(state.params["theta"])[0]
+out["param_sum"] = float(np.asarray(leaf).sum())
+out["obs_sum"] = float(np.asarray(state.data.obs).sum())
+out["traces"] = len(traces)
+out["num_shards"] = len(jax.tree.leaves(state.data.obs)[0].sharding.device_set)
+print("RESULT " + json.dumps(out))
+"""
+
+
+def _run(ndev):
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", SCRIPT, str(ndev)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_one_and_four_devices_agree():
+    one, four = _run(1), _run(4)
+    assert one["traces"] == 1 and four["traces"] == 1
+    for k in one:
+        if k in ("traces", "num_shards"):
+            continue
+        assert abs(one[k] - four[k]) <= 1e-4 * max(1.0, abs(one[k])), (k, one[k], four[k])
