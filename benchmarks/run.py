@@ -46,7 +46,7 @@ def matmul_rate(n: int) -> float:
     return 2 * n**3 / s
 
 
-def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows):
+def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True):
     from gralb_jax import envs, planners
     from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
@@ -73,9 +73,18 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows):
         means = jnp.zeros((b, horizon, A))
         c, s = timed(plan_batch, keys, obs, means)
         flops = 2.0 * macs * num_samples * horizon * b
-        rows.append({"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
-                     "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
-                     "fraction_of_matmul": flops / s / rate, "compile_s": c})
+        row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
+               "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
+               "fraction_of_matmul": flops / s / rate, "compile_s": c}
+        if torch_peer:
+            from benchmarks.torch_peer import bench_torch_mppi
+
+            peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b)
+            row.update(peer)
+            best = min([v for k, v in peer.items() if k in ("torch_eager_ms", "torch_compiled_ms")], default=None)
+            if best is not None:
+                row["ratio_torch_best_over_ours"] = best / row["ms_per_step"]
+        rows.append(row)
 
 
 def bench_meta_step(batch, hidden, M, K, rows):

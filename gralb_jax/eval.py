@@ -15,7 +15,12 @@ import jax
 import jax.numpy as jnp
 
 from gralb_jax import envs, online
+from gralb_jax.configs import apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
+
+# Fields that change only the test-time procedure (planner, adaptation window and step), not the model.
+EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_noise_std", "mppi_iterations",
+               "M", "K", "inner_lr", "eval_episodes", "eval_episode_length"}
 
 
 def resolve_tasks(env, spec: str, episode_length: int) -> list[str]:
@@ -108,11 +113,17 @@ def main(argv=None):
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
+    p.add_argument("overrides", nargs="*", help=f"test-time config overrides, field=value, of {sorted(EVAL_FIELDS)}")
     args = p.parse_args(argv)
     runtime.setup()
     if args.episodes is not None and args.episodes < 1:
         raise GralbError("--episodes must be at least 1")
     cfg, env, learner, state = load(args.checkpoint)
+    overrides = parse_overrides(args.overrides)
+    bad = sorted(set(overrides) - EVAL_FIELDS)
+    if bad:
+        raise GralbError(f"eval cannot override {bad}: only test-time fields {sorted(EVAL_FIELDS)}")
+    cfg = apply_overrides(cfg, overrides)
     if args.algo and args.algo != cfg.algo:
         # MB and MB+DE share training; they differ only in the test-time update.
         if {args.algo, cfg.algo} != {"mb", "mbde"}:

@@ -101,7 +101,7 @@ def test_cli_train_then_eval(tmp_path):
              "--no-progress", "eval_tasks=a")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "evaluation: env=hc_disabled algo=mb" in r.stdout and "(a)" in r.stdout
-    r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde")
+    r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner=rs")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
     res = json.load(open(os.path.join(wd, "eval_mbde.json")))["results"]
@@ -123,6 +123,7 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path):
     _one_line_error(_cli("gralb_jax.train", "--preset", "tiny", "epochs=many"), "expects int")
     _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(tmp_path / "nope")), "does not exist")
     _one_line_error(_cli("gralb_jax.eval", "--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
+    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", workdir, "hidden_sizes=8"), "eval cannot override")
     # A corrupt checkpoint: garbage over the saved metadata and state files.
     bad = tmp_path / "corrupt"
     import shutil
