@@ -15,7 +15,9 @@ from typing import Any
 
 from gralb_jax.errors import GralbError, did_you_mean
 
-ENVS = ("hc_disabled", "ant_crippled")
+ENVS = ("hc_disabled", "hc_slope", "ant_crippled")
+# Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
+ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "ant_crippled": "ant_crippled"}
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 PRESETS = ("small", "paper", "tiny")
 
@@ -124,13 +126,14 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
     fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
     if preset == "paper":
         # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR (unused by MB).
-        table = dict(_PAPER[(env, "mb" if algo == "mbde" else algo)])
+        robot = ROBOT[env]
+        table = dict(_PAPER[(robot, "mb" if algo == "mbde" else algo)])
         if algo in ("mb", "mbde"):
-            g = _PAPER[(env, "grbal")]
+            g = _PAPER[(robot, "grbal")]
             table.update(M=g["M"], inner_lr=g["inner_lr"])
-        fields.update(_PAPER_ENV[env], **_PAPER_MODEL, **table)
+        fields.update(_PAPER_ENV[robot], **_PAPER_MODEL, **table)
     elif preset == "small":
-        fields.update(_SMALL, **_SMALL_ENV[env])
+        fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]])
     else:
         fields.update(_TINY)
     cfg = Config(**fields)

@@ -29,7 +29,7 @@ def _c_engine_rollout(env, params, qpos, qvel, actions):
     env.apply_task_to_mj_model(m, params)
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel
-    mask = np.asarray(params.action_mask)
+    mask = np.asarray(env._ctrl_mask(params))
     lo, hi = m.actuator_ctrlrange.T
     out = []
     for a in actions:
@@ -189,3 +189,36 @@ def test_registry_prints(capsys):
     assert "ant_crippled" in out and "observation_size=41 action_size=8" in out
     for letter in "abchij":
         assert f"({letter})" in out
+
+
+def test_slope_terrain_changes_height_profile():
+    """hc_slope: the hfield terrain is task data and the cheetah rests on it where it stands.
+
+    (Trajectory parity with C MuJoCo does not hold for height fields: MJX's prism-based hfield
+    collider and C's differ from the first contact on, by 0.04 rad even in float64.)
+    """
+    from gralb_jax.envs.half_cheetah_slope import SlopeParams, column_x
+
+    env = envs.make("hc_slope")
+    steep = envs.test_task(env, "f", 100)
+    params = jax.tree.map(lambda x: x[0], steep.params)
+    # Place the cheetah over the ramp: on the steep slope it rests higher than on the flat one.
+    x0 = 9.0
+    h_at = float(np.interp(x0, column_x(), np.asarray(params.heights)))
+
+    def rest_z(task, z0):
+        # Drop the cheetah from its usual height above the local ground at x0.
+        s = env.reset(jax.random.PRNGKey(0), task)
+        s = s.replace(data=s.data.replace(qpos=s.data.qpos.at[0].set(x0).at[1].set(z0)))
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, s.data.qpos[1]
+
+        return jax.lax.scan(body, s, jnp.zeros((80, 6)))[1][-1]
+
+    f = jax.jit(rest_z)
+    flat = float(f(env.constant_task(SlopeParams(heights=jnp.zeros_like(params.heights))), 0.0))
+    sloped = float(f(steep, h_at))
+    assert h_at > 2.0
+    assert abs((sloped - flat) - h_at) < 0.15, (sloped, flat, h_at)

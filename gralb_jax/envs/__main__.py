@@ -4,6 +4,9 @@ from gralb_jax.envs.registry import REGISTRY, make
 
 
 def main(episode_length: int = 1000) -> None:
+    from gralb_jax.runtime import quiet
+
+    quiet()
     for name, (_, desc) in REGISTRY.items():
         env = make(name)
         print(f"{name}: {desc}")

@@ -6,12 +6,14 @@ from typing import Callable
 
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
+from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
 from gralb_jax.errors import GralbError, did_you_mean
 
 # name -> (factory, one-line description). Each env has `sample_train_task(key)` and
 # `test_tasks(episode_length) -> {letter: (description, Task)}`.
 REGISTRY: dict[str, tuple[Callable, str]] = {
     "hc_disabled": (HalfCheetahEnv, "half-cheetah, one joint disabled (train joints 1-5)"),
+    "hc_slope": (HalfCheetahSlopeEnv, "half-cheetah on a height field along x (train: six random gentle ramps)"),
     "ant_crippled": (AntEnv, "ant, one leg crippled (train legs 0-2)"),
 }
 
