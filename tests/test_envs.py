@@ -221,4 +221,5 @@ def test_slope_terrain_changes_height_profile():
     flat = float(f(env.constant_task(SlopeParams(heights=jnp.zeros_like(params.heights))), 0.0))
     sloped = float(f(steep, h_at))
     assert h_at > 2.0
-    assert abs((sloped - flat) - h_at) < 0.15, (sloped, flat, h_at)
+    # Feet span about +-0.5 m along a 1:3 slope, so the rest height may differ by up to ~0.17 m.
+    assert abs((sloped - flat) - h_at) < 0.25, (sloped, flat, h_at)
