@@ -174,6 +174,38 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
     rows.append({"bench": "physics_c_mujoco", "env": env_name, "batch": 1, "steps_per_s": len(acts) / (time.perf_counter() - t)})
 
 
+def bench_iteration(env_name, preset, rows, **overrides):
+    """One Algorithm 1 iteration after the random-action one, split into collection and meta-training."""
+    from gralb_jax import envs
+    from gralb_jax.configs import get_config
+    from gralb_jax.meta_train import Trainer
+    from gralb_jax.update_rules import make_learner
+
+    cfg = get_config(env_name, "grbal", preset, **overrides)
+    env = envs.make(env_name)
+    trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size))
+    state = trainer.init(jax.random.PRNGKey(0))
+    t0 = time.perf_counter()
+    collect = jax.jit(trainer.collect).lower(state).compile()
+    after = jax.eval_shape(trainer.collect, state)[0]
+    train = jax.jit(trainer.meta_train).lower(after).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(2):  # iteration 0 (random actions), then iteration 1 (planning): time the second
+        t = time.perf_counter()
+        state, _ = collect(state)
+        jax.block_until_ready(state)
+        t1 = time.perf_counter()
+        state, m = train(state)
+        jax.block_until_ready(state)
+        times.append((t1 - t, time.perf_counter() - t1, int(m["train_steps"])))
+    c, tr, steps = times[-1]
+    rows.append({"bench": "alg1_iteration", "env": env_name, "preset": preset, "num_envs": cfg.num_envs,
+                 "episode_length": cfg.episode_length, "collect_s": c, "meta_train_s": tr, "train_steps": steps,
+                 "env_steps_per_s_collect": cfg.num_envs * cfg.episode_length / c, "compile_s": compile_s,
+                 "overrides": {k: str(v) for k, v in overrides.items()}})
+
+
 def main(argv=None):
     from gralb_jax import runtime
 
@@ -193,6 +225,10 @@ def main(argv=None):
     bench_planner("hc_disabled", 2500 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
     bench_planner("ant_crippled", 1000 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
     bench_meta_step(500 if paper else 16, hidden, 32, 32, rows)
+    if paper:
+        bench_iteration("hc_disabled", "paper", rows)
+    else:
+        bench_iteration("hc_disabled", "small", rows, num_iterations=2, num_envs=4, epochs=2)
     batches = (1, 1024, 8192) if paper else (1, 16)
     bench_physics("hc_disabled", "halfcheetah", batches, 100 if paper else 20, rows)
     bench_physics("ant_crippled", "ant", batches, 100 if paper else 20, rows)
