@@ -15,9 +15,9 @@ from typing import Any
 
 from gralb_jax.errors import GralbError, did_you_mean
 
-ENVS = ("hc_disabled", "hc_slope", "ant_crippled")
+ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled")
 # Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
-ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "ant_crippled": "ant_crippled"}
+ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled"}
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 PRESETS = ("small", "paper", "tiny")
 

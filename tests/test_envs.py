@@ -14,8 +14,9 @@ STEPS = 100
 # float64 measures the implementation (measured: ant 8e-8 / 7e-7; half-cheetah 2e-5 / 2e-3, where
 # one contact event's 4-iteration Newton solve ends slightly differently in MJX and C).
 # float32 adds rounding that contacts amplify (measured: hc 1.2e-3 / 6e-2, ant 5e-4 / 4e-3).
-TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5)}
-TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2)}
+# hc_pier (boxes on slides) measured: float64 4e-7 / 3e-5, float32 6e-6 / 4e-4.
+TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5), "hc_pier": (1e-5, 1e-3)}
+TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2), "hc_pier": (1e-3, 2e-2)}
 
 
 def _actions(nu, steps=STEPS):
@@ -50,7 +51,8 @@ def _mjx_rollout(env, task, key, actions):
 
 
 CASES = [("hc_disabled", envs.HalfCheetahEnv, lambda e: e.disabled_joint(2)),
-         ("ant_crippled", envs.AntEnv, lambda e: e.crippled_leg(1))]
+         ("ant_crippled", envs.AntEnv, lambda e: e.crippled_leg(1)),
+         ("hc_pier", envs.HalfCheetahPierEnv, lambda e: jax.tree.map(lambda x: x[0], e.test_tasks(100)["g"][1].params))]
 
 
 def _parity(env, params):
@@ -223,3 +225,27 @@ def test_slope_terrain_changes_height_profile():
     assert h_at > 2.0
     # Feet span about +-0.5 m along a 1:3 slope, so the rest height may differ by up to ~0.17 m.
     assert abs((sloped - flat) - h_at) < 0.25, (sloped, flat, h_at)
+
+
+def test_pier_heavier_damping_sinks_slower():
+    from gralb_jax.envs.half_cheetah_pier import NUM_BLOCKS, PierParams
+
+    env = envs.make("hc_pier")
+    assert env.mj_model.body_subtreemass[env._torso] == pytest.approx(14.0)  # no mass rescaling
+    block = 10  # qpos index of block 1's slide, the block under the cheetah at x = 0
+
+    def roll(task):
+        s = env.reset(jax.random.PRNGKey(0), task)
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, s.data.qpos[block]
+
+        return jax.lax.scan(body, s, jnp.zeros((30, 6)))[1]
+
+    f = jax.jit(jax.vmap(roll))
+    tasks = [env.constant_task(PierParams(damping=jnp.full((NUM_BLOCKS,), d), friction=jnp.full((NUM_BLOCKS,), 0.4)))
+             for d in (0.5, 100.0)]
+    z = np.asarray(f(jax.tree.map(lambda *x: jnp.stack(x), *tasks)))
+    assert z[0, -6] < -0.1  # the light-damped block has sunk under the landing cheetah
+    assert z[1, -6] > z[0, -6] + 0.02  # the heavily damped one is still on its way down

@@ -3,7 +3,8 @@
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.base import EnvState, MJXEnv, Task, make_schedule
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
+from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
 from gralb_jax.envs.registry import REGISTRY, make, test_task
 
-__all__ = ["AntEnv", "EnvState", "HalfCheetahEnv", "HalfCheetahSlopeEnv", "MJXEnv", "REGISTRY", "Task", "make", "make_schedule", "test_task"]
+__all__ = ["AntEnv", "EnvState", "HalfCheetahEnv", "HalfCheetahPierEnv", "HalfCheetahSlopeEnv", "MJXEnv", "REGISTRY", "Task", "make", "make_schedule", "test_task"]

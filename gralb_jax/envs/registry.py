@@ -6,6 +6,7 @@ from typing import Callable
 
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
+from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
 from gralb_jax.errors import GralbError, did_you_mean
 
@@ -14,6 +15,7 @@ from gralb_jax.errors import GralbError, did_you_mean
 REGISTRY: dict[str, tuple[Callable, str]] = {
     "hc_disabled": (HalfCheetahEnv, "half-cheetah, one joint disabled (train joints 1-5)"),
     "hc_slope": (HalfCheetahSlopeEnv, "half-cheetah on a height field along x (train: six random gentle ramps)"),
+    "hc_pier": (HalfCheetahPierEnv, "half-cheetah on 8 floating blocks (train: damping and friction per block)"),
     "ant_crippled": (AntEnv, "ant, one leg crippled (train legs 0-2)"),
 }
 
