@@ -2,7 +2,7 @@
 # Both envs in one device call under a global deadline: per env, paper presets of GrBAL and MB
 # (each training loop limited to BUDGET seconds), then GrBAL, MB and MB+DE evaluated on the env's
 # test tasks. Each step's timeout is cut to the time left, so partial results still come back.
-# Usage: bash experiments/gpu_all.sh BUDGET_S DEADLINE_S [overrides...]
+# Usage: [ENVS="hc_disabled ant_crippled"] bash experiments/gpu_all.sh BUDGET_S DEADLINE_S [overrides...]
 set -uo pipefail
 BUDGET=$1; DEADLINE=$2; shift 2
 OUTDIR=${OUT:-runs/gpu}; mkdir -p "$OUTDIR"
@@ -12,7 +12,7 @@ left() { echo $(( DEADLINE - ($(date +%s) - START) )); }
 cap() { local l; l=$(left); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }
 python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__, 'flax', flax.__version__, 'optax', optax.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
-for ENVNAME in hc_disabled ant_crippled; do
+for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
     T=$(cap $((BUDGET + 150))); [ "$T" -le 5 ] && break 2
