@@ -15,9 +15,10 @@ from typing import Any
 
 from gralb_jax.errors import GralbError, did_you_mean
 
-ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled")
+ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
 # Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
-ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled"}
+ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled",
+         "arm_force": "arm_force"}
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 PRESETS = ("small", "paper", "tiny")
 
@@ -92,10 +93,15 @@ _PAPER = {
     ("ant_crippled", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=10, M=16, batch_size=500, num_tasks=32, num_envs=48, episode_length=500),
     ("ant_crippled", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=500, num_tasks=32, num_envs=64, episode_length=500),
     ("ant_crippled", "mb"): dict(lr=1e-3, epochs=70, K=10, M=16, batch_size=500, num_tasks=10, num_envs=20, episode_length=500),
+    # Table 5 (7-DoF arm)
+    ("arm_force", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
+    ("arm_force", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
+    ("arm_force", "mb"): dict(lr=1e-3, epochs=70, K=32, M=16, batch_size=10000, num_tasks=10, num_envs=20, episode_length=500),
 }
 _PAPER_ENV = {
     "hc_disabled": dict(num_iterations=10, train_num_samples=1000, train_horizon=10, test_num_samples=2500, test_horizon=15),
     "ant_crippled": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
+    "arm_force": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
 }
 # Reference model sizes: MLP 3 x 512; LSTM 256.
 _PAPER_MODEL = dict(hidden_sizes=(512, 512, 512), rnn_hidden=256, rnn_cell="lstm", eval_episodes=4)
@@ -106,6 +112,7 @@ _SMALL = dict(num_iterations=8, num_envs=16, num_tasks=8, epochs=20, batch_size=
 _SMALL_ENV = {
     "hc_disabled": dict(episode_length=150, M=16, K=16, inner_lr=0.01),
     "ant_crippled": dict(episode_length=150, M=16, K=10, inner_lr=1e-3),
+    "arm_force": dict(episode_length=150, M=16, K=16, inner_lr=1e-3),
 }
 # A config for tests: compiles and runs in seconds on a CPU.
 _TINY = dict(

@@ -15,8 +15,8 @@ STEPS = 100
 # one contact event's 4-iteration Newton solve ends slightly differently in MJX and C).
 # float32 adds rounding that contacts amplify (measured: hc 1.2e-3 / 6e-2, ant 5e-4 / 4e-3).
 # hc_pier (boxes on slides) measured: float64 4e-7 / 3e-5, float32 6e-6 / 4e-4.
-TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5), "hc_pier": (1e-5, 1e-3)}
-TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2), "hc_pier": (1e-3, 2e-2)}
+TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5), "hc_pier": (1e-5, 1e-3), "arm_force": (1e-6, 1e-5)}
+TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2), "hc_pier": (1e-3, 2e-2), "arm_force": (1e-3, 1e-2)}
 
 
 def _actions(nu, steps=STEPS):
@@ -30,6 +30,7 @@ def _c_engine_rollout(env, params, qpos, qvel, actions):
     env.apply_task_to_mj_model(m, params)
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel
+    env.apply_task_to_mj_data(d, params)
     mask = np.asarray(env._ctrl_mask(params))
     lo, hi = m.actuator_ctrlrange.T
     out = []
@@ -52,7 +53,8 @@ def _mjx_rollout(env, task, key, actions):
 
 CASES = [("hc_disabled", envs.HalfCheetahEnv, lambda e: e.disabled_joint(2)),
          ("ant_crippled", envs.AntEnv, lambda e: e.crippled_leg(1)),
-         ("hc_pier", envs.HalfCheetahPierEnv, lambda e: jax.tree.map(lambda x: x[0], e.test_tasks(100)["g"][1].params))]
+         ("hc_pier", envs.HalfCheetahPierEnv, lambda e: jax.tree.map(lambda x: x[0], e.test_tasks(100)["g"][1].params)),
+         ("arm_force", envs.ArmEnv, lambda e: jax.tree.map(lambda x: x[0], e.test_tasks(100)["l"][1].params))]
 
 
 def _parity(env, params):
@@ -249,3 +251,48 @@ def test_pier_heavier_damping_sinks_slower():
     z = np.asarray(f(jax.tree.map(lambda *x: jnp.stack(x), *tasks)))
     assert z[0, -6] < -0.1  # the light-damped block has sunk under the landing cheetah
     assert z[1, -6] > z[0, -6] + 0.02  # the heavily damped one is still on its way down
+
+
+def test_arm_stronger_force_pulls_object_lower():
+    from gralb_jax.envs.arm import _down
+
+    env = envs.make("arm_force")
+
+    def roll(task):
+        s = env.reset(jax.random.PRNGKey(0), task)
+        return jax.lax.scan(lambda s, a: (env.step(s, a), ()), s, jnp.zeros((40, 7)))[0].obs[-1]
+
+    z = np.asarray(jax.jit(jax.vmap(roll))(jax.tree.map(lambda *x: jnp.stack(x), *[env.constant_task(_down(g)) for g in (0.3, 2.0, 6.0)])))
+    assert z[0] > z[1] + 0.05 and z[1] > z[2] + 0.05, z
+    m = envs.test_task(env, "m", 500)
+    gs = [-float(m.at(jnp.int32(t)).force[2]) for t in (0, 49, 50, 100, 499)]
+    assert gs[0] == gs[1] and gs[1] != gs[2] and gs[2] != gs[3]
+    assert all(0.1 <= g <= 2.0 for g in gs)
+
+
+def test_every_registered_task_steps_without_nan():
+    """Every env x test task resets and steps under jit and vmap; a new task value does not recompile."""
+    for name in envs.REGISTRY:
+        env = envs.make(name)
+        tasks = [t for _, t in env.test_tasks(60).values()]
+        tasks.append(env.sample_train_task(jax.random.PRNGKey(1)))
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
+        traces = []
+
+        def roll(key, task):
+            traces.append(1)
+            s = env.reset(key, task)
+            acts = 0.5 * jnp.sin(jnp.arange(20)[:, None] * 0.3 + jnp.arange(env.action_size))
+
+            def body(s, a):
+                s = env.step(s, a)
+                return s, s.obs
+
+            return jax.lax.scan(body, s, acts)[1]
+
+        f = jax.jit(jax.vmap(roll, in_axes=(None, 0)))
+        obs = np.asarray(f(jax.random.PRNGKey(0), batch))
+        assert np.isfinite(obs).all(), name
+        other = jax.tree.map(lambda *x: jnp.stack(x), *[env.sample_train_task(jax.random.PRNGKey(k)) for k in range(len(tasks))])
+        f(jax.random.PRNGKey(0), other)
+        assert len(traces) == 1, name

@@ -106,6 +106,9 @@ class MJXEnv:
             raise GralbError(f"{self.name}: actuator control ranges must be symmetric")
         self.model: mjx.Model = mjx.put_model(self.mj_model)
         self._data0: mjx.Data = mjx.make_data(self.mj_model)
+        # Joints that receive reset noise (subclasses may exclude e.g. fixed target slides).
+        self.reset_noise_mask_q = np.ones(self.mj_model.nq, np.float32)
+        self.reset_noise_mask_v = np.ones(self.mj_model.nv, np.float32)
         self._ctrl_lo = jnp.asarray(lo, self.model.actuator_ctrlrange.dtype)
         self._ctrl_hi = jnp.asarray(hi, self.model.actuator_ctrlrange.dtype)
 
@@ -157,6 +160,17 @@ class MJXEnv:
             getattr(m, field)[:] = np.asarray(getattr(mx, field))
 
     task_model_fields: tuple[str, ...] = ()
+    task_data_fields: tuple[str, ...] = ()
+
+    def _apply_task_data(self, data: mjx.Data, params: Any) -> mjx.Data:
+        """Task effects that live in mjx.Data (e.g. an external force in xfrc_applied)."""
+        return data
+
+    def apply_task_to_mj_data(self, d: mujoco.MjData, params: Any) -> None:
+        """Write the task's data fields into a C `MjData` in place (for the C-engine reference)."""
+        dx = self._apply_task_data(self._data0, params)
+        for field in self.task_data_fields:
+            getattr(d, field)[:] = np.asarray(getattr(dx, field))
 
     # ---- dynamics ----------------------------------------------------------------------------
     def action_to_ctrl(self, action: jax.Array, params: Any) -> jax.Array:
@@ -170,11 +184,12 @@ class MJXEnv:
         self._check_task(task)
         key_q, key_v = jax.random.split(key)
         nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.model.qpos0 + self.reset_qpos_noise * jax.random.normal(key_q, (nq,))
-        qvel = self.reset_qvel_noise * jax.random.normal(key_v, (nv,))
+        qpos = self.model.qpos0 + self.reset_noise_mask_q * self.reset_qpos_noise * jax.random.normal(key_q, (nq,))
+        qvel = self.reset_noise_mask_v * self.reset_qvel_noise * jax.random.normal(key_v, (nv,))
         model = self._apply_task(self.model, task.at(jnp.int32(0)))
         dtype = self._data0.qpos.dtype  # float64 under jax_enable_x64 (used by the C-engine parity test)
         data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
+        data = self._apply_task_data(data, task.at(jnp.int32(0)))
         data = self._kinematics(model, data)
         obs = self.observation(data)
         return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
@@ -188,7 +203,8 @@ class MJXEnv:
         params = state.task.at(state.step)
         model = self._apply_task(self.model, params)
         ctrl = self.action_to_ctrl(action.astype(self._ctrl_lo.dtype), params)
-        data = mjx.step(model, state.data.replace(ctrl=ctrl))
+        data = self._apply_task_data(state.data.replace(ctrl=ctrl), params)
+        data = mjx.step(model, data)
         # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
         data = self._kinematics(model, data)
         obs = self.observation(data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Callable
 
 from gralb_jax.envs.ant import AntEnv
+from gralb_jax.envs.arm import ArmEnv
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
 from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
@@ -17,6 +18,7 @@ REGISTRY: dict[str, tuple[Callable, str]] = {
     "hc_slope": (HalfCheetahSlopeEnv, "half-cheetah on a height field along x (train: six random gentle ramps)"),
     "hc_pier": (HalfCheetahPierEnv, "half-cheetah on 8 floating blocks (train: damping and friction per block)"),
     "ant_crippled": (AntEnv, "ant, one leg crippled (train legs 0-2)"),
+    "arm_force": (ArmEnv, "7-DoF arm carrying an object to a goal under a downward force (train g in [0.1, 2])"),
 }
 
 _CACHE: dict = {}
