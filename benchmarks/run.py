@@ -212,6 +212,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.run")
     p.add_argument("--size", choices=["small", "paper"], default=None)
     p.add_argument("--out", default=None)
+    p.add_argument("--only", default="planner,meta,iteration,physics",
+                   help="comma-separated parts to run: planner, meta, iteration, physics")
     args = p.parse_args(argv)
     runtime.setup()
     dev = jax.devices()[0]
@@ -221,17 +223,22 @@ def main(argv=None):
     rows = []
     rate = matmul_rate(8192 if on_gpu else 1024)
     rows.append({"bench": "matmul_floor", "tflops": rate / 1e12})
+    parts = set(args.only.split(","))
     hidden = (512, 512, 512) if paper else (128, 128)
-    bench_planner("hc_disabled", 2500 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
-    bench_planner("ant_crippled", 1000 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
-    bench_meta_step(500 if paper else 16, hidden, 32, 32, rows)
-    if paper:
-        bench_iteration("hc_disabled", "paper", rows)
-    else:
-        bench_iteration("hc_disabled", "small", rows, num_iterations=2, num_envs=4, epochs=2)
-    batches = (1, 1024, 8192) if paper else (1, 16)
-    bench_physics("hc_disabled", "halfcheetah", batches, 100 if paper else 20, rows)
-    bench_physics("ant_crippled", "ant", batches, 100 if paper else 20, rows)
+    if "planner" in parts:
+        bench_planner("hc_disabled", 2500 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
+        bench_planner("ant_crippled", 1000 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
+    if "meta" in parts:
+        bench_meta_step(500 if paper else 16, hidden, 32, 32, rows)
+    if "iteration" in parts:
+        if paper:
+            bench_iteration("hc_disabled", "paper", rows)
+        else:
+            bench_iteration("hc_disabled", "small", rows, num_iterations=2, num_envs=4, epochs=2)
+    if "physics" in parts:
+        batches = (1, 1024, 8192) if paper else (1, 16)
+        bench_physics("hc_disabled", "halfcheetah", batches, 100 if paper else 20, rows)
+        bench_physics("ant_crippled", "ant", batches, 100 if paper else 20, rows)
     import mujoco
 
     result = {"device": dev.device_kind, "platform": dev.platform, "size": size,
@@ -240,6 +247,7 @@ def main(argv=None):
     for r in rows:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
+    result["parts"] = sorted(parts)
     out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
