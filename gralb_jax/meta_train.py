@@ -20,6 +20,11 @@ from gralb_jax import online, planners
 from gralb_jax import sharding as shd
 from gralb_jax.models.normalizer import Normalizer
 
+try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
+    from jax.core import Tracer as _Tracer
+except ImportError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer
+
 
 @struct.dataclass
 class TrainState:
@@ -78,7 +83,7 @@ class Trainer:
         )
         norm = Normalizer.identity(env.observation_size, env.action_size)
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
-        if isinstance(key, jax.core.Tracer):  # under jit / eval_shape: placement is the caller's
+        if isinstance(key, _Tracer):  # under jit / eval_shape: placement is the caller's
             return state
         return shd.replicate(state, self.mesh)
 

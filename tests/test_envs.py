@@ -191,7 +191,7 @@ def test_registry_prints(capsys):
     out = capsys.readouterr().out
     assert "hc_disabled" in out and "observation_size=20 action_size=6" in out
     assert "ant_crippled" in out and "observation_size=41 action_size=8" in out
-    for letter in "abchij":
+    for letter in "abcdefghijklm":
         assert f"({letter})" in out
 
 
@@ -271,8 +271,12 @@ def test_arm_stronger_force_pulls_object_lower():
 
 
 def test_every_registered_task_steps_without_nan():
-    """Every env x test task resets and steps under jit and vmap; a new task value does not recompile."""
-    for name in envs.REGISTRY:
+    """Every env x test task resets and steps under jit and vmap; a new task value does not recompile.
+
+    (hc_disabled and ant_crippled get the same checks, and more, in the tests above.)
+    """
+    assert set(envs.REGISTRY) == {"hc_disabled", "ant_crippled", "hc_slope", "hc_pier", "arm_force"}
+    for name in ("hc_slope", "hc_pier", "arm_force"):
         env = envs.make(name)
         tasks = [t for _, t in env.test_tasks(60).values()]
         tasks.append(env.sample_train_task(jax.random.PRNGKey(1)))
