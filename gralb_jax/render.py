@@ -1,0 +1,124 @@
+"""Pictures of a task: `python -m gralb_jax.render --env ENV --task LETTER [--checkpoint DIR]`.
+
+Rolls out the env on a test task (with a checkpoint: Algorithm 2 with the trained model and the
+test-time planner; without: random actions) and writes a GIF rendered headless by MuJoCo's
+renderer (MUJOCO_GL=egl by default). The disabled joint's or crippled leg's geoms are drawn red
+in the frames where that task segment is active; the arm's object turns red under a force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from gralb_jax import envs  # noqa: E402
+from gralb_jax.errors import GralbError  # noqa: E402
+
+RED = np.array([0.9, 0.1, 0.1, 1.0], np.float32)
+
+
+def highlight_geoms(env, m: mujoco.MjModel, params) -> np.ndarray:
+    """Geoms of bodies whose actuators the task masks, or the arm's object under a force."""
+    ids = []
+    mask = getattr(params, "action_mask", None)
+    if mask is not None:
+        for a in np.flatnonzero(np.asarray(mask) == 0):
+            body = m.jnt_bodyid[m.actuator_trnid[a, 0]]
+            ids += list(np.flatnonzero(m.geom_bodyid == body))
+            ids += list(np.flatnonzero(m.body_parentid[m.geom_bodyid] == body))  # the leg's lower part
+    force = getattr(params, "force", None)
+    if force is not None and float(np.abs(np.asarray(force)).sum()) > 0:
+        ids.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object_geom"))
+    return np.unique(np.asarray(ids, np.int64))
+
+
+def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
+    """qpos [steps + 1, nq] of one episode on `task`."""
+    if checkpoint:
+        from gralb_jax import eval as eval_lib
+        from gralb_jax.meta_train import planner_config
+        from gralb_jax.online import make_rollout
+
+        cfg, env2, learner, state = eval_lib.load(checkpoint)
+        if env2.name != env.name:
+            raise GralbError(f"checkpoint was trained on {cfg.env}, not on this env")
+        # Re-run Algorithm 2 with qpos recorded: the rollout returns observations only, so replay its actions.
+        roll = jax.jit(make_rollout(env, learner, planner_config(cfg, test=True), cfg.M, cfg.K, steps))
+        actions = roll(key, state.params, state.norm, task, jnp.bool_(False)).act
+        key_reset = jax.random.split(key)[0]
+    else:
+        key_reset, key_act = jax.random.split(key)
+        actions = jax.random.uniform(key_act, (steps, env.action_size), minval=-1.0, maxval=1.0)
+
+    def body(s, a):
+        s = env.step(s, a)
+        return s, s.data.qpos
+
+    s0 = env.reset(key_reset, task)
+    _, qpos = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(s0, actions)
+    return np.concatenate([np.asarray(s0.data.qpos)[None], np.asarray(qpos)])
+
+
+def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25) -> int:
+    """Write frames of qpos [T, nq] under `task` to a GIF; returns the number of frames."""
+    from PIL import Image
+
+    m = env._build_mj_model()
+    base_rgba = m.geom_rgba.copy()
+    d = mujoco.MjData(m)
+    frames = []
+    params0 = task.at(jnp.int32(0))
+    env.apply_task_to_mj_model(m, params0)  # geometry and terrain of the first segment
+    renderer = mujoco.Renderer(m, height, width)
+    cam = "track" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0 else -1
+    try:
+        for t in range(0, len(qpos), every):
+            params = task.at(jnp.int32(t))
+            for f in env.task_model_fields:
+                if f != "hfield_data":  # the terrain is uploaded once, above
+                    getattr(m, f)[:] = np.asarray(getattr(env._apply_task(env.model, params), f))
+            m.geom_rgba[:] = base_rgba
+            m.geom_rgba[highlight_geoms(env, m, params)] = RED
+            d.qpos[:] = qpos[t]
+            mujoco.mj_forward(m, d)
+            renderer.update_scene(d, camera=cam)
+            frames.append(Image.fromarray(renderer.render()))
+    finally:
+        renderer.close()
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    return len(frames)
+
+
+def main(argv=None):
+    from gralb_jax import runtime
+
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.render", description=__doc__.splitlines()[0])
+    p.add_argument("--env", required=True)
+    p.add_argument("--task", required=True, help="test task letter")
+    p.add_argument("--checkpoint", default=None, help="trained workdir (default: random actions)")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="GIF path (default: <env>_<task>.gif)")
+    args = p.parse_args(argv)
+    runtime.setup()
+    if args.steps < 1:
+        raise GralbError("--steps must be at least 1")
+    env = envs.make(args.env)
+    task = envs.test_task(env, args.task, args.steps)
+    qpos = rollout_qpos(env, task, args.steps, jax.random.PRNGKey(args.seed), args.checkpoint)
+    out = args.out or f"{args.env}_{args.task}.gif"
+    n = render_gif(env, task, qpos, out)
+    print(f"wrote {out} ({n} frames)")
+
+
+if __name__ == "__main__":
+    from gralb_jax.runtime import run_cli
+
+    run_cli(main)
