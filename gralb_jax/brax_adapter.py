@@ -9,11 +9,39 @@ brax training each env keeps the task it drew at its first reset.
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gralb_jax.envs.base import Task
+
+
+def _device_put_replicated(x, devices):
+    """What jax.device_put_replicated did: stack `x` once per device, sharded along the new axis 0."""
+    sharding = NamedSharding(Mesh(np.array(devices), ("replica",)), PartitionSpec("replica"))
+    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+
+@contextlib.contextmanager
+def brax_jax_compat():
+    """Within the block, provide `jax.device_put_replicated` (removed from jax 0.10) that brax 0.14's
+    PPO and SAC still call; the attribute is removed again on exit.
+
+        with brax_jax_compat():
+            ppo.train(environment=BraxAdapter(env), ...)
+    """
+    if hasattr(jax, "device_put_replicated"):
+        yield
+        return
+    jax.device_put_replicated = _device_put_replicated
+    try:
+        yield
+    finally:
+        del jax.device_put_replicated
 
 
 class BraxAdapter(Env):

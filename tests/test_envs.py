@@ -198,8 +198,7 @@ def test_registry_prints(capsys):
 def test_slope_terrain_changes_height_profile():
     """hc_slope: the hfield terrain is task data and the cheetah rests on it where it stands.
 
-    (Trajectory parity with C MuJoCo does not hold for height fields: MJX's prism-based hfield
-    collider and C's differ from the first contact on, by 0.04 rad even in float64.)
+    (C parity for height fields is looser than for planes; see the test below.)
     """
     from gralb_jax.envs.half_cheetah_slope import SlopeParams, column_x
 
@@ -227,6 +226,41 @@ def test_slope_terrain_changes_height_profile():
     assert h_at > 2.0
     # Feet span about +-0.5 m along a 1:3 slope, so the rest height may differ by up to ~0.17 m.
     assert abs((sloped - flat) - h_at) < 0.25, (sloped, flat, h_at)
+
+
+@pytest.mark.parametrize("letter,x0", [("d", 8.0), ("e", 9.0)])
+def test_slope_matches_c_engine_under_gentle_gait(letter, x0):
+    """hc_slope against C MuJoCo, float64, 100 steps of a gentle fixed gait standing on a slope.
+
+    Height-field contacts are where the engines differ: MJX keeps at most 4 manifold contacts per
+    capsule-hfield pair, C one per intersected prism. The contact forces differ step to step (up to
+    ~1 in qvel from the same state), so strong gaits separate (one engine flips the cheetah, the other
+    does not); under a gentle gait both stay together. Measured over these 100 steps, max |dqpos|
+    of z and the joint angles: d 0.10, e 0.04; of the forward position x: d 0.19 m, e 0.03 m.
+    """
+    from gralb_jax.envs.half_cheetah_slope import column_x
+
+    steps = 100
+    with jax.enable_x64(True):
+        env = envs.HalfCheetahSlopeEnv()
+        task = envs.test_task(env, letter, steps)
+        params = jax.tree.map(lambda x: x[0], task.params)
+        h = float(np.interp(x0, column_x(), np.asarray(params.heights)))
+        actions = 0.3 / 0.8 * _actions(env.action_size, steps)
+        s0 = jax.jit(env.reset)(jax.random.PRNGKey(3), task)
+        qpos = np.asarray(s0.data.qpos).copy()
+        qpos[0], qpos[1] = x0, qpos[1] + h
+        s0 = s0.replace(data=s0.data.replace(qpos=jnp.asarray(qpos)))
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, jnp.concatenate([s.data.qpos, s.data.qvel])
+
+        traj = np.asarray(jax.jit(lambda s, a: jax.lax.scan(body, s, a)[1])(s0, jnp.asarray(actions)))
+        ref = _c_engine_rollout(env, params, qpos, np.asarray(s0.data.qvel), actions)
+    err = np.abs(traj - ref)[:, :9]
+    assert traj.dtype == np.float64 and ref[:, 1].min() > h - 0.5  # standing on the slope, not below it
+    assert err[:, 0].max() < 0.4 and err[:, 1:].max() < 0.2, (err[:, 0].max(), err[:, 1:].max())
 
 
 def test_pier_heavier_damping_sinks_slower():
