@@ -15,10 +15,12 @@ from typing import Any
 
 from gralb_jax.errors import GralbError, did_you_mean
 
-ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
+ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force", "millirobot")
+# Envs trained from a dataset of files (robot data) instead of on-policy collection in MJX.
+OFFLINE_ENVS = ("millirobot",)
 # Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
 ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled",
-         "arm_force": "arm_force"}
+         "arm_force": "arm_force", "millirobot": "millirobot"}
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 PRESETS = ("small", "paper", "tiny")
 
@@ -62,6 +64,8 @@ class Config:
     eval_episodes: int = 1
     eval_episode_length: int = 0  # 0 = episode_length
     # driver
+    dataset: str = ""  # offline envs: folder of the dataset (millirobot: data/millirobot)
+    dataset_minutes: float = 0.0  # offline envs: minutes per terrain `make train` collects if the folder is empty
     split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
     matmul_precision: str = "default"
 
@@ -97,11 +101,19 @@ _PAPER = {
     ("arm_force", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
     ("arm_force", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
     ("arm_force", "mb"): dict(lr=1e-3, epochs=70, K=32, M=16, batch_size=10000, num_tasks=10, num_envs=20, episode_length=500),
+    # Real millirobot (Appendix C): random-policy data only; the paper gives no table, these follow
+    # Table 3's GrBAL column at the robot's 10 Hz.
+    ("millirobot", "grbal"): dict(lr=1e-3, inner_lr=0.01, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+    ("millirobot", "rebal"): dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+    ("millirobot", "mb"): dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
 }
 _PAPER_ENV = {
     "hc_disabled": dict(num_iterations=10, train_num_samples=1000, train_horizon=10, test_num_samples=2500, test_horizon=15),
     "ant_crippled": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
     "arm_force": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
+    # 30 minutes per terrain (Appendix C); random shooting as on the real robot.
+    "millirobot": dict(num_iterations=4, planner="rs", test_num_samples=1000, test_horizon=10,
+                       dataset="data/millirobot_paper", dataset_minutes=30.0),
 }
 # Reference model sizes: MLP 3 x 512; LSTM 256.
 _PAPER_MODEL = dict(hidden_sizes=(512, 512, 512), rnn_hidden=256, rnn_cell="lstm", eval_episodes=4)
@@ -113,6 +125,8 @@ _SMALL_ENV = {
     "hc_disabled": dict(episode_length=150, M=16, K=16, inner_lr=0.01),
     "ant_crippled": dict(episode_length=150, M=16, K=10, inner_lr=1e-3),
     "arm_force": dict(episode_length=150, M=16, K=16, inner_lr=1e-3),
+    "millirobot": dict(episode_length=50, M=16, K=16, inner_lr=0.01, num_iterations=4, epochs=10, planner="rs",
+                       test_num_samples=500, test_horizon=8, dataset="data/millirobot_small", dataset_minutes=8.0),
 }
 # A config for tests: compiles and runs in seconds on a CPU.
 _TINY = dict(
@@ -143,6 +157,8 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]])
     else:
         fields.update(_TINY)
+        if env in OFFLINE_ENVS:
+            fields.update(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs")
     cfg = Config(**fields)
     return apply_overrides(cfg, overrides)
 

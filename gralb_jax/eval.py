@@ -78,9 +78,6 @@ def load(checkpoint: str):
     """(cfg, env, learner, TrainState) from a workdir, its checkpoints/ folder or a step folder."""
     from gralb_jax import checkpoint as ckpt
     from gralb_jax.configs import Config
-    from gralb_jax.meta_train import Trainer
-    from gralb_jax.update_rules import make_learner
-
     path = os.path.abspath(checkpoint)
     step = None
     if os.path.basename(path).isdigit() and os.path.basename(os.path.dirname(path)) == "checkpoints":
@@ -94,9 +91,9 @@ def load(checkpoint: str):
         cfg = Config.from_dict(meta["config"])
     except (TypeError, GralbError) as e:
         raise GralbError(f"corrupt checkpoint {checkpoint}: bad config ({e})") from None
-    env = envs.make(cfg.env)
-    learner = make_learner(cfg, env.observation_size, env.action_size)
-    trainer = Trainer(cfg, env, learner)
+    from gralb_jax.train import build
+
+    env, learner, trainer = build(cfg, num_paths=meta.get("dataset_paths"))
     abstract = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     _, state, _ = ckpt.restore(path, abstract, step)
     return cfg, env, learner, state
@@ -119,6 +116,9 @@ def main(argv=None):
     if args.episodes is not None and args.episodes < 1:
         raise GralbError("--episodes must be at least 1")
     cfg, env, learner, state = load(args.checkpoint)
+    if not hasattr(env, "test_tasks"):
+        raise GralbError(f"{cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot.evaluate "
+                         f"--grbal {args.checkpoint} [--mb MB_CHECKPOINT]")
     overrides = parse_overrides(args.overrides)
     bad = sorted(set(overrides) - EVAL_FIELDS)
     if bad:

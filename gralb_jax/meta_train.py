@@ -64,6 +64,8 @@ class Trainer:
     mesh: devices to spread the env batch and the window batch over (default: all visible).
     """
 
+    checkpoint_extra: dict = {}
+
     def __init__(self, cfg, env, learner, mesh=None):
         self.cfg, self.env, self.learner = cfg, env, learner
         self.mesh = mesh if mesh is not None else shd.data_mesh()
@@ -148,3 +150,41 @@ class Trainer:
         state, m1 = self.collect(state)
         state, m2 = self.meta_train(state)
         return state, {**m1, **m2}
+
+
+class OfflineTrainer(Trainer):
+    """Algorithm 1 on a fixed dataset (robot data, e.g. the millirobot's random-policy runs of
+    Appendix C): no collection; each iteration is `epochs` passes of meta-training.
+
+    arrays: (obs, act, next_obs) [N, T, ...] with T = cfg.episode_length; or None with `num_paths`
+    to build the state's structure only (restoring a checkpoint).
+    """
+
+    def __init__(self, cfg, env, learner, arrays=None, num_paths: int | None = None, mesh=None):
+        self.cfg, self.env, self.learner = cfg, env, learner
+        self.mesh = mesh if mesh is not None else shd.data_mesh()
+        shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
+        self.arrays = arrays
+        self.num_paths = int(arrays[0].shape[0]) if arrays is not None else int(num_paths)
+        self.checkpoint_extra = {"dataset_paths": self.num_paths}
+
+    def init(self, key) -> TrainState:
+        cfg, env = self.cfg, self.env
+        key_params, key = jax.random.split(key)
+        params = self.learner.init(key_params)
+        opt_state = make_optimizer(cfg, params).init(params)
+        data = ds_lib.Dataset.create(self.num_paths, cfg.episode_length, env.observation_size, env.action_size)
+        norm = Normalizer.identity(env.observation_size, env.action_size)
+        if self.arrays is not None:
+            data = ds_lib.add_paths(data, *(jnp.asarray(a, jnp.float32) for a in self.arrays))
+            norm = ds_lib.fit(data)
+        state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
+        if isinstance(key, _Tracer):
+            return state
+        return shd.replicate(state, self.mesh)
+
+    def collect(self, state: TrainState):
+        return state, {}
+
+    def iteration(self, state: TrainState):
+        return self.meta_train(state)

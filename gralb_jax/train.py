@@ -17,7 +17,7 @@ import numpy as np
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs
-from gralb_jax.configs import ALGOS, ENVS, PRESETS, Config, get_config, parse_overrides
+from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS, Config, get_config, parse_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import Trainer
 from gralb_jax.update_rules import make_learner
@@ -33,8 +33,36 @@ def _compile(fn, state):
     return compiled, time.perf_counter() - t0
 
 
+def build(cfg: Config, num_paths: int | None = None, collect_sim: bool = False):
+    """(env, learner, trainer) for cfg. Offline envs (the millirobot) read cfg.dataset, or only take
+    its size `num_paths` (to restore a checkpoint); collect_sim fills an empty dataset folder from the
+    simulated robot first."""
+    if cfg.env not in OFFLINE_ENVS:
+        env = envs.make(cfg.env)
+        learner = make_learner(cfg, env.observation_size, env.action_size)
+        return env, learner, Trainer(cfg, env, learner)
+    from gralb_jax.meta_train import OfflineTrainer
+    from gralb_jax.robot import millirobot as mr
+
+    env = mr.MillirobotSpec()
+    learner = make_learner(cfg, env.observation_size, env.action_size)
+    if num_paths is not None:
+        return env, learner, OfflineTrainer(cfg, env, learner, num_paths=num_paths)
+    if not cfg.dataset:
+        raise GralbError(f"{cfg.env} trains from data: set dataset=FOLDER")
+    if collect_sim and not os.path.exists(os.path.join(cfg.dataset, "schema.json")):
+        from gralb_jax.robot.collect import collect_sim as collect
+
+        print(f"no dataset in {cfg.dataset}: collecting {cfg.dataset_minutes:g} min per terrain from the simulated robot")
+        collect(cfg.dataset, cfg.dataset_minutes)
+    obs, act, nxt, info = mr.read_dataset(cfg.dataset, cfg.episode_length)
+    print(f"dataset {cfg.dataset}: {info['minutes']:.1f} min, {info['chunks']} chunks of {cfg.episode_length}, "
+          f"{info['per_condition']}")
+    return env, learner, OfflineTrainer(cfg, env, learner, (obs, act, nxt))
+
+
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
-          time_budget_s: float | None = None):
+          time_budget_s: float | None = None, collect_sim: bool = False):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, (env, learner)).
 
     stop_after: end after this many iterations of this call (as if killed after a checkpoint).
@@ -44,9 +72,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    env = envs.make(cfg.env)
-    learner = make_learner(cfg, env.observation_size, env.action_size)
-    trainer = Trainer(cfg, env, learner)
+    env, learner, trainer = build(cfg, collect_sim=collect_sim)
     os.makedirs(workdir, exist_ok=True)
     mngr = ckpt.manager(workdir)
     state = trainer.init(jax.random.PRNGKey(cfg.seed))
@@ -63,7 +89,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
 
-    if cfg.split_timing:
+    if cfg.split_timing and cfg.env not in OFFLINE_ENVS:
         collect, c1 = _compile(trainer.collect, state)
         abstract = jax.eval_shape(trainer.collect, state)[0]
         meta_train, c2 = _compile(trainer.meta_train, abstract)
@@ -85,7 +111,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
                     print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
                     break
-            if cfg.split_timing:
+            if cfg.split_timing and cfg.env not in OFFLINE_ENVS:
                 state, m1 = collect(state)
                 jax.block_until_ready(state)
                 t1 = time.perf_counter()
@@ -98,14 +124,14 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 metrics = _host(metrics)
                 timing = {"iteration_s": time.perf_counter() - t0}
             row = {"iteration": it, **metrics, **timing, **(compile_s if it == start else {})}
-            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row})
+            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra})
             log.write(json.dumps(row) + "\n")
             log.flush()
             for k, v in row.items():
                 writer.add_scalar(k, v, it)
             writer.flush()
             history.append(row)
-            bar.set_postfix(ret=f"{metrics['return']:.1f}", pre=f"{metrics['train_loss_pre']:.3f}",
+            bar.set_postfix(ret=f"{metrics.get('return', float('nan')):.1f}", pre=f"{metrics['train_loss_pre']:.3f}",
                             post=f"{metrics['train_loss_post']:.3f}")
             if log_fn:
                 log_fn(row)
@@ -126,6 +152,8 @@ def main(argv=None):
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--time-budget", type=float, default=None, help="seconds; stop starting new iterations after it")
+    p.add_argument("--collect-sim", action="store_true",
+                   help="offline envs: if the dataset folder is empty, collect it from the simulated robot first")
     p.add_argument("overrides", nargs="*", help="config overrides, field=value")
     args = p.parse_args(argv)
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
@@ -133,10 +161,13 @@ def main(argv=None):
     workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_s{cfg.seed}")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
     state, history, (env, learner) = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
-                                           time_budget_s=args.time_budget)
+                                           time_budget_s=args.time_budget, collect_sim=args.collect_sim)
     for row in history:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
     if args.no_eval:
+        return
+    if cfg.env in OFFLINE_ENVS:
+        print(f"evaluate on the simulated robot: python -m gralb_jax.robot.evaluate --grbal {workdir} --mb MB_WORKDIR")
         return
     T = cfg.eval_episode_length or cfg.episode_length
     letters = resolve_tasks(env, cfg.eval_tasks, T)

@@ -1,0 +1,1 @@
+"""Real-robot path: protocol, transports, the 10 Hz bridge, and a simulated millirobot."""

@@ -1,0 +1,110 @@
+"""Collect millirobot training data with the random policy plus the safety policy (Appendix C).
+
+    python -m gralb_jax.robot.collect --out data/millirobot --minutes 30            # simulated robot
+    python -m gralb_jax.robot.collect --out data/carpet --minutes 30 \
+        --robot udp://ROBOT_IP:9000 --condition carpet                                # a real robot
+
+With the simulated robot, every training terrain (carpet, styrofoam, turf) gets `--minutes` of data,
+run in-process faster than real time. With `--robot`, the bridge's 10 Hz loop drives the robot over
+the protocol for `--minutes`, one recorded episode per `--episode-s`. Either way the folder holds a
+dataset in the `millirobot.SCHEMA` format that `make train ENV=millirobot` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import time
+
+import numpy as np
+
+from gralb_jax.robot import millirobot as mr
+from gralb_jax.robot.controller import RandomSafePolicy
+from gralb_jax.robot.sim import TRAIN_TERRAINS, MillirobotSim
+
+
+def run_episode(sim: MillirobotSim, policy, ticks: int):
+    """Drive the in-process sim for `ticks` control periods; returns (states [T+1, 24], setpoints [T, 2], xy [T+1, 2])."""
+    obs = np.asarray(mr.observation(sim.state()))
+    policy.reset(obs)
+    states, setpoints, xy = [obs], [], [sim.true_pose()[:2]]
+    for _ in range(ticks):
+        action = np.asarray(policy.act(obs), np.float32)
+        setpoint = sim.set_setpoint(mr.to_setpoint(action))
+        sim.advance(mr.CONTROL_DT)
+        nxt = np.asarray(mr.observation(sim.state()))
+        policy.observe(obs, action, nxt)
+        states.append(nxt)
+        setpoints.append(setpoint)
+        xy.append(sim.true_pose()[:2])
+        obs = nxt
+    return np.stack(states), np.stack(setpoints), np.stack(xy)
+
+
+def collect_sim(out: str, minutes: float, terrains=TRAIN_TERRAINS, episode_s: float = 60.0, seed: int = 0,
+                log=print) -> dict:
+    """`minutes` of random+safety data on each terrain, in episodes of `episode_s` seconds."""
+    index = len(glob.glob(os.path.join(out, "episode_*.npz")))
+    ticks = int(round(episode_s / mr.CONTROL_DT))
+    episodes = max(1, int(round(minutes * 60 / episode_s)))
+    t0 = time.perf_counter()
+    for ti, terrain in enumerate(terrains):
+        sim = MillirobotSim(terrain, seed=seed + 1000 * ti)
+        policy = RandomSafePolicy(seed=seed + 1000 * ti)
+        rng = np.random.default_rng(seed + ti)
+        for _ in range(episodes):
+            sim.reset(yaw=float(rng.uniform(-np.pi, np.pi)))
+            states, setpoints, _ = run_episode(sim, policy, ticks)
+            mr.write_episode(out, index, states, setpoints, terrain, {"policy": "random+safety", "seed": seed})
+            index += 1
+        log(f"collected {episodes * episode_s / 60:.1f} min on {terrain} "
+            f"(safety policy active {policy.safety_ticks} of {episodes * ticks} ticks)")
+    return {"episodes": index, "seconds": time.perf_counter() - t0}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.collect", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="data/millirobot")
+    p.add_argument("--minutes", type=float, default=30.0, help="per terrain (simulated) or in total (--robot)")
+    p.add_argument("--episode-s", type=float, default=60.0)
+    p.add_argument("--terrains", default=",".join(TRAIN_TERRAINS), help="simulated terrains to collect on")
+    p.add_argument("--robot", default=None, help="udp://HOST:PORT or serial://PORT of a robot speaking the protocol")
+    p.add_argument("--condition", default="unknown", help="label of the recorded data (with --robot)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if args.robot is None:
+        stats = collect_sim(args.out, args.minutes, [t.strip() for t in args.terrains.split(",") if t.strip()],
+                            args.episode_s, args.seed)
+        print(f"wrote {stats['episodes']} episodes to {args.out} in {stats['seconds']:.1f} s")
+        return
+    from gralb_jax.robot.bridge import Bridge, RobotStopped
+    from gralb_jax.robot.transport import open_transport
+
+    link = open_transport(args.robot)
+    policy = RandomSafePolicy(args.seed)
+    index = len(glob.glob(os.path.join(args.out, "episode_*.npz")))
+    try:
+        for _ in range(max(1, int(round(args.minutes * 60 / args.episode_s)))):
+            run_dir = os.path.join(args.out, "runs", f"{index:05d}")
+            bridge = Bridge(link, policy, record=run_dir, condition=args.condition)
+            try:
+                bridge.run(duration_s=args.episode_s)
+            finally:
+                ep = os.path.join(run_dir, "episode_00000.npz")
+                if os.path.exists(ep):
+                    with np.load(ep) as z:
+                        mr.write_episode(args.out, index, z["states"], z["setpoints"], args.condition,
+                                         {"policy": "random+safety", "record": run_dir})
+                    index += 1
+    except RobotStopped:
+        print(f"collection ended early; {index} episodes in {args.out}")
+        raise
+    finally:
+        link.close()
+
+
+if __name__ == "__main__":
+    from gralb_jax.runtime import run_cli
+
+    run_cli(main)

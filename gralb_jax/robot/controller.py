@@ -1,0 +1,150 @@
+"""Policies the bridge runs each tick: a trained model with online adaptation and a planner (one
+compiled XLA program, compiled ahead of time), and the random-plus-safety data-collection policy.
+
+A policy maps numpy observations to normalised actions; it sees nothing of the transport:
+
+    policy.reset(obs)                 # a new run starts at obs
+    action = policy.act(obs)          # [2] in [-1, 1]
+    policy.observe(obs, action, next_obs)
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gralb_jax import planners
+from gralb_jax.robot import millirobot as mr
+from gralb_jax.transitions import Transitions
+
+
+def make_control_step(learner, planner_cfg: planners.PlannerConfig):
+    """step(params, norm, window, obs, path, mean, key) -> (action [A], next warm-start mean [H, A]).
+
+    window: the last M transitions (Transitions [M, ...], masked where fewer exist) the model adapts
+    on; path [P, 2]: the desired x-y path the planner's reward follows.
+    """
+
+    def step(params, norm, window, obs, path, mean, key):
+        adapted = learner.adapt(params, norm, window)
+
+        def step_fn(c, o, a):
+            return learner.predict(adapted.theta, norm, c, o, a)
+
+        def reward(o, a, n):
+            return mr.path_reward(path, o, a, n)
+
+        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward, obs, adapted.carry, mean)
+        return action, mean
+
+    return step
+
+
+class ModelPolicy:
+    """GrBAL / MB / MB+DE control of the robot along a desired path, from a training checkpoint.
+
+    The control step is lowered and compiled when the policy is built, so the first tick is as fast
+    as the others. `algo='mbde'` evaluates an MB checkpoint with dynamic evaluation.
+    """
+
+    def __init__(self, cfg, learner, params, norm, trajectory: str = "straight", seed: int = 0, planner_cfg=None):
+        from gralb_jax.meta_train import planner_config
+
+        self.cfg, self.learner, self.params, self.norm = cfg, learner, params, norm
+        self.trajectory = trajectory
+        self.M = max(cfg.M, 1)
+        self.planner_cfg = planner_cfg or planner_config(cfg, test=True)
+        self.key = jax.random.PRNGKey(seed)
+        step = make_control_step(learner, self.planner_cfg)
+        window = self._window()
+        mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
+        path = jnp.zeros((mr.PATH_POINTS, 2), jnp.float32)
+        t0 = time.perf_counter()
+        self._step = jax.jit(step).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path, mean, self.key).compile()
+        self.compile_s = time.perf_counter() - t0
+        self.reset(np.zeros(mr.OBS_SIZE, np.float32))
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0,
+                        **overrides):
+        from gralb_jax.eval import load
+        from gralb_jax.update_rules import make_learner
+
+        cfg, _, learner, state = load(checkpoint)
+        if overrides:
+            cfg = cfg.replace(**overrides)
+        if algo and algo != cfg.algo:
+            from gralb_jax.errors import GralbError
+
+            if {algo, cfg.algo} != {"mb", "mbde"}:
+                raise GralbError(f"cannot run a {cfg.algo} checkpoint as {algo} (only mb <-> mbde)")
+            cfg = cfg.replace(algo=algo)
+        learner = make_learner(cfg, mr.OBS_SIZE, mr.ACTION_SIZE)
+        return cls(cfg, learner, state.params, state.norm, trajectory, seed)
+
+    def _window(self) -> Transitions:
+        return Transitions(jnp.zeros((self.M, mr.OBS_SIZE)), jnp.zeros((self.M, mr.ACTION_SIZE)),
+                           jnp.zeros((self.M, mr.OBS_SIZE)), jnp.zeros((self.M,)))
+
+    def reset(self, obs):
+        """Start a run: empty history, the desired path placed at the robot's current pose."""
+        x, y, yaw = mr.pose_np(obs)
+        self.path = mr.path_in_world(self.trajectory, float(x), float(y), float(yaw))
+        self.hist = {k: np.zeros((self.M, n), np.float32) for k, n in
+                     (("obs", mr.OBS_SIZE), ("act", mr.ACTION_SIZE), ("next_obs", mr.OBS_SIZE))}
+        self.count = 0
+        self.mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
+
+    def act(self, obs) -> np.ndarray:
+        n = min(self.count, self.M)
+        mask = np.zeros(self.M, np.float32)
+        mask[self.M - n :] = 1.0
+        window = Transitions(self.hist["obs"], self.hist["act"], self.hist["next_obs"], mask)
+        self.key, k = jax.random.split(self.key)
+        action, self.mean = self._step(self.params, self.norm, window, jnp.asarray(obs, jnp.float32),
+                                       jnp.asarray(self.path), self.mean, k)
+        return np.asarray(action)
+
+    def observe(self, obs, action, next_obs):
+        for k, v in (("obs", obs), ("act", action), ("next_obs", next_obs)):
+            self.hist[k] = np.roll(self.hist[k], -1, axis=0)
+            self.hist[k][-1] = v
+        self.count += 1
+
+
+class RandomSafePolicy:
+    """Uniform random setpoints held for `hold` ticks, overridden by a safety policy that turns the
+    robot back towards the centre whenever it is outside `radius` m of it and heading outward."""
+
+    def __init__(self, seed: int = 0, hold: int = 3, radius: float = 0.8, center=(0.0, 0.0)):
+        self.rng = np.random.default_rng(seed)
+        self.hold, self.radius, self.center = hold, radius, np.asarray(center, np.float64)
+        self.t, self.current = 0, np.zeros(2, np.float32)
+        self.safety_ticks = 0
+
+    def reset(self, obs):
+        self.t = 0
+
+    def act(self, obs) -> np.ndarray:
+        x, y, yaw = mr.pose_np(obs).astype(np.float64)
+        if self.t % self.hold == 0:
+            self.current = self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+        self.t += 1
+        out = self.center - np.array([x, y])
+        if np.linalg.norm(out) > self.radius:
+            heading_err = np.arctan2(out[1], out[0]) - yaw
+            heading_err = (heading_err + np.pi) % (2 * np.pi) - np.pi
+            if abs(heading_err) > np.pi / 4:
+                self.safety_ticks += 1
+                # Turn in place-ish towards the centre: one side fast, the other slow.
+                return np.array([-0.8, 0.8] if heading_err > 0 else [0.8, -0.8], np.float32)
+        return self.current
+
+    def observe(self, obs, action, next_obs):
+        pass
+
+
+__all__ = ["ModelPolicy", "RandomSafePolicy", "make_control_step"]

@@ -1,0 +1,157 @@
+"""Trajectory following on the simulated millirobot: Table 1 (GrBAL vs MB on the training
+terrains) and Figs. 5-6 (GrBAL vs MB vs MB+DE under a missing leg, a slope, a pose-estimation error
+and a pulled payload), with x-y plots.
+
+    python -m gralb_jax.robot.evaluate --grbal runs/millirobot_grbal --mb runs/millirobot_mb --out results/millirobot
+
+Each episode starts the robot at the origin with a random heading, places the desired path at its
+measured pose, and runs the policy (adapt on the last M transitions, random-shooting plan) at
+10 Hz of simulated time for the trajectory's length. Cost: mean distance (cm) from the measured
+position to the path (`millirobot.path_cost`); progress: fraction of the path's length reached.
+Writes results.json, results.md, table1_xy.png, fig5_costs.png and fig6_xy.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from gralb_jax.robot import millirobot as mr
+from gralb_jax.robot.collect import run_episode
+from gralb_jax.robot.controller import ModelPolicy
+from gralb_jax.robot.sim import TRAIN_TERRAINS, MillirobotSim
+
+TEST_CONDITIONS = ("missing_leg", "slope", "pose_error", "payload")
+
+
+def follow(policy, condition: str, trajectory: str, seed: int):
+    sim = MillirobotSim(condition, seed=seed)
+    sim.reset(yaw=float(np.random.default_rng(seed).uniform(-np.pi, np.pi)))
+    policy.trajectory = trajectory
+    states, setpoints, _ = run_episode(sim, policy, mr.PATHS[trajectory][2])
+    xy = states[:, :2]
+    return {**mr.path_cost(policy.path, xy), "xy": xy.tolist(), "path": policy.path.tolist()}
+
+
+def evaluate(policies: dict, conditions, trajectories, episodes: int, seed: int = 0, log=print) -> dict:
+    """{condition: {trajectory: {algo: {cost_cm, cost_std, progress, runs}}}} over `episodes` seeds."""
+    out = {}
+    for cond in conditions:
+        for traj in trajectories:
+            for algo, policy in policies.items():
+                runs = [follow(policy, cond, traj, seed + 7919 * e) for e in range(episodes)]
+                costs = [r["cost_cm"] for r in runs]
+                out.setdefault(cond, {}).setdefault(traj, {})[algo] = {
+                    "cost_cm": float(np.mean(costs)), "cost_std": float(np.std(costs)),
+                    "progress": float(np.mean([r["progress"] for r in runs])), "runs": runs}
+                log(f"{cond:12s} {traj:9s} {algo:6s} cost {np.mean(costs):6.2f} cm  progress "
+                    f"{out[cond][traj][algo]['progress']:.2f}")
+    return out
+
+
+def markdown(results: dict, title: str) -> str:
+    algos = list(next(iter(next(iter(results.values())).values())))
+    trajs = list(next(iter(results.values())))
+    lines = [f"### {title}", "", "cost: mean distance to the path (cm), progress in brackets", "",
+             "| condition | algo | " + " | ".join(trajs) + " |", "|---|---|" + "---|" * len(trajs)]
+    for cond, per in results.items():
+        for algo in algos:
+            cells = [f"{per[t][algo]['cost_cm']:.1f} ({per[t][algo]['progress']:.2f})" for t in trajs]
+            lines.append(f"| {cond} | {algo} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_xy(results: dict, path: str, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conds, trajs = list(results), list(next(iter(results.values())))
+    fig, axes = plt.subplots(len(conds), len(trajs), figsize=(3.2 * len(trajs), 3.0 * len(conds)), squeeze=False)
+    colors = {"grbal": "tab:blue", "mb": "tab:red", "mbde": "tab:green"}
+    for i, cond in enumerate(conds):
+        for j, traj in enumerate(trajs):
+            ax = axes[i][j]
+            for algo, r in results[cond][traj].items():
+                run = r["runs"][0]
+                p = np.asarray(run["path"])
+                xy = np.asarray(run["xy"])
+                ax.plot(xy[:, 0], xy[:, 1], color=colors.get(algo), label=f"{algo} {run['cost_cm']:.1f} cm")
+            ax.plot(p[:, 0], p[:, 1], "k:", label="desired")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_title(f"{cond} / {traj}", fontsize=9)
+            ax.legend(fontsize=6)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_costs(results: dict, path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conds = list(results)
+    algos = list(next(iter(next(iter(results.values())).values())))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    width = 0.8 / len(algos)
+    for k, algo in enumerate(algos):
+        means = [np.mean([results[c][t][algo]["cost_cm"] for t in results[c]]) for c in conds]
+        ax.bar(np.arange(len(conds)) + k * width, means, width, label=algo)
+    ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds)
+    ax.set_ylabel("mean distance to path (cm)")
+    ax.set_title("simulated millirobot: unseen conditions (Fig. 5 style)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    from gralb_jax import runtime
+
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--grbal", required=True, help="GrBAL training workdir")
+    p.add_argument("--mb", required=True, help="MB training workdir (also run as MB+DE)")
+    p.add_argument("--out", default="results/millirobot")
+    p.add_argument("--episodes", type=int, default=2, help="seeds per (condition, trajectory, algo)")
+    p.add_argument("--trajectories", default=",".join(mr.PATHS))
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    runtime.setup()
+    trajs = [t.strip() for t in args.trajectories.split(",") if t.strip()]
+    for t in trajs:
+        mr.path_in_world(t, 0, 0, 0)  # clear error for an unknown name
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    pol = {"grbal": ModelPolicy.from_checkpoint(args.grbal, seed=args.seed),
+           "mb": ModelPolicy.from_checkpoint(args.mb, seed=args.seed)}
+    table1 = evaluate(pol, TRAIN_TERRAINS, trajs, args.episodes, args.seed)
+    pol["mbde"] = ModelPolicy.from_checkpoint(args.mb, algo="mbde", seed=args.seed)
+    fig5 = evaluate(pol, TEST_CONDITIONS, trajs, args.episodes, args.seed)
+    md = "\n\n".join([markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
+                      markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
+    with open(os.path.join(args.out, "results.md"), "w") as f:
+        f.write(md + "\n")
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump({"table1": table1, "fig5": fig5, "episodes": args.episodes, "checkpoints":
+                   {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0}, f)
+    plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
+    plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
+    plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
+    print(md)
+    print(f"wrote {args.out}/results.md, results.json, table1_xy.png, fig5_costs.png, fig6_xy.png "
+          f"in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    from gralb_jax.runtime import run_cli
+
+    run_cli(main)

@@ -1,0 +1,191 @@
+"""Wire format between the host bridge and a legged robot (version 1), and the receive-side filter.
+
+Every message is one little-endian frame:
+
+    offset size field
+    0      2    magic     b"GJ"
+    2      1    version   1
+    3      1    type      1 STATE (robot -> host), 2 SETPOINT (host -> robot), 3 STOP (host -> robot)
+    4      4    seq       uint32, increases by at least 1 per message from each sender
+    8      8    stamp     float64, sender's clock in seconds (any epoch; only differences are used)
+    16     4*n  payload   float32 x n: STATE n=24 (`STATE_FIELDS`), SETPOINT n=2 (left, right leg
+                          velocity setpoints in rad/s), STOP n=0
+    16+4n  4    crc32     zlib.crc32 of bytes [0, 16+4n)
+
+So a STATE frame is 116 bytes, SETPOINT 28, STOP 20. Over UDP one datagram is one frame; over a
+serial line frames are COBS-encoded and terminated by a zero byte (`cobs_encode`).
+
+The robot's side must: apply the newest SETPOINT (by seq), stop its motors on STOP, and stop on its
+own if no SETPOINT arrives for its watchdog period (the simulated robot uses 0.5 s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+import zlib
+
+import numpy as np
+
+VERSION = 1
+MAGIC = b"GJ"
+STATE, SETPOINT, STOP = 1, 2, 3
+TYPE_NAMES = {STATE: "STATE", SETPOINT: "SETPOINT", STOP: "STOP"}
+PAYLOAD_LEN = {STATE: 24, SETPOINT: 2, STOP: 0}
+_HEADER = struct.Struct("<2sBBId")
+_CRC = struct.Struct("<I")
+
+# The robot's 24-dimensional state (paper, Appendix C), in this order.
+STATE_FIELDS = (
+    "x", "y", "z",  # centre-of-mass position, m (motion capture)
+    "vx", "vy", "vz",  # centre-of-mass velocity, m/s
+    "cos_roll", "sin_roll", "cos_pitch", "sin_pitch", "cos_yaw", "sin_yaw",  # pose
+    "wx", "wy", "wz",  # angular velocity, rad/s
+    "bemf_left", "bemf_right",  # motor back-EMF, V
+    "cos_leg_left", "sin_leg_left", "cos_leg_right", "sin_leg_right",  # leg motor encoder angles
+    "leg_vel_left", "leg_vel_right",  # leg motor velocities, rad/s
+    "battery",  # battery voltage, V
+)
+assert len(STATE_FIELDS) == PAYLOAD_LEN[STATE]
+
+
+class ProtocolError(ValueError):
+    """A frame that is not a valid version-1 message; `reason` is a short machine-readable tag."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclasses.dataclass(frozen=True)
+class Message:
+    kind: int
+    seq: int
+    stamp: float
+    payload: np.ndarray  # float32 [n]
+
+    @property
+    def name(self) -> str:
+        return TYPE_NAMES[self.kind]
+
+
+def encode(kind: int, seq: int, stamp: float, payload=()) -> bytes:
+    """One frame of `kind` carrying `payload` (float32 [PAYLOAD_LEN[kind]])."""
+    if kind not in PAYLOAD_LEN:
+        raise ProtocolError("bad_type", f"unknown message type {kind}")
+    values = np.asarray(payload, np.float32).reshape(-1)
+    if values.size != PAYLOAD_LEN[kind]:
+        raise ProtocolError("bad_length", f"{TYPE_NAMES[kind]} carries {PAYLOAD_LEN[kind]} floats, got {values.size}")
+    body = _HEADER.pack(MAGIC, VERSION, kind, seq & 0xFFFFFFFF, float(stamp)) + values.astype("<f4").tobytes()
+    return body + _CRC.pack(zlib.crc32(body))
+
+
+def decode(frame: bytes) -> Message:
+    """Parse and validate one frame; raises ProtocolError naming what is wrong."""
+    if len(frame) < _HEADER.size + _CRC.size:
+        raise ProtocolError("bad_length", f"frame of {len(frame)} bytes is shorter than a header")
+    magic, version, kind, seq, stamp = _HEADER.unpack_from(frame)
+    if magic != MAGIC:
+        raise ProtocolError("bad_magic", f"frame starts with {magic!r}, not {MAGIC!r}")
+    if version != VERSION:
+        raise ProtocolError("bad_version", f"protocol version {version}, this side speaks {VERSION}")
+    if kind not in PAYLOAD_LEN:
+        raise ProtocolError("bad_type", f"unknown message type {kind}")
+    want = _HEADER.size + 4 * PAYLOAD_LEN[kind] + _CRC.size
+    if len(frame) != want:
+        raise ProtocolError("bad_length", f"{TYPE_NAMES[kind]} frame is {len(frame)} bytes, expected {want}")
+    (crc,) = _CRC.unpack_from(frame, want - _CRC.size)
+    if crc != zlib.crc32(frame[: want - _CRC.size]):
+        raise ProtocolError("bad_checksum", f"crc32 mismatch in {TYPE_NAMES[kind]} seq {seq}")
+    payload = np.frombuffer(frame, "<f4", PAYLOAD_LEN[kind], _HEADER.size).astype(np.float32)
+    if not np.all(np.isfinite(payload)) or not np.isfinite(stamp):
+        raise ProtocolError("non_finite", f"{TYPE_NAMES[kind]} seq {seq} carries NaN or inf")
+    return Message(kind, seq, stamp, payload)
+
+
+class Filter:
+    """Receive-side checks for one sender's stream: rejects malformed, duplicated, out-of-order and
+    stale messages and counts each reason.
+
+    Staleness compares clocks without assuming they agree: the smallest (receive - send) time seen
+    estimates the clock offset plus the best-case latency; a message whose (receive - send) exceeds
+    it by more than `max_age` seconds arrived late and is rejected.
+    """
+
+    def __init__(self, kind: int, max_age: float = 0.05):
+        self.kind, self.max_age = kind, max_age
+        self.last_seq: int | None = None
+        self.min_offset: float | None = None
+        self.counts: dict[str, int] = {"accepted": 0}
+
+    def _reject(self, reason: str):
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        return None, reason
+
+    def accept(self, frame: bytes, recv_time: float):
+        """(Message, "accepted") or (None, reason)."""
+        try:
+            msg = decode(frame)
+        except ProtocolError as e:
+            return self._reject(e.reason)
+        if msg.kind != self.kind:
+            return self._reject("wrong_type")
+        if self.last_seq is not None:
+            if msg.seq == self.last_seq:
+                return self._reject("duplicate")
+            if msg.seq < self.last_seq:
+                return self._reject("out_of_order")
+        offset = recv_time - msg.stamp
+        if self.min_offset is None or offset < self.min_offset:
+            self.min_offset = offset
+        if offset - self.min_offset > self.max_age:
+            self.last_seq = msg.seq  # a late message still advances the stream: older ones stay rejected
+            return self._reject("stale")
+        self.last_seq = msg.seq
+        self.counts["accepted"] += 1
+        return msg, "accepted"
+
+    @property
+    def rejected(self) -> int:
+        return sum(v for k, v in self.counts.items() if k != "accepted")
+
+
+def cobs_encode(data: bytes) -> bytes:
+    """Consistent-overhead byte stuffing plus the 0x00 terminator (serial framing)."""
+    out, block = bytearray(), bytearray()
+    for b in data:
+        if b == 0:
+            out.append(len(block) + 1)
+            out += block
+            block.clear()
+        else:
+            block.append(b)
+            if len(block) == 254:
+                out.append(255)
+                out += block
+                block.clear()
+    out.append(len(block) + 1)
+    out += block
+    out.append(0)
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes:
+    """Inverse of cobs_encode for one frame without its terminator; raises ProtocolError if garbled."""
+    out, i = bytearray(), 0
+    while i < len(data):
+        code = data[i]
+        if code == 0:
+            raise ProtocolError("bad_framing", "zero byte inside a COBS frame")
+        block = data[i + 1 : i + code]
+        if len(block) != code - 1 or 0 in block:
+            raise ProtocolError("bad_framing", "COBS block is truncated or holds a zero byte")
+        out += block
+        i += code
+        if code != 255 and i < len(data):
+            out.append(0)
+    return bytes(out)
+
+
+__all__ = ["Filter", "Message", "ProtocolError", "STATE", "SETPOINT", "STOP", "STATE_FIELDS", "VERSION",
+           "cobs_decode", "cobs_encode", "decode", "encode"]
