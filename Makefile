@@ -12,7 +12,7 @@ CHECKPOINT ?= $(WORKDIR)
 TASKS ?=
 EPISODES ?=
 
-.PHONY: install train eval test bench lint
+.PHONY: install train eval test bench lint millirobot
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,17 @@ $(PY):
 install: $(PY)
 	$(PY) -m pip install -q -e ".[test]"
 
+# ENV=millirobot trains from data files; an empty dataset folder is first filled from the simulated robot.
 train:
-	$(PY) -m gralb_jax.train --env $(ENV) --algo $(ALGO) --preset $(PRESET) --workdir $(WORKDIR) seed=$(SEED) $(ARGS)
+	$(PY) -m gralb_jax.train --env $(ENV) --algo $(ALGO) --preset $(PRESET) --workdir $(WORKDIR) \
+	  $(if $(filter millirobot,$(ENV)),--collect-sim) seed=$(SEED) $(ARGS)
+
+# The simulated-robot study: collect, train GrBAL and MB, Table 1 and Figs. 5-6 into results/.
+millirobot:
+	$(MAKE) train ENV=millirobot ALGO=grbal
+	$(MAKE) train ENV=millirobot ALGO=mb
+	$(PY) -m gralb_jax.robot.evaluate --grbal runs/millirobot_grbal_$(PRESET)_s$(SEED) \
+	  --mb runs/millirobot_mb_$(PRESET)_s$(SEED) --out results/millirobot_$(PRESET)
 
 eval:
 	$(PY) -m gralb_jax.eval --checkpoint $(CHECKPOINT) $(if $(TASKS),--tasks $(TASKS)) $(if $(EPISODES),--episodes $(EPISODES))

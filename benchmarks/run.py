@@ -119,6 +119,9 @@ def bench_meta_step(batch, hidden, M, K, rows):
                  "ms_per_step": 1e3 * s, "model_macs": count_macs(hidden, O, A), "compile_s": c})
 
 
+BRAX_NAMES = {"hc_disabled": "halfcheetah", "ant_crippled": "ant"}
+
+
 def bench_physics(env_name, brax_name, batches, steps, rows):
     """Physics steps/s: our env vs brax's own MJX env (same robot, its own solver settings) vs C MuJoCo."""
     import mujoco
@@ -136,6 +139,8 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
         return jax.vmap(one)(keys, acts)
 
     try:
+        if brax_name is None:
+            raise LookupError("brax has no version of this env")
         from brax import envs as brax_envs
 
         benv = brax_envs.get_environment(brax_name, backend="mjx")
@@ -163,15 +168,34 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
         else:
             row["brax"] = brax_error
         rows.append(row)
-    # Plain MuJoCo on the CPU, one env: the single-env reference.
+    # Plain MuJoCo on the CPU: one env with mj_step, and mujoco.rollout over all CPU threads.
     m = env._build_mj_model()
     d = mujoco.MjData(m)
-    acts = np.random.default_rng(0).uniform(-1, 1, (2000, A))
+    lo, hi = m.actuator_ctrlrange.T
+    acts = lo + (np.random.default_rng(0).uniform(-1, 1, (2000, A)) + 1) * 0.5 * (hi - lo)
     t = time.perf_counter()
     for a in acts:
         d.ctrl[:] = a
         mujoco.mj_step(m, d)
     rows.append({"bench": "physics_c_mujoco", "env": env_name, "batch": 1, "steps_per_s": len(acts) / (time.perf_counter() - t)})
+    try:
+        from mujoco import rollout
+
+        nthread = os.cpu_count() or 1
+        nbatch, nstep = 64 * nthread, 200
+        mujoco.mj_resetData(m, d)
+        state0 = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+        mujoco.mj_getState(m, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        ctrl = lo + (np.random.default_rng(1).uniform(-1, 1, (nbatch, nstep, A)) + 1) * 0.5 * (hi - lo)
+        datas = [mujoco.MjData(m) for _ in range(nthread)]
+        init = np.tile(state0, (nbatch, 1))
+        rollout.rollout(m, datas, init, ctrl[:, :10])  # warm the thread pool
+        t = time.perf_counter()
+        rollout.rollout(m, datas, init, ctrl)
+        rows.append({"bench": "physics_c_mujoco_rollout", "env": env_name, "batch": nbatch, "threads": nthread,
+                     "steps_per_s": nbatch * nstep / (time.perf_counter() - t)})
+    except Exception as e:  # rollout missing in this mujoco build: say so in the results
+        rows.append({"bench": "physics_c_mujoco_rollout", "env": env_name, "error": f"{type(e).__name__}: {e}"})
 
 
 def bench_iteration(env_name, preset, rows, **overrides):
@@ -214,6 +238,7 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     p.add_argument("--only", default="planner,meta,iteration,physics",
                    help="comma-separated parts to run: planner, meta, iteration, physics")
+    p.add_argument("--physics-envs", default="hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force")
     args = p.parse_args(argv)
     runtime.setup()
     dev = jax.devices()[0]
@@ -221,6 +246,13 @@ def main(argv=None):
     size = args.size or ("paper" if on_gpu else "small")
     paper = size == "paper"
     rows = []
+    import mujoco
+
+    result = {"device": dev.device_kind, "platform": dev.platform, "size": size,
+              "date": datetime.date.today().isoformat(), "jax": jax.__version__, "mujoco": mujoco.__version__,
+              "python": platform.python_version(), "rows": rows, "parts": sorted(set(args.only.split(",")))}
+    name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
+    out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
     rate = matmul_rate(8192 if on_gpu else 1024)
     rows.append({"bench": "matmul_floor", "tflops": rate / 1e12})
     parts = set(args.only.split(","))
@@ -237,22 +269,20 @@ def main(argv=None):
             bench_iteration("hc_disabled", "small", rows, num_iterations=2, num_envs=4, epochs=2)
     if "physics" in parts:
         batches = (1, 1024, 8192) if paper else (1, 16)
-        bench_physics("hc_disabled", "halfcheetah", batches, 100 if paper else 20, rows)
-        bench_physics("ant_crippled", "ant", batches, 100 if paper else 20, rows)
-    import mujoco
-
-    result = {"device": dev.device_kind, "platform": dev.platform, "size": size,
-              "date": datetime.date.today().isoformat(), "jax": jax.__version__, "mujoco": mujoco.__version__,
-              "python": platform.python_version(), "rows": rows}
+        names = [n for n in args.physics_envs.split(",") if n]
+        for name in names:
+            bench_physics(name, BRAX_NAMES.get(name), batches, 100 if paper else 20, rows)
+            _write(out, result, rows)  # partial results survive a timeout
     for r in rows:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
-    name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
-    result["parts"] = sorted(parts)
-    out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(result, f, indent=1)
+    _write(out, result, rows)
     print(f"wrote {out}")
+
+
+def _write(out, result, rows):
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump({**result, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

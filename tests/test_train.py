@@ -135,3 +135,20 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path):
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"\x00garbage\xff" * 3)
     _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(bad)), "corrupt checkpoint")
+
+
+def test_every_env_algo_preset_has_a_valid_config():
+    """Every env x algorithm x preset resolves to a validated config (the CLI's first step)."""
+    from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS
+
+    for env in ENVS:
+        for algo in ALGOS:
+            for preset in PRESETS:
+                cfg = get_config(env, algo, preset)
+                assert cfg.episode_length > cfg.M + cfg.K and cfg.num_iterations >= 1
+                if env in OFFLINE_ENVS:
+                    assert cfg.dataset and cfg.planner == "rs"
+    paper = get_config("hc_slope", "grbal", "paper")
+    assert (paper.M, paper.K, paper.batch_size, paper.test_num_samples) == (32, 32, 500, 2500)  # Table 3
+    arm = get_config("arm_force", "mb", "paper")
+    assert (arm.batch_size, arm.epochs) == (10000, 70)  # Table 5

@@ -238,9 +238,11 @@ def main(argv=None):
     link = open_transport(args.robot)
     bridge = Bridge(link, policy, BridgeConfig(state_timeout=args.state_timeout), args.record, args.condition)
     try:
-        bridge.run(duration_s=duration)
+        summary = bridge.run(duration_s=duration)
     finally:
         link.close()
+    if summary["reason"].startswith("interrupted"):
+        raise SystemExit(130)
 
 
 if __name__ == "__main__":

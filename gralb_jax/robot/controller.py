@@ -25,7 +25,7 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
     """step(params, norm, window, obs, path, mean, key) -> (action [A], next warm-start mean [H, A]).
 
     window: the last M transitions (Transitions [M, ...], masked where fewer exist) the model adapts
-    on; path [P, 2]: the desired x-y path the planner's reward follows.
+    on; path [LOCAL_POINTS, 2]: the part of the desired x-y path ahead, which the reward follows.
     """
 
     def step(params, norm, window, obs, path, mean, key):
@@ -61,7 +61,7 @@ class ModelPolicy:
         step = make_control_step(learner, self.planner_cfg)
         window = self._window()
         mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
-        path = jnp.zeros((mr.PATH_POINTS, 2), jnp.float32)
+        path = jnp.zeros((mr.LOCAL_POINTS, 2), jnp.float32)
         t0 = time.perf_counter()
         self._step = jax.jit(step).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path, mean, self.key).compile()
         self.compile_s = time.perf_counter() - t0
@@ -96,6 +96,7 @@ class ModelPolicy:
         self.hist = {k: np.zeros((self.M, n), np.float32) for k, n in
                      (("obs", mr.OBS_SIZE), ("act", mr.ACTION_SIZE), ("next_obs", mr.OBS_SIZE))}
         self.count = 0
+        self.index = 0  # progress along the path
         self.mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
 
     def act(self, obs) -> np.ndarray:
@@ -104,8 +105,10 @@ class ModelPolicy:
         mask[self.M - n :] = 1.0
         window = Transitions(self.hist["obs"], self.hist["act"], self.hist["next_obs"], mask)
         self.key, k = jax.random.split(self.key)
+        self.index, _ = mr.track(self.path, self.index, mr.pose_np(obs)[:2])
+        local = mr.local_path(self.path, self.index)
         action, self.mean = self._step(self.params, self.norm, window, jnp.asarray(obs, jnp.float32),
-                                       jnp.asarray(self.path), self.mean, k)
+                                       jnp.asarray(local), self.mean, k)
         return np.asarray(action)
 
     def observe(self, obs, action, next_obs):

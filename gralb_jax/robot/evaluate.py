@@ -34,7 +34,7 @@ def follow(policy, condition: str, trajectory: str, seed: int):
     policy.trajectory = trajectory
     states, setpoints, _ = run_episode(sim, policy, mr.PATHS[trajectory][2])
     xy = states[:, :2]
-    return {**mr.path_cost(policy.path, xy), "xy": xy.tolist(), "path": policy.path.tolist()}
+    return {**mr.path_cost(policy.path, xy), "xy": np.round(xy, 4).tolist(), "path": np.round(policy.path[::4], 4).tolist()}
 
 
 def evaluate(policies: dict, conditions, trajectories, episodes: int, seed: int = 0, log=print) -> dict:

@@ -9,9 +9,10 @@ robot receives velocity setpoints in rad/s within `SETPOINT_LIMITS`.
 Trajectory following (Table 1, Figs. 5-6). A desired path is a polyline in the x-y plane starting at
 the robot and pointing along its heading. The planner's reward per step is
     r = progress along the path - distance to the path   (both in m, at the predicted next state)
-where progress is the change of arc length of the nearest path point, clipped to +-5 cm per step.
-The reported cost of an episode is the mean distance (cm) from the robot to the path over its
-ticks; its progress is the arc length reached as a fraction of the path's length.
+where progress is the change of arc length of the nearest path point, clipped to +-5 cm per step,
+over the next 0.64 m of the path from where the robot has got to (`track`, `local_path`). The
+reported cost of an episode is the mean distance (cm) from the robot to the tracked part of the
+path over its ticks; its progress is the arc length reached as a fraction of the path's length.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import glob
 import json
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -31,7 +31,6 @@ from gralb_jax.robot.sim import SETPOINT_LIMITS
 NAME = "millirobot"
 OBS_SIZE, ACTION_SIZE = len(STATE_FIELDS), 2
 CONTROL_DT = 0.1  # 10 Hz
-PATH_POINTS = 256
 SCHEMA = "gralb_jax.millirobot.v1"
 _X, _Y, _COS_YAW, _SIN_YAW = (STATE_FIELDS.index(k) for k in ("x", "y", "cos_yaw", "sin_yaw"))
 
@@ -69,10 +68,15 @@ def pose_np(obs) -> np.ndarray:
 
 # ---- desired paths -------------------------------------------------------------------------------
 
-def _resample(points: np.ndarray, n: int = PATH_POINTS) -> np.ndarray:
+PATH_SPACING = 0.01  # m between path points
+LOCAL_POINTS = 64  # the planner sees the next 0.64 m of the path
+_BACK = 5  # path points the progress tracker may step back
+
+
+def _resample(points: np.ndarray, spacing: float = PATH_SPACING) -> np.ndarray:
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    t = np.linspace(0.0, s[-1], n)
+    t = np.linspace(0.0, s[-1], int(np.ceil(s[-1] / spacing)) + 1)
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
 
 
@@ -91,15 +95,16 @@ def _paths() -> dict[str, tuple[str, np.ndarray, int]]:
         "left": ("0.4 m straight, a 90 degree left turn of radius 0.4 m, 0.6 m straight", left, 80),
         "straight": ("1.6 m straight ahead", np.array([[0, 0], [1.6, 0]]), 80),
         "zigzag": ("five 0.43 m legs alternating +-40 degrees", zig, 100),
-        "figure8": ("two 0.4 m radius circles, left then right", eight, 160),
+        "figure8": ("two 0.4 m radius circles, left then right (5 m)", eight, 240),
     }
 
 
+# name -> (description, points [n, 2] every PATH_SPACING m, episode ticks)
 PATHS = {k: (d, _resample(np.asarray(p, np.float64)), ticks) for k, (d, p, ticks) in _paths().items()}
 
 
 def path_in_world(name: str, x0: float, y0: float, yaw0: float) -> np.ndarray:
-    """Path `name` [PATH_POINTS, 2] placed at pose (x0, y0, yaw0)."""
+    """Path `name` [n, 2] placed at pose (x0, y0, yaw0)."""
     if name not in PATHS:
         raise GralbError(f"unknown trajectory {name!r}; choose from {list(PATHS)}")
     c, s = np.cos(yaw0), np.sin(yaw0)
@@ -107,27 +112,41 @@ def path_in_world(name: str, x0: float, y0: float, yaw0: float) -> np.ndarray:
     return (p @ np.array([[c, s], [-s, c]]) + np.array([x0, y0])).astype(np.float32)
 
 
-def _nearest(path, xy):
-    """(distance to the polyline's points, arc length of the nearest one)."""
-    d = jnp.linalg.norm(path - xy[..., None, :], axis=-1)
-    i = jnp.argmin(d, axis=-1)
-    seg = jnp.linalg.norm(jnp.diff(path, axis=0), axis=-1)
-    s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-    return jnp.min(d, axis=-1), s[i]
+def track(path: np.ndarray, index: int, xy) -> tuple[int, float]:
+    """Progress tracking: the nearest path point to xy among [index - 5, index + LOCAL_POINTS), and
+    its distance. A window, not the global nearest point, so a path that crosses itself (figure-8)
+    is followed in order."""
+    lo, hi = max(0, index - _BACK), min(len(path), index + LOCAL_POINTS)
+    d = np.linalg.norm(path[lo:hi] - np.asarray(xy, np.float64)[None, :2], axis=1)
+    return lo + int(np.argmin(d)), float(np.min(d))
 
 
-def path_reward(path, obs, act, next_obs):
-    """Planner reward of one predicted step: progress along `path` [P, 2] minus distance to it (m)."""
-    d1, s1 = _nearest(path, next_obs[..., jnp.array([_X, _Y])])
-    _, s0 = _nearest(path, obs[..., jnp.array([_X, _Y])])
+def local_path(path: np.ndarray, index: int) -> np.ndarray:
+    """The next LOCAL_POINTS points of the path from `index` (the last point repeated at the end)."""
+    idx = np.minimum(index + np.arange(LOCAL_POINTS), len(path) - 1)
+    return path[idx]
+
+
+def path_reward(local, obs, act, next_obs):
+    """Planner reward of one predicted step along `local` [LOCAL_POINTS, 2]: the arc length gained
+    (of the nearest point, clipped to +-5 cm) minus the distance to the path at the next state (m)."""
+    def nearest(xy):
+        d = jnp.linalg.norm(local - xy[None], axis=-1)
+        return jnp.min(d), jnp.argmin(d).astype(jnp.float32) * PATH_SPACING
+
+    d1, s1 = nearest(next_obs[jnp.array([_X, _Y])])
+    _, s0 = nearest(obs[jnp.array([_X, _Y])])
     return jnp.clip(s1 - s0, -0.05, 0.05) - d1
 
 
 def path_cost(path: np.ndarray, xy: np.ndarray) -> dict:
-    """Episode cost: mean distance (cm) from the robot's positions xy [T, 2] to the path, and progress."""
-    d, s = jax.device_get(jax.vmap(lambda p: _nearest(jnp.asarray(path), p))(jnp.asarray(xy)))
-    length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-    return {"cost_cm": float(100 * np.mean(d)), "progress": float(np.max(s) / length)}
+    """Episode cost: mean distance (cm) from the positions xy [T, 2] to the tracked part of the path,
+    and progress (fraction of the path's length reached, tracked in order)."""
+    index, dists = 0, []
+    for p in np.asarray(xy):
+        index, d = track(path, index, p)
+        dists.append(d)
+    return {"cost_cm": float(100 * np.mean(dists)), "progress": float(index / (len(path) - 1))}
 
 
 # ---- datasets ------------------------------------------------------------------------------------

@@ -20,7 +20,6 @@ import urllib.parse
 from gralb_jax.errors import GralbError
 from gralb_jax.robot.protocol import ProtocolError, cobs_decode, cobs_encode
 
-
 # Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS); the socket module does not export it.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 

@@ -1,0 +1,348 @@
+"""The real-robot path against the simulated millirobot: protocol, transports, the 10 Hz bridge over
+loopback UDP, fault injection (drops, delays, garbage, duplicates, a killed robot, Ctrl-C), data
+files, and training from them."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gralb_jax.errors import GralbError
+from gralb_jax.robot import millirobot as mr
+from gralb_jax.robot import protocol as P
+from gralb_jax.robot.bridge import Bridge, BridgeConfig, RobotStopped
+from gralb_jax.robot.controller import RandomSafePolicy
+from gralb_jax.robot.sim import SETPOINT_LIMITS, MillirobotSim, serve
+from gralb_jax.robot.transport import SerialTransport, open_transport
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def start_sim(port, duration, condition="carpet"):
+    sim = MillirobotSim(condition)
+    th = threading.Thread(target=serve, args=(sim, f"udp://127.0.0.1:{port}"),
+                          kwargs=dict(duration=duration, log=lambda *_: None), daemon=True)
+    th.start()
+    time.sleep(0.2)
+    return sim, th
+
+
+def read_jsonl(path):
+    return [json.loads(line) for line in open(path)]
+
+
+# ---- protocol --------------------------------------------------------------------------------
+
+def test_frames_round_trip_and_each_corruption_is_named():
+    state = np.arange(24, dtype=np.float32) * 0.5
+    frame = P.encode(P.STATE, 7, 12.5, state)
+    assert len(frame) == 116
+    msg = P.decode(frame)
+    assert (msg.kind, msg.seq, msg.stamp) == (P.STATE, 7, 12.5) and np.array_equal(msg.payload, state)
+    flipped = bytearray(frame)
+    flipped[40] ^= 0x01
+    cases = {
+        "bad_checksum": bytes(flipped),
+        "bad_length": frame[:-3],
+        "bad_magic": b"XX" + frame[2:],
+        "bad_version": frame[:2] + bytes([9]) + frame[3:],
+        "bad_type": frame[:3] + bytes([42]) + frame[4:],
+    }
+    for reason, bad in cases.items():
+        with pytest.raises(P.ProtocolError) as e:
+            P.decode(bad)
+        assert e.value.reason == reason, (reason, e.value)
+    with pytest.raises(P.ProtocolError, match="non_finite"):
+        P.decode(P.encode(P.SETPOINT, 1, 0.0, [np.nan, 1.0]))
+    with pytest.raises(P.ProtocolError, match="2 floats"):
+        P.encode(P.SETPOINT, 1, 0.0, [1.0, 2.0, 3.0])
+
+
+def test_filter_rejects_duplicates_out_of_order_and_stale():
+    f = P.Filter(P.STATE, max_age=0.05)
+    s = np.zeros(24)
+    assert f.accept(P.encode(P.STATE, 1, 100.0, s), 5.000)[1] == "accepted"  # offset -95.000
+    assert f.accept(P.encode(P.STATE, 1, 100.0, s), 5.001)[1] == "duplicate"
+    assert f.accept(P.encode(P.STATE, 3, 100.02, s), 5.021)[1] == "accepted"
+    assert f.accept(P.encode(P.STATE, 2, 100.01, s), 5.022)[1] == "out_of_order"
+    assert f.accept(P.encode(P.STATE, 4, 100.04, s), 5.140)[1] == "stale"  # 0.1 s later than the best path
+    assert f.accept(P.encode(P.SETPOINT, 5, 100.05, [1, 1]), 5.051)[1] == "wrong_type"
+    assert f.accept(b"\x00garbage", 5.06)[1] == "bad_length"
+    assert f.accept(P.encode(P.STATE, 6, 100.06, s), 5.061)[1] == "accepted"
+    assert f.counts == {"accepted": 3, "duplicate": 1, "out_of_order": 1, "stale": 1, "wrong_type": 1, "bad_length": 1}
+
+
+def test_cobs_framing_and_serial_loopback():
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 253, 254, 255, 700):
+        data = bytes(rng.integers(0, 3, n).astype(np.uint8))  # many zero bytes
+        enc = P.cobs_encode(data)
+        assert enc[-1] == 0 and 0 not in enc[:-1] and P.cobs_decode(enc[:-1]) == data
+    link = open_transport("serial://loop://?baud=115200")
+    assert isinstance(link, SerialTransport)
+    frames = [P.encode(P.SETPOINT, i, float(i), [i, 0.0]) for i in range(5)]
+    for fr in frames:
+        link.send(fr)
+    link.port.write(b"\x07\x01garbage\x00")  # a garbled frame on the line
+    got = [f for f, _ in link.recv(timeout=0.5)]
+    while len(got) < 6:
+        more = link.recv(timeout=0.5)
+        assert more, got
+        got += [f for f, _ in more]
+    assert got[:5] == frames
+    with pytest.raises(P.ProtocolError):
+        P.decode(got[5])
+    link.close()
+    with pytest.raises(GralbError, match="unknown transport"):
+        open_transport("tcp://x:1")
+
+
+# ---- the bridge over loopback UDP -----------------------------------------------------------------
+
+class ClippingProbe(RandomSafePolicy):
+    """Random policy that sometimes asks for far more than the robot's limits."""
+
+    def act(self, obs):
+        a = super().act(obs)
+        return a * 5.0 if self.t % 4 == 0 else a
+
+
+def test_bridge_holds_10hz_and_records_everything(tmp_path):
+    port = free_port()
+    sim, _ = start_sim(port, duration=6.0)
+    link = open_transport(f"udp://127.0.0.1:{port}")
+    rec = str(tmp_path / "rec")
+    summary = Bridge(link, ClippingProbe(0), record=rec, condition="carpet").run(duration_s=4.0)
+    link.close()
+    assert summary["reason"] == "completed"
+    assert abs(summary["period_median_s"] - 0.1) < 0.005, summary
+    assert summary["ticks"] >= 38 and summary["rejected"] == 0
+    print(f"compute latency p50 {summary['compute_p50_s']} s, p99 {summary['compute_p99_s']} s, "
+          f"missed deadlines {summary['missed_deadlines']}")
+    ticks = read_jsonl(os.path.join(rec, "ticks.jsonl"))
+    packets = read_jsonl(os.path.join(rec, "packets.jsonl"))
+    assert len(ticks) == summary["ticks"]
+    sent = [p for p in packets if p["dir"] == "tx" and p["type"] == "SETPOINT"]
+    assert len(sent) == summary["setpoints_sent"] == summary["ticks"]
+    lo, hi = SETPOINT_LIMITS
+    assert all(lo <= v <= hi for p in sent for v in p["payload"])
+    assert any(v in (lo, hi) for p in sent for v in p["payload"])  # the 5x actions were clipped
+    assert [p["type"] for p in packets if p["dir"] == "tx"][-3:] == ["STOP"] * 3
+    assert sum(p["status"] == "accepted" for p in packets if p["dir"] == "rx") == summary["received"]["accepted"]
+    with np.load(os.path.join(rec, "episode_00000.npz")) as z:
+        assert z["states"].shape == (summary["ticks"] + 1, 24) and z["setpoints"].shape == (summary["ticks"], 2)
+    moved = np.linalg.norm(sim.true_pose()[:2])
+    assert moved > 0.05  # the setpoints reached the robot
+
+
+class FaultyLink(threading.Thread):
+    """A UDP relay between bridge and robot that damages the robot's STATE stream:
+    drops a fraction, duplicates some, injects garbage and bit flips, and delays a burst."""
+
+    def __init__(self, robot_port, drop=0.2, dup=0.1, garbage=0.1, delay_window=(1.5, 1.75), cut_after=None):
+        super().__init__(daemon=True)
+        self.robot = ("127.0.0.1", robot_port)
+        self.host_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.host_side.bind(("127.0.0.1", 0))
+        self.robot_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.robot_side.bind(("127.0.0.1", 0))
+        self.port = self.host_side.getsockname()[1]
+        self.drop, self.dup, self.garbage, self.delay_window, self.cut_after = drop, dup, garbage, delay_window, cut_after
+        self.rng = np.random.default_rng(1)
+        self.host = None
+        self.running = True
+        self.injected = {"dropped": 0, "duplicated": 0, "garbage": 0, "delayed": 0}
+
+    def run(self):
+        import select
+
+        t0 = time.monotonic()
+        pending = []
+        while self.running:
+            r, _, _ = select.select([self.host_side, self.robot_side], [], [], 0.005)
+            now = time.monotonic() - t0
+            for s in r:
+                data, addr = s.recvfrom(4096)
+                if s is self.host_side:
+                    self.host = addr
+                    self.robot_side.sendto(data, self.robot)
+                    continue
+                if self.host is None or (self.cut_after is not None and now > self.cut_after):
+                    continue
+                u = self.rng.random()
+                if u < self.drop:
+                    self.injected["dropped"] += 1
+                    continue
+                if self.delay_window[0] < now < self.delay_window[1]:
+                    pending.append((time.monotonic() + 0.12, data))
+                    self.injected["delayed"] += 1
+                    continue
+                self.host_side.sendto(data, self.host)
+                if u < self.drop + self.dup:
+                    self.host_side.sendto(data, self.host)  # same seq twice
+                    self.injected["duplicated"] += 1
+                elif u < self.drop + self.dup + self.garbage:
+                    junk = bytearray(data)
+                    junk[int(self.rng.integers(0, len(junk)))] ^= 0xFF
+                    self.host_side.sendto(bytes(junk), self.host)
+                    self.host_side.sendto(bytes(self.rng.integers(0, 256, 37).astype(np.uint8)), self.host)
+                    self.injected["garbage"] += 2
+            for item in [p for p in pending if p[0] <= time.monotonic()]:
+                self.host_side.sendto(item[1], self.host)
+                pending.remove(item)
+
+
+def test_bridge_rejects_damaged_stream_and_keeps_rate(tmp_path):
+    port = free_port()
+    start_sim(port, duration=5.0)
+    proxy = FaultyLink(port)
+    proxy.start()
+    link = open_transport(f"udp://127.0.0.1:{proxy.port}")
+    rec = str(tmp_path / "rec")
+    summary = Bridge(link, RandomSafePolicy(0), record=rec).run(duration_s=3.0)
+    proxy.running = False
+    link.close()
+    got = summary["received"]
+    assert summary["reason"] == "completed" and abs(summary["period_median_s"] - 0.1) < 0.005, summary
+    assert got["duplicate"] >= 1 and got.get("bad_checksum", 0) + got.get("bad_magic", 0) + got.get("bad_length", 0) >= 2
+    assert got.get("stale", 0) >= 1, (got, proxy.injected)
+    rx = [p for p in read_jsonl(os.path.join(rec, "packets.jsonl")) if p["dir"] == "rx"]
+    assert len(rx) == sum(got.values())  # every received frame is in the record, with its verdict
+    assert any("hex" in p for p in rx)  # unparseable frames are kept as raw bytes
+
+
+def test_lost_state_stream_ends_in_safe_stop(tmp_path):
+    port = free_port()
+    start_sim(port, duration=5.0)
+    proxy = FaultyLink(port, drop=0.0, dup=0.0, garbage=0.0, delay_window=(0, 0), cut_after=1.5)
+    proxy.start()
+    link = open_transport(f"udp://127.0.0.1:{proxy.port}")
+    rec = str(tmp_path / "rec")
+    with pytest.raises(RobotStopped, match="no fresh STATE") as e:
+        Bridge(link, RandomSafePolicy(0), BridgeConfig(state_timeout=0.3), record=rec).run(duration_s=4.0)
+    proxy.running = False
+    link.close()
+    summary = json.load(open(os.path.join(rec, "summary.json")))
+    assert summary["reason"].startswith("safe stop") and summary["stop_sent"] == 1
+    assert 10 <= summary["ticks"] <= 20 and e.value.summary == summary
+
+
+def test_killed_robot_process_and_ctrl_c(tmp_path):
+    """The robot as its own process, killed mid-run; then the bridge CLI stopped with SIGINT."""
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    port = free_port()
+    robot = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.sim", "--port", str(port)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        time.sleep(2.0)  # imports
+        link = open_transport(f"udp://127.0.0.1:{port}")
+        rec = str(tmp_path / "killed")
+        threading.Timer(1.5, robot.kill).start()
+        with pytest.raises(RobotStopped, match="no fresh STATE"):
+            Bridge(link, RandomSafePolicy(0), BridgeConfig(connect_timeout=5.0), record=rec).run(duration_s=10.0)
+        link.close()
+        packets = read_jsonl(os.path.join(rec, "packets.jsonl"))
+        assert [p["type"] for p in packets if p["dir"] == "tx"][-3:] == ["STOP"] * 3
+        assert json.load(open(os.path.join(rec, "summary.json")))["ticks"] >= 5
+    finally:
+        robot.kill()
+        robot.wait()
+
+    port = free_port()
+    sim, _ = start_sim(port, duration=20.0)
+    rec = str(tmp_path / "sigint")
+    bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.bridge", "--robot", f"udp://127.0.0.1:{port}",
+                               "--duration", "30", "--record", rec], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while not os.path.exists(os.path.join(rec, "ticks.jsonl")) or len(read_jsonl(os.path.join(rec, "ticks.jsonl"))) < 5:
+        assert time.monotonic() < deadline and bridge.poll() is None, bridge.communicate()[0]
+        time.sleep(0.1)
+    bridge.send_signal(signal.SIGINT)
+    out, _ = bridge.communicate(timeout=30)
+    assert bridge.returncode == 130, out
+    assert "interrupted (Ctrl-C): robot stopped" in out
+    assert "Traceback" not in out
+    time.sleep(0.1)
+    assert not np.any(sim.setpoint), "the robot did not get STOP"
+    summary = json.load(open(os.path.join(rec, "summary.json")))
+    assert summary["reason"].startswith("interrupted") and summary["stop_sent"] == 1
+
+
+# ---- data and training -------------------------------------------------------------------------
+
+def test_dataset_files_round_trip_and_bad_files(tmp_path):
+    folder = str(tmp_path / "ds")
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(61, 24)).astype(np.float32)
+    setpoints = rng.uniform(0, 20, (60, 2)).astype(np.float32)
+    mr.write_episode(folder, 0, states, setpoints, "carpet")
+    obs, act, nxt, info = mr.read_dataset(folder, 20)
+    assert obs.shape == (3, 20, 24) and act.shape == (3, 20, 2) and info["per_condition"] == {"carpet": 60}
+    np.testing.assert_array_equal(nxt[0, :-1], obs[0, 1:])
+    np.testing.assert_allclose(mr.to_setpoint(act[1]), setpoints[20:40], rtol=1e-5, atol=1e-4)
+    with pytest.raises(GralbError, match="want"):
+        mr.write_episode(folder, 1, states[:, :23], setpoints, "carpet")
+    with open(os.path.join(folder, "episode_00001.npz"), "wb") as f:
+        f.write(b"not a zip")
+    with pytest.raises(GralbError, match="corrupt dataset file .*episode_00001"):
+        mr.read_dataset(folder, 20)
+    with pytest.raises(GralbError, match="no millirobot dataset"):
+        mr.read_dataset(str(tmp_path / "missing"), 20)
+
+
+def test_train_from_data_and_control_the_robot(tmp_path):
+    """make train ENV=millirobot's path (collect, train GrBAL from files), then the trained model
+    drives the simulated robot through the bridge at 10 Hz."""
+    from gralb_jax.configs import get_config
+    from gralb_jax.robot.collect import collect_sim
+    from gralb_jax.robot.controller import ModelPolicy
+    from gralb_jax.train import train
+
+    folder = str(tmp_path / "data")
+    collect_sim(folder, minutes=0.5, episode_s=15.0, log=lambda *_: None)
+    cfg = get_config("millirobot", "grbal", "tiny", dataset=folder)
+    workdir = str(tmp_path / "run")
+    _, history, _ = train(cfg, workdir, progress=False)
+    assert len(history) == cfg.num_iterations and np.isfinite(history[-1]["train_loss_post"])
+    policy = ModelPolicy.from_checkpoint(workdir, trajectory="left")
+    port = free_port()
+    start_sim(port, duration=5.0)
+    link = open_transport(f"udp://127.0.0.1:{port}")
+    summary = Bridge(link, policy).run(duration_s=2.5)
+    link.close()
+    assert summary["reason"] == "completed" and abs(summary["period_median_s"] - 0.1) < 0.005, summary
+    print(f"GrBAL control step (tiny): compile {policy.compile_s:.2f} s, per tick p50 {summary['compute_p50_s']} s")
+    assert policy.count == summary["ticks"] - 1  # every transition reached the adaptation history
+
+
+def test_path_tracking_follows_a_figure8_in_order_and_reward_by_hand():
+    path = mr.path_in_world("figure8", 0.0, 0.0, 0.0)
+    half = len(path) // 2
+    full = mr.path_cost(path, path[::3])
+    assert full["cost_cm"] < 0.5 and full["progress"] > 0.99
+    # Going round the first loop twice: the tracker does not jump to the end at the crossing.
+    twice = mr.path_cost(path, np.concatenate([path[:half:3], path[:half:3]]))
+    assert 0.45 < twice["progress"] < 0.6 and twice["cost_cm"] > 10, twice
+    # Reward on the straight path: 3 cm forward on it = +0.03; 2 cm to the side costs 0.02.
+    local = mr.local_path(mr.path_in_world("straight", 0.0, 0.0, 0.0), 0)
+    obs, nxt = np.zeros(24, np.float32), np.zeros(24, np.float32)
+    nxt[0] = 0.03
+    assert abs(float(mr.path_reward(local, obs, None, nxt)) - 0.03) < 1e-6
+    nxt[1] = 0.02
+    assert abs(float(mr.path_reward(local, obs, None, nxt)) - (0.03 - 0.02)) < 1e-6
