@@ -1,7 +1,9 @@
 import os
 
-import jax
+import jax  # noqa: E402
 import pytest
+
+import gralb_jax  # noqa: F401  (sets the XLA CPU flag before jax starts a backend)
 
 # Tests share a persistent compilation cache so reruns skip XLA compilation.
 jax.config.update("jax_compilation_cache_dir", os.environ.get("GRALB_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")))
