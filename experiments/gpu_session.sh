@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device call for everything the GPU is needed for, under a global deadline, most important
 # first; each step's timeout is cut to the time left and every result is copied to $OUT as it lands.
+# Per env (ENVS, default both), in turn:
 #   1. paper presets of GrBAL and MB on hc_disabled and ant_crippled, `ITERS` iterations each,
 #      collection and meta-training timed apart (split_timing)
 #   2. GrBAL, MB and MB+DE evaluated on the test tasks (a, b, c) and (h, i, j)
@@ -15,7 +16,7 @@ left() { echo $(( DEADLINE - ($(date +%s) - START) )); }
 cap() { local l; l=$(left); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }
 python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
-for ENVNAME in hc_disabled ant_crippled; do
+for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
     T=$(cap 200); [ "$T" -le 5 ] && break 2
@@ -24,8 +25,6 @@ for ENVNAME in hc_disabled ant_crippled; do
       --no-progress --no-eval split_timing=true num_iterations=$ITERS 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -6
     cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}_metrics.jsonl" 2>/dev/null
   done
-done
-for ENVNAME in hc_disabled ant_crippled; do
   for SPEC in grbal:grbal mb:mb mb:mbde; do
     SRC=${SPEC%%:*}; AS=${SPEC##*:}
     T=$(cap 120); [ "$T" -le 5 ] && break 2
@@ -38,7 +37,8 @@ done
 T=$(left)
 if [ "$T" -gt 30 ]; then
   echo "== physics bench (timeout $T s)"
-  timeout "$T" python3 -m benchmarks.run --size paper --only physics --out "$OUTDIR/physics_paper.json" 2>&1 \
+  timeout "$T" python3 -m benchmarks.run --size paper --only physics --out "$OUTDIR/physics_paper.json" \
+    --physics-envs "${PHYSICS_ENVS:-hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force}" 2>&1 \
     | grep -v -i "warp\|settotalmass\|compile()" | tail -30
 fi
 echo "total $(( $(date +%s) - START )) s"
