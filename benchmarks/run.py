@@ -1,7 +1,7 @@
 """`make bench`: planner, model-training and physics throughput with ratios against references
 measured in the same run (dense matmul rate, brax's own MJX env, plain MuJoCo on the CPU).
 
-    python -m benchmarks.run [--size small|paper] [--out FILE]
+    python -m benchmarks.run [--size small|paper|tiny] [--out FILE]
 
 `small` (default on CPU) shrinks sample counts and batches so the run takes a minute or two;
 `paper` (default on GPU) uses the paper's test settings: half-cheetah n_A = 2500, H = 15; ant
@@ -120,6 +120,17 @@ def bench_meta_step(batch, hidden, M, K, rows):
 
 
 BRAX_NAMES = {"hc_disabled": "halfcheetah", "ant_crippled": "ant"}
+# Per size: model, planner (n_A, H) per env, batches, meta batch, Alg. 1 preset, physics batches and steps.
+SIZES = {
+    "paper": dict(matmul=8192, hidden=(512, 512, 512), planner={"hc_disabled": (2500, 15), "ant_crippled": (1000, 15)},
+                  plan_batches=(1, 32), meta_batch=500, iteration=("paper", {}), physics_batches=(1, 1024, 8192),
+                  physics_steps=100),
+    "small": dict(matmul=1024, hidden=(128, 128), planner={"hc_disabled": (128, 5), "ant_crippled": (128, 5)},
+                  plan_batches=(1, 4), meta_batch=16, iteration=("small", dict(num_iterations=2, num_envs=4, epochs=2)),
+                  physics_batches=(1, 16), physics_steps=20),
+    "tiny": dict(matmul=256, hidden=(16,), planner={"hc_disabled": (8, 2)}, plan_batches=(1,), meta_batch=2,
+                 iteration=("tiny", {}), physics_batches=(1,), physics_steps=3),
+}
 
 
 def bench_physics(env_name, brax_name, batches, steps, rows):
@@ -234,7 +245,8 @@ def main(argv=None):
     from gralb_jax import runtime
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.run")
-    p.add_argument("--size", choices=["small", "paper"], default=None)
+    p.add_argument("--size", choices=list(SIZES), default=None,
+                   help="paper (default on GPU), small (default on CPU), tiny (checks the code runs)")
     p.add_argument("--out", default=None)
     p.add_argument("--only", default="planner,meta,iteration,physics",
                    help="comma-separated parts to run: planner, meta, iteration, physics")
@@ -244,7 +256,6 @@ def main(argv=None):
     dev = jax.devices()[0]
     on_gpu = dev.platform == "gpu"
     size = args.size or ("paper" if on_gpu else "small")
-    paper = size == "paper"
     rows = []
     import mujoco
 
@@ -253,25 +264,23 @@ def main(argv=None):
               "python": platform.python_version(), "rows": rows, "parts": sorted(set(args.only.split(",")))}
     name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
     out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
-    rate = matmul_rate(8192 if on_gpu else 1024)
+    z = SIZES[size]
+    rate = matmul_rate(8192 if on_gpu else z["matmul"])
     rows.append({"bench": "matmul_floor", "tflops": rate / 1e12})
     parts = set(args.only.split(","))
-    hidden = (512, 512, 512) if paper else (128, 128)
+    hidden = z["hidden"]
     if "planner" in parts:
-        bench_planner("hc_disabled", 2500 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
-        bench_planner("ant_crippled", 1000 if paper else 128, 15 if paper else 5, (1, 32) if paper else (1, 4), hidden, rate, rows)
+        for env_name, (n, h) in z["planner"].items():
+            bench_planner(env_name, n, h, z["plan_batches"], hidden, rate, rows)
     if "meta" in parts:
-        bench_meta_step(500 if paper else 16, hidden, 32, 32, rows)
+        bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)
     if "iteration" in parts:
-        if paper:
-            bench_iteration("hc_disabled", "paper", rows)
-        else:
-            bench_iteration("hc_disabled", "small", rows, num_iterations=2, num_envs=4, epochs=2)
+        preset, overrides = z["iteration"]
+        bench_iteration("hc_disabled", preset, rows, **overrides)
     if "physics" in parts:
-        batches = (1, 1024, 8192) if paper else (1, 16)
         names = [n for n in args.physics_envs.split(",") if n]
         for name in names:
-            bench_physics(name, BRAX_NAMES.get(name), batches, 100 if paper else 20, rows)
+            bench_physics(name, BRAX_NAMES.get(name), z["physics_batches"], z["physics_steps"], rows)
             _write(out, result, rows)  # partial results survive a timeout
     for r in rows:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))

@@ -1,0 +1,23 @@
+"""`make bench` runs: the tiny size exercises every part of the benchmark code (timings are
+reported, never asserted)."""
+
+import json
+
+import numpy as np
+
+from benchmarks import run
+
+
+def test_bench_tiny_runs_every_part(tmp_path):
+    out = tmp_path / "bench.json"
+    run.main(["--size", "tiny", "--physics-envs", "hc_disabled", "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert result["size"] == "tiny" and result["device"] and result["jax"]
+    benches = {r["bench"] for r in result["rows"]}
+    assert {"matmul_floor", "mppi_plan", "grbal_meta_step", "alg1_iteration", "physics", "physics_c_mujoco"} <= benches
+    for r in result["rows"]:
+        for key in ("tflops", "ms_per_step", "steps_per_s", "collect_s", "meta_train_s"):
+            if key in r:
+                assert np.isfinite(r[key]) and r[key] > 0, (r["bench"], key, r[key])
+    phys = next(r for r in result["rows"] if r["bench"] == "physics")
+    assert "ratio_ours_over_brax" in phys or "brax" in phys  # brax's env measured, or why not
