@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# One device call for everything the GPU is needed for, under a global deadline, most important
-# first; each step's timeout is cut to the time left and every result is copied to $OUT as it lands.
+# Every GPU run in one device call, under a global deadline, most important first; each step's
+# timeout is cut to the time left and every result is copied to $OUT as it lands.
 # Per env (ENVS, default both), in turn:
-#   1. paper presets of GrBAL and MB on hc_disabled and ant_crippled, `ITERS` iterations each,
-#      collection and meta-training timed apart (split_timing)
-#   2. GrBAL, MB and MB+DE evaluated on the test tasks (a, b, c) and (h, i, j)
-#   3. physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX vs C MuJoCo
-# Usage: bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
+#   1. paper presets of GrBAL and MB, collection and meta-training timed apart (split_timing):
+#      `ITERS` iterations, or with TIME_BUDGET=S the preset's iterations until S seconds of training
+#   2. GrBAL, MB and MB+DE (the MB checkpoint with the test-time DE step) on the env's test tasks
+# then 3. physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX vs C MuJoCo (PHYSICS_ENVS).
+# Usage (on the GPU machine, wheels carried in .whl):
+#   [ENVS=...] [TIME_BUDGET=S] [PHYSICS_ENVS=a,b] bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-1}
 OUTDIR=${OUT:-runs/gpu}; mkdir -p "$OUTDIR"
@@ -19,10 +20,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ||
 for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
-    T=$(cap 200); [ "$T" -le 5 ] && break 2
-    echo "== train $ENVNAME $ALGO paper, $ITERS iterations (timeout $T s)"
+    T=$(cap $(( ${TIME_BUDGET:-0} + 200 ))); [ "$T" -le 5 ] && break 2
+    echo "== train $ENVNAME $ALGO paper (timeout $T s)"
+    if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(num_iterations=$ITERS); fi
     timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset paper --workdir "$WD" \
-      --no-progress --no-eval split_timing=true num_iterations=$ITERS 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -6
+      --no-progress --no-eval split_timing=true "${LENGTH[@]}" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -6
     cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}_metrics.jsonl" 2>/dev/null
   done
   for SPEC in grbal:grbal mb:mb mb:mbde; do

@@ -89,7 +89,9 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
 
-    if cfg.split_timing and cfg.env not in OFFLINE_ENVS:
+    # Offline envs have no collection to time apart.
+    split = cfg.split_timing and cfg.env not in OFFLINE_ENVS
+    if split:
         collect, c1 = _compile(trainer.collect, state)
         abstract = jax.eval_shape(trainer.collect, state)[0]
         meta_train, c2 = _compile(trainer.meta_train, abstract)
@@ -111,7 +113,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
                     print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
                     break
-            if cfg.split_timing and cfg.env not in OFFLINE_ENVS:
+            if split:
                 state, m1 = collect(state)
                 jax.block_until_ready(state)
                 t1 = time.perf_counter()

@@ -91,9 +91,11 @@ class Bridge:
 
     def _send(self, kind, payload=()):
         self.seq += 1
-        frame = P.encode(kind, self.seq, time.monotonic(), payload)
+        stamp = time.monotonic()
+        frame = P.encode(kind, self.seq, stamp, payload)
         ok = self.link.send(frame)
-        self.rec.packet(time.monotonic(), "tx", frame, "sent" if ok else "send_failed", P.decode(frame))
+        msg = P.Message(kind, self.seq, stamp, np.asarray(payload, np.float32).reshape(-1))
+        self.rec.packet(time.monotonic(), "tx", frame, "sent" if ok else "send_failed", msg)
         return ok
 
     def stop_robot(self):

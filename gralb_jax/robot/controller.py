@@ -91,7 +91,7 @@ class ModelPolicy:
 
     def reset(self, obs):
         """Start a run: empty history, the desired path placed at the robot's current pose."""
-        x, y, yaw = mr.pose_np(obs)
+        x, y, yaw = mr.pose(obs)
         self.path = mr.path_in_world(self.trajectory, float(x), float(y), float(yaw))
         self.hist = {k: np.zeros((self.M, n), np.float32) for k, n in
                      (("obs", mr.OBS_SIZE), ("act", mr.ACTION_SIZE), ("next_obs", mr.OBS_SIZE))}
@@ -105,7 +105,7 @@ class ModelPolicy:
         mask[self.M - n :] = 1.0
         window = Transitions(self.hist["obs"], self.hist["act"], self.hist["next_obs"], mask)
         self.key, k = jax.random.split(self.key)
-        self.index, _ = mr.track(self.path, self.index, mr.pose_np(obs)[:2])
+        self.index, _ = mr.track(self.path, self.index, mr.pose(obs)[:2])
         local = mr.local_path(self.path, self.index)
         action, self.mean = self._step(self.params, self.norm, window, jnp.asarray(obs, jnp.float32),
                                        jnp.asarray(local), self.mean, k)
@@ -132,7 +132,7 @@ class RandomSafePolicy:
         self.t = 0
 
     def act(self, obs) -> np.ndarray:
-        x, y, yaw = mr.pose_np(obs).astype(np.float64)
+        x, y, yaw = mr.pose(obs).astype(np.float64)
         if self.t % self.hold == 0:
             self.current = self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
         self.t += 1

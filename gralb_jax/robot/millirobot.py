@@ -55,13 +55,8 @@ def to_action(setpoint, limits=SETPOINT_LIMITS) -> np.ndarray:
     return np.clip(2.0 * (np.asarray(setpoint, np.float64) - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
 
 
-def pose(obs):
-    """(x, y, yaw) from an observation [..., 24]."""
-    return jnp.stack([obs[..., _X], obs[..., _Y], jnp.arctan2(obs[..., _SIN_YAW], obs[..., _COS_YAW])], -1)
-
-
-def pose_np(obs) -> np.ndarray:
-    """pose() in numpy, for host-side code that must not dispatch to a device."""
+def pose(obs) -> np.ndarray:
+    """(x, y, yaw) from an observation [..., 24]; numpy, so host-side code never dispatches to a device."""
     obs = np.asarray(obs)
     return np.stack([obs[..., _X], obs[..., _Y], np.arctan2(obs[..., _SIN_YAW], obs[..., _COS_YAW])], -1)
 

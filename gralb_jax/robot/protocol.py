@@ -118,7 +118,8 @@ class Filter:
         self.min_offset: float | None = None
         self.counts: dict[str, int] = {"accepted": 0}
 
-    def _reject(self, reason: str):
+    def reject(self, reason: str):
+        """Count a frame rejected for `reason`; returns (None, reason)."""
         self.counts[reason] = self.counts.get(reason, 0) + 1
         return None, reason
 
@@ -127,20 +128,24 @@ class Filter:
         try:
             msg = decode(frame)
         except ProtocolError as e:
-            return self._reject(e.reason)
+            return self.reject(e.reason)
+        return self.check(msg, recv_time)
+
+    def check(self, msg: Message, recv_time: float):
+        """accept() for a frame already decoded."""
         if msg.kind != self.kind:
-            return self._reject("wrong_type")
+            return self.reject("wrong_type")
         if self.last_seq is not None:
             if msg.seq == self.last_seq:
-                return self._reject("duplicate")
+                return self.reject("duplicate")
             if msg.seq < self.last_seq:
-                return self._reject("out_of_order")
+                return self.reject("out_of_order")
         offset = recv_time - msg.stamp
         if self.min_offset is None or offset < self.min_offset:
             self.min_offset = offset
         if offset - self.min_offset > self.max_age:
             self.last_seq = msg.seq  # a late message still advances the stream: older ones stay rejected
-            return self._reject("stale")
+            return self.reject("stale")
         self.last_seq = msg.seq
         self.counts["accepted"] += 1
         return msg, "accepted"

@@ -190,19 +190,22 @@ class MillirobotSim:
             mujoco.mj_step(self.model, d)
             self.run_time += DT
 
+    def _rpy(self) -> np.ndarray:
+        """Roll, pitch, yaw of the body from its freejoint quaternion."""
+        w, x, y, z = self.data.qpos[3:7]
+        return np.array([np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                         np.arcsin(np.clip(2 * (w * y - z * x), -1, 1)),
+                         np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+
     def true_pose(self) -> np.ndarray:
         """(x, y, yaw) of the body, without any estimation bias."""
-        q = self.data.qpos
-        w, x, y, z = q[3:7]
-        return np.array([q[0], q[1], np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+        return np.array([self.data.qpos[0], self.data.qpos[1], self._rpy()[2]])
 
     def state(self) -> np.ndarray:
         """The 24 floats of protocol.STATE_FIELDS, as the robot and motion capture would report them."""
         d, rng, c = self.data, self.rng, self.cond
-        w, x, y, z = d.qpos[3:7]
-        roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-        pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))
-        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) + c.pose_bias[2]
+        roll, pitch, yaw = self._rpy()
+        yaw = yaw + c.pose_bias[2]
         pos = d.qpos[0:3] + np.array([c.pose_bias[0], c.pose_bias[1], 0.0]) + rng.normal(0, 5e-4, 3)
         vel = d.qvel[0:3] + rng.normal(0, 5e-3, 3)
         # freejoint angular velocity is in the body frame
@@ -236,14 +239,15 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
         while duration is None or time.monotonic() - start < duration:
             for frame, t in link.recv():
                 try:
-                    kind = P.decode(frame).kind
-                except P.ProtocolError:
-                    kind = None
-                if kind == P.STOP:
+                    msg = P.decode(frame)
+                except P.ProtocolError as e:
+                    incoming.reject(e.reason)
+                    continue
+                if msg.kind == P.STOP:  # obeyed even when late or out of order: stopping is always safe
                     sim.set_setpoint((0.0, 0.0))
                     last_cmd = t
                     continue
-                msg, _ = incoming.accept(frame, t)
+                msg, _ = incoming.check(msg, t)
                 if msg is not None:
                     sim.set_setpoint(msg.payload)
                     last_cmd = t
