@@ -1,4 +1,4 @@
-# gralb_jax: make install | train | eval | test | bench
+# gralb_jax: make install | train | eval | test | bench | scaling
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -12,7 +12,7 @@ CHECKPOINT ?= $(WORKDIR)
 TASKS ?=
 EPISODES ?=
 
-.PHONY: install train eval test bench lint millirobot
+.PHONY: install train eval test bench scaling lint millirobot
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,10 @@ test:
 
 bench:
 	$(PY) -m benchmarks.run $(ARGS)
+
+# Weak scaling over the visible devices (on the CPU: XLA_FLAGS=--xla_force_host_platform_device_count=N).
+scaling:
+	$(PY) -m benchmarks.scaling $(ARGS)
 
 lint:
 	$(PY) -m ruff check gralb_jax tests benchmarks experiments

@@ -55,3 +55,23 @@ def test_one_and_four_devices_agree():
         if k in ("traces", "num_shards"):
             continue
         assert abs(one[k] - four[k]) <= 1e-4 * max(1.0, abs(one[k])), (k, one[k], four[k])
+
+
+def test_weak_scaling_bench_shards_and_all_reduces(tmp_path):
+    """benchmarks.scaling on 1 and 4 forced devices: the data lands on 4 shards, the meta-training
+    program holds the gradient all-reduce (the 1-device one none), and the compiled programs take
+    the state of a further iteration."""
+    out = tmp_path / "scaling.json"
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-m", "benchmarks.scaling", "--envs", "hc_disabled", "--preset", "tiny",
+                        "--devices", "1,4", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, env=env,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["devices"] for row in rows] == [1, 4]
+    one, four = rows
+    assert four["num_envs"] == 4 * one["num_envs"] and four["batch_size"] == 4 * one["batch_size"]
+    assert one["data_shards"] == 1 and four["data_shards"] == 4
+    assert one["collectives_meta_train"] == {} and four["collectives_meta_train"].get("all-reduce", 0) >= 1
+    for key in ("iteration_s", "iteration2_s", "efficiency_iteration", "speedup_collect"):
+        assert key in four and four[key] > 0, key
