@@ -38,15 +38,15 @@ def timed(fn, *args, repeats=5):
     return compile_s, statistics.median(runs)
 
 
-def matmul_rate(n: int) -> float:
-    """Dense float32 matmul FLOP/s at the default precision: the planner's hardware floor."""
+def matmul_rate(n: int, dtype=jnp.float32) -> float:
+    """Dense matmul FLOP/s of `dtype` at the default precision: the planner's hardware floor."""
     k1, k2 = jax.random.split(jax.random.PRNGKey(0))
-    a, b = jax.random.normal(k1, (n, n)), jax.random.normal(k2, (n, n))
+    a, b = jax.random.normal(k1, (n, n), dtype), jax.random.normal(k2, (n, n), dtype)
     _, s = timed(lambda x, y: x @ y, a, b, repeats=10)
     return 2 * n**3 / s
 
 
-def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True):
+def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32"):
     from gralb_jax import envs, planners
     from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
@@ -54,7 +54,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
 
     env = envs.make(env_name)
     O, A = env.observation_size, env.action_size
-    learner = make_grbal(O, A, hidden, 16, 16, 0.01)
+    learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
     cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon)
@@ -74,9 +74,10 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         c, s = timed(plan_batch, keys, obs, means)
         flops = 2.0 * macs * num_samples * horizon * b
         row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
+               "model_dtype": dtype,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
-        if torch_peer:
+        if torch_peer and dtype == "float32":
             from benchmarks.torch_peer import bench_torch_mppi
 
             peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b)
@@ -251,6 +252,8 @@ def main(argv=None):
     p.add_argument("--only", default="planner,meta,iteration,physics",
                    help="comma-separated parts to run: planner, meta, iteration, physics")
     p.add_argument("--physics-envs", default="hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force")
+    p.add_argument("--planner-dtypes", default=None,
+                   help="model compute dtypes of the planner rows (default: float32,bfloat16 on GPU, float32 on CPU)")
     args = p.parse_args(argv)
     runtime.setup()
     dev = jax.devices()[0]
@@ -265,13 +268,18 @@ def main(argv=None):
     name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
     out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
     z = SIZES[size]
-    rate = matmul_rate(8192 if on_gpu else z["matmul"])
-    rows.append({"bench": "matmul_floor", "tflops": rate / 1e12})
+    dtypes = (args.planner_dtypes or ("float32,bfloat16" if on_gpu else "float32")).split(",")
+    rates = {}
+    for dt in dtypes:
+        rates[dt] = matmul_rate(8192 if on_gpu else z["matmul"], jnp.dtype(dt))
+        rows.append({"bench": "matmul_floor", "dtype": dt, "tflops": rates[dt] / 1e12})
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        for env_name, (n, h) in z["planner"].items():
-            bench_planner(env_name, n, h, z["plan_batches"], hidden, rate, rows)
+        for dt in dtypes:
+            for env_name, (n, h) in z["planner"].items():
+                bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt)
+                _write(out, result, rows)
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)
     if "iteration" in parts:

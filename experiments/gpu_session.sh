@@ -5,9 +5,11 @@
 #   1. paper presets of GrBAL and MB, collection and meta-training timed apart (split_timing):
 #      `ITERS` iterations, or with TIME_BUDGET=S the preset's iterations until S seconds of training
 #   2. GrBAL, MB and MB+DE (the MB checkpoint with the test-time DE step) on the env's test tasks
-# then 3. physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX vs C MuJoCo (PHYSICS_ENVS).
+#   3. the precision study (TF32, bf16) on the GrBAL checkpoint, with returns on tasks PRECISION_TASKS
+# then 4. physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX vs C MuJoCo (PHYSICS_ENVS).
+# BENCH=S first runs `make bench`'s planner, meta-step and iteration parts (paper size) for at most S s.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...] [TIME_BUDGET=S] [PHYSICS_ENVS=a,b] bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
+#   [ENVS=...] [TIME_BUDGET=S] [BENCH=S] [PHYSICS_ENVS=a,b] bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-1}
 OUTDIR=${OUT:-runs/gpu}; mkdir -p "$OUTDIR"
@@ -17,6 +19,11 @@ left() { echo $(( DEADLINE - ($(date +%s) - START) )); }
 cap() { local l; l=$(left); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }
 python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+if [ -n "${BENCH:-}" ]; then
+  echo "== bench planner,meta,iteration (timeout $(cap "$BENCH") s)"
+  timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size paper --only planner,meta,iteration \
+    --out "$OUTDIR/bench_paper.json" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -30
+fi
 for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
@@ -35,6 +42,12 @@ for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
     timeout "$T" python3 -m gralb_jax.eval --checkpoint runs/gpu/${ENVNAME}_${SRC} --algo $AS --episodes $EPISODES \
       --out "$OUTDIR/${ENVNAME}_${AS}_eval.json" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -6
   done
+  T=$(cap 150)
+  if [ "$T" -gt 30 ] && [ -d runs/gpu/${ENVNAME}_grbal/checkpoints ]; then
+    echo "== precision study $ENVNAME grbal (timeout $T s)"
+    timeout "$T" python3 -m benchmarks.precision --checkpoint runs/gpu/${ENVNAME}_grbal --tasks "${PRECISION_TASKS:-b}" --variants "${PRECISION_VARIANTS:-highest,default,bf16,bf16pass,tf32}" \
+      --out "$OUTDIR/${ENVNAME}_precision.json" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -9
+  fi
 done
 T=$(left)
 if [ "$T" -gt 30 ]; then

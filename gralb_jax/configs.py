@@ -67,7 +67,8 @@ class Config:
     dataset: str = ""  # offline envs: folder of the dataset (millirobot: data/millirobot)
     dataset_minutes: float = 0.0  # offline envs: minutes per terrain `make train` collects if the folder is empty
     split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
-    matmul_precision: str = "default"
+    matmul_precision: str = "default"  # jax_default_matmul_precision for float32 matmuls (GPU: TF32 by default)
+    model_dtype: str = "float32"  # compute dtype of the MLP model (bfloat16: bf16 matmuls, float32 weights)
 
     def replace(self, **kw) -> "Config":
         return dataclasses.replace(self, **kw)
@@ -218,6 +219,10 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"unknown rnn_cell {cfg.rnn_cell!r}; choose from ['gru', 'lstm']")
     if cfg.matmul_precision not in ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32"):
         raise GralbError(f"unknown matmul_precision {cfg.matmul_precision!r}")
+    if cfg.model_dtype not in ("float32", "bfloat16"):
+        raise GralbError(f"unknown model_dtype {cfg.model_dtype!r}; choose from ['float32', 'bfloat16']")
+    if cfg.model_dtype != "float32" and cfg.algo == "rebal":
+        raise GralbError("model_dtype=bfloat16 is for the MLP models (grbal, mb, mbde), not rebal")
 
 
 def dumps(cfg: Config) -> str:

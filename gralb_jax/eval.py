@@ -20,7 +20,7 @@ from gralb_jax.errors import GralbError
 
 # Fields that change only the test-time procedure (planner, adaptation window and step), not the model.
 EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_noise_std", "mppi_iterations",
-               "M", "K", "inner_lr", "eval_episodes", "eval_episode_length"}
+               "M", "K", "inner_lr", "eval_episodes", "eval_episode_length", "matmul_precision", "model_dtype"}
 
 
 def resolve_tasks(env, spec: str, episode_length: int) -> list[str]:
@@ -124,13 +124,16 @@ def main(argv=None):
     if bad:
         raise GralbError(f"eval cannot override {bad}: only test-time fields {sorted(EVAL_FIELDS)}")
     cfg = apply_overrides(cfg, overrides)
+    if cfg.matmul_precision != "default":  # the trained (or overridden) precision, before anything is traced
+        jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
     if args.algo and args.algo != cfg.algo:
         # MB and MB+DE share training; they differ only in the test-time update.
         if {args.algo, cfg.algo} != {"mb", "mbde"}:
             raise GralbError(f"--algo {args.algo} cannot evaluate a {cfg.algo} checkpoint (only mb <-> mbde)")
+        cfg = cfg.replace(algo=args.algo)
+    if args.algo or "model_dtype" in overrides:
         from gralb_jax.update_rules import make_learner
 
-        cfg = cfg.replace(algo=args.algo)
         learner = make_learner(cfg, env.observation_size, env.action_size)
     T = args.episode_length or cfg.eval_episode_length or cfg.episode_length
     if T < cfg.M + cfg.K + 1:

@@ -79,9 +79,10 @@ def gradient_step(loss_fn, theta, step_sizes, norm, tr, first_order: bool):
     return jax.tree.map(lambda p, g, s: p - s * g, theta, grads, step_sizes)
 
 
-def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True) -> Learner:
-    """GrBAL: MAML-style one-step adaptation with learned step sizes psi."""
-    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes)
+def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True,
+               dtype=jnp.float32) -> Learner:
+    """GrBAL: MAML-style one-step adaptation with learned step sizes psi (dtype: the model's compute dtype)."""
+    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
     loss, predict = _mlp_fns(model)
 
     def init(key):
@@ -109,12 +110,12 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
     return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
 
 
-def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0) -> Learner:
+def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=jnp.float32) -> Learner:
     """MB (no adaptation) or, with dynamic_eval, MB+DE: same training, a fixed-size test-time step.
 
     Training samples single transitions (a window of 1), so `batch_size` counts transitions.
     """
-    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes)
+    model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
     loss, predict = _mlp_fns(model)
 
     def init(key):
@@ -185,14 +186,17 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
 
 def make_learner(cfg, obs_size: int, action_size: int) -> Learner:
     """The learner selected by cfg.algo (grbal, rebal, mb, mbde)."""
+    dtype = jnp.dtype(cfg.model_dtype)
     if cfg.algo == "grbal":
-        return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order, cfg.learn_psi)
+        return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
+                          cfg.learn_psi, dtype)
     if cfg.algo == "rebal":
         return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K)
     if cfg.algo == "mb":
-        return make_mb(obs_size, action_size, cfg.hidden_sizes)
+        return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype)
     if cfg.algo == "mbde":
-        return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr)
+        return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
+                       dtype=dtype)
     from gralb_jax.errors import GralbError, did_you_mean
 
     raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")

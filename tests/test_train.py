@@ -152,3 +152,16 @@ def test_every_env_algo_preset_has_a_valid_config():
     assert (paper.M, paper.K, paper.batch_size, paper.test_num_samples) == (32, 32, 500, 2500)  # Table 3
     arm = get_config("arm_force", "mb", "paper")
     assert (arm.batch_size, arm.epochs) == (10000, 70)  # Table 5
+
+
+def test_precision_study_on_a_checkpoint(trained):
+    """benchmarks.precision on a trained checkpoint: the reference deviates from itself by 0, the
+    bf16 model by a small non-zero amount, and its losses stay close to float32's."""
+    from benchmarks import precision
+
+    _, workdir, _, _ = trained
+    res = precision.study(workdir, ["highest", "bf16"], windows=64, tasks="a", episodes=1)
+    ref, bf = res["rows"]
+    assert ref["pred_dev_max"] == 0.0 and 0 < bf["pred_dev_mean"] < 0.05
+    assert abs(bf["loss_post"] - ref["loss_post"]) < 0.05 * ref["loss_post"] + 1e-3
+    assert set(bf["returns"]) == {"a"} and np.isfinite(bf["returns"]["a"])

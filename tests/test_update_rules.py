@@ -152,3 +152,36 @@ def test_make_learner_unknown_algo():
     cfg = get_config("hc_disabled", "grbal", "tiny").replace(algo="grbl")
     with pytest.raises(GralbError, match="unknown algorithm 'grbl'.*did you mean 'grbal'"):
         ur.make_learner(cfg, O, A)
+
+
+def test_bfloat16_model_is_float32_within_bf16_rounding():
+    """model_dtype=bfloat16 computes the same network in bf16: float32 weights and output, predictions
+    off by about bf16's 8-bit mantissa (2^-8 relative), and adaptation still a float32 step."""
+    O2, A2 = 20, 6
+    f32 = ur.make_grbal(O2, A2, (64, 64), M=4, K=4, inner_lr=0.01)
+    bf16 = ur.make_grbal(O2, A2, (64, 64), M=4, K=4, inner_lr=0.01, dtype=jnp.bfloat16)
+    params = f32.init(jax.random.PRNGKey(0))
+    chex.assert_trees_all_equal_shapes_and_dtypes(params, bf16.init(jax.random.PRNGKey(0)))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(1))
+    obs, act = jax.random.normal(k1, (256, O2)), jax.random.uniform(k2, (256, A2), minval=-1, maxval=1)
+    norm = Normalizer.identity(O2, A2)
+    p32 = f32.predict(params["theta"], norm, (), obs, act)[0]
+    p16 = bf16.predict(params["theta"], norm, (), obs, act)[0]
+    assert p16.dtype == jnp.float32
+    d32, d16 = np.asarray(p32 - obs), np.asarray(p16 - obs)
+    rel = np.abs(d16 - d32).max() / np.abs(d32).max()
+    assert 0 < rel < 0.05, rel
+    win = Transitions(obs[:8], act[:8], obs[:8] + 0.1, jnp.ones((8,)))
+    adapted = bf16.adapt(params, norm, win)
+    chex.assert_trees_all_equal_dtypes(adapted.theta, params["theta"])
+    chex.assert_tree_all_finite(adapted.theta)
+
+
+def test_model_dtype_config_is_checked():
+    from gralb_jax.errors import GralbError
+
+    assert get_config("hc_disabled", "grbal", "tiny", model_dtype="bfloat16").model_dtype == "bfloat16"
+    with pytest.raises(GralbError, match="unknown model_dtype 'float16'"):
+        get_config("hc_disabled", "grbal", "tiny", model_dtype="float16")
+    with pytest.raises(GralbError, match="not rebal"):
+        get_config("hc_disabled", "rebal", "tiny", model_dtype="bfloat16")

@@ -6,7 +6,7 @@ mean squared error on normalised state differences.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -17,13 +17,14 @@ class MLPDynamics(nn.Module):
 
     obs_size: int
     hidden_sizes: Sequence[int] = (512, 512, 512)
+    dtype: Any = jnp.float32  # compute dtype of the layers; weights stay float32, output is float32
 
     @nn.compact
     def __call__(self, x):
         init = nn.initializers.xavier_uniform()
         for h in self.hidden_sizes:
-            x = nn.relu(nn.Dense(h, kernel_init=init)(x))
-        return nn.Dense(self.obs_size, kernel_init=init)(x)
+            x = nn.relu(nn.Dense(h, kernel_init=init, dtype=self.dtype)(x))
+        return nn.Dense(self.obs_size, kernel_init=init, dtype=self.dtype)(x).astype(jnp.float32)
 
 
 class RecurrentDynamics(nn.Module):
@@ -54,8 +55,8 @@ class RecurrentDynamics(nn.Module):
         return z if self.cell == "gru" else (z, z)
 
 
-def init_mlp(key, obs_size: int, action_size: int, hidden_sizes):
-    model = MLPDynamics(obs_size=obs_size, hidden_sizes=tuple(hidden_sizes))
+def init_mlp(key, obs_size: int, action_size: int, hidden_sizes, dtype=jnp.float32):
+    model = MLPDynamics(obs_size=obs_size, hidden_sizes=tuple(hidden_sizes), dtype=dtype)
     params = model.init(key, jnp.zeros((obs_size + action_size,)))["params"]
     return model, params
 
