@@ -80,7 +80,7 @@ def gradient_step(loss_fn, theta, step_sizes, norm, tr, first_order: bool):
 
 
 def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True,
-               dtype=jnp.float32) -> Learner:
+               dtype=None) -> Learner:
     """GrBAL: MAML-style one-step adaptation with learned step sizes psi (dtype: the model's compute dtype)."""
     model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
     loss, predict = _mlp_fns(model)
@@ -110,7 +110,7 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
     return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
 
 
-def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=jnp.float32) -> Learner:
+def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:
     """MB (no adaptation) or, with dynamic_eval, MB+DE: same training, a fixed-size test-time step.
 
     Training samples single transitions (a window of 1), so `batch_size` counts transitions.
@@ -186,7 +186,7 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
 
 def make_learner(cfg, obs_size: int, action_size: int) -> Learner:
     """The learner selected by cfg.algo (grbal, rebal, mb, mbde)."""
-    dtype = jnp.dtype(cfg.model_dtype)
+    dtype = None if cfg.model_dtype == "float32" else jnp.dtype(cfg.model_dtype)  # None: the inputs' dtype
     if cfg.algo == "grbal":
         return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
                           cfg.learn_psi, dtype)

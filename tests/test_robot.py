@@ -33,10 +33,10 @@ def free_port() -> int:
     return port
 
 
-def start_sim(port, duration, condition="carpet"):
+def start_sim(port, duration, condition="carpet", stop=None):
     sim = MillirobotSim(condition)
     th = threading.Thread(target=serve, args=(sim, f"udp://127.0.0.1:{port}"),
-                          kwargs=dict(duration=duration, log=lambda *_: None), daemon=True)
+                          kwargs=dict(duration=duration, log=lambda *_: None, stop=stop), daemon=True)
     th.start()
     time.sleep(0.2)
     return sim, th
@@ -264,7 +264,9 @@ def test_killed_robot_process_and_ctrl_c(tmp_path):
         robot.wait()
 
     port = free_port()
-    sim, _ = start_sim(port, duration=20.0)
+    stop = threading.Event()
+    sim, _ = start_sim(port, duration=90.0, stop=stop)  # outlives the wait: the bridge must end by SIGINT
+    t0 = time.monotonic()
     rec = str(tmp_path / "sigint")
     bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.bridge", "--robot", f"udp://127.0.0.1:{port}",
                                "--duration", "30", "--record", rec], env=env, stdout=subprocess.PIPE,
@@ -275,10 +277,11 @@ def test_killed_robot_process_and_ctrl_c(tmp_path):
         time.sleep(0.1)
     bridge.send_signal(signal.SIGINT)
     out, _ = bridge.communicate(timeout=30)
-    assert bridge.returncode == 130, out
+    assert bridge.returncode == 130, f"after {time.monotonic() - t0:.1f} s: {out}"
     assert "interrupted (Ctrl-C): robot stopped" in out
     assert "Traceback" not in out
     time.sleep(0.1)
+    stop.set()
     assert not np.any(sim.setpoint), "the robot did not get STOP"
     summary = json.load(open(os.path.join(rec, "summary.json")))
     assert summary["reason"].startswith("interrupted") and summary["stop_sent"] == 1

@@ -17,14 +17,15 @@ class MLPDynamics(nn.Module):
 
     obs_size: int
     hidden_sizes: Sequence[int] = (512, 512, 512)
-    dtype: Any = jnp.float32  # compute dtype of the layers; weights stay float32, output is float32
+    dtype: Any = None  # compute dtype of the layers (None: that of inputs and weights); output keeps x's dtype
 
     @nn.compact
     def __call__(self, x):
         init = nn.initializers.xavier_uniform()
+        out_dtype = x.dtype
         for h in self.hidden_sizes:
             x = nn.relu(nn.Dense(h, kernel_init=init, dtype=self.dtype)(x))
-        return nn.Dense(self.obs_size, kernel_init=init, dtype=self.dtype)(x).astype(jnp.float32)
+        return nn.Dense(self.obs_size, kernel_init=init, dtype=self.dtype)(x).astype(out_dtype)
 
 
 class RecurrentDynamics(nn.Module):
@@ -55,7 +56,7 @@ class RecurrentDynamics(nn.Module):
         return z if self.cell == "gru" else (z, z)
 
 
-def init_mlp(key, obs_size: int, action_size: int, hidden_sizes, dtype=jnp.float32):
+def init_mlp(key, obs_size: int, action_size: int, hidden_sizes, dtype=None):
     model = MLPDynamics(obs_size=obs_size, hidden_sizes=tuple(hidden_sizes), dtype=dtype)
     params = model.init(key, jnp.zeros((obs_size + action_size,)))["params"]
     return model, params

@@ -224,8 +224,11 @@ class MillirobotSim:
 
 
 def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1.0, duration: float | None = None,
-          log=print):
-    """Run `sim` as a robot on `url` (listening): stream STATE, obey SETPOINT/STOP, watchdog stop."""
+          log=print, stop=None):
+    """Run `sim` as a robot on `url` (listening): stream STATE, obey SETPOINT/STOP, watchdog stop.
+
+    Runs for `duration` seconds (None: until interrupted) or until `stop` (a threading.Event) is set.
+    """
     from gralb_jax.robot import protocol as P
     from gralb_jax.robot.transport import open_transport
 
@@ -236,7 +239,7 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
     start = next_t = time.monotonic()
     log(f"millirobot sim ({sim.name}) listening on {link.address[0]}:{link.address[1]}, speed x{speed}")
     try:
-        while duration is None or time.monotonic() - start < duration:
+        while (duration is None or time.monotonic() - start < duration) and not (stop and stop.is_set()):
             for frame, t in link.recv():
                 try:
                     msg = P.decode(frame)
