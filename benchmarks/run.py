@@ -46,7 +46,8 @@ def matmul_rate(n: int, dtype=jnp.float32) -> float:
     return 2 * n**3 / s
 
 
-def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32"):
+def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
+                  unroll=1):
     from gralb_jax import envs, planners
     from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
@@ -57,7 +58,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
     learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll)
     macs = count_macs(hidden, O, A)
 
     def plan_batch(keys, obs, means):
@@ -74,10 +75,10 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         c, s = timed(plan_batch, keys, obs, means)
         flops = 2.0 * macs * num_samples * horizon * b
         row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
-               "model_dtype": dtype,
+               "model_dtype": dtype, "unroll": unroll,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
-        if torch_peer and dtype == "float32":
+        if torch_peer:
             from benchmarks.torch_peer import bench_torch_mppi
 
             peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b)
@@ -252,8 +253,9 @@ def main(argv=None):
     p.add_argument("--only", default="planner,meta,iteration,physics",
                    help="comma-separated parts to run: planner, meta, iteration, physics")
     p.add_argument("--physics-envs", default="hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force")
-    p.add_argument("--planner-dtypes", default=None,
-                   help="model compute dtypes of the planner rows (default: float32,bfloat16 on GPU, float32 on CPU)")
+    p.add_argument("--planner-variants", default=None,
+                   help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
+                        "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
     args = p.parse_args(argv)
     runtime.setup()
     dev = jax.devices()[0]
@@ -268,17 +270,21 @@ def main(argv=None):
     name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
     out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
     z = SIZES[size]
-    dtypes = (args.planner_dtypes or ("float32,bfloat16" if on_gpu else "float32")).split(",")
+    default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full" if on_gpu else "")
+    variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
+    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
+        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
     rates = {}
-    for dt in dtypes:
+    for dt in dict.fromkeys(v[0] for v in variants):
         rates[dt] = matmul_rate(8192 if on_gpu else z["matmul"], jnp.dtype(dt))
         rows.append({"bench": "matmul_floor", "dtype": dt, "tflops": rates[dt] / 1e12})
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        for dt in dtypes:
+        for i, (dt, un) in enumerate(variants):
             for env_name, (n, h) in z["planner"].items():
-                bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt)
+                bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
+                              unroll=h if un == "full" else int(un), torch_peer=i == 0)
                 _write(out, result, rows)
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)

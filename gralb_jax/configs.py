@@ -59,6 +59,7 @@ class Config:
     mppi_temperature: float = 1.0
     mppi_noise_std: float = 0.5
     mppi_iterations: int = 1
+    planner_unroll: int = 1  # unroll of the planner's horizon scan (>= H: no loop; see benchmarks/NOTES.md)
     # evaluation at the end of training
     eval_tasks: str = ""  # comma-separated letters; empty = all test tasks of the env
     eval_episodes: int = 1

@@ -55,6 +55,7 @@ def planner_config(cfg, test: bool) -> planners.PlannerConfig:
         temperature=cfg.mppi_temperature,
         noise_std=cfg.mppi_noise_std,
         num_iterations=cfg.mppi_iterations,
+        unroll=cfg.planner_unroll,
     )
 
 

@@ -26,13 +26,14 @@ class PlannerConfig:
     temperature: float = 1.0  # MPPI lambda, in units of return
     noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
     num_iterations: int = 1  # MPPI refinement iterations per control step
+    unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
 
     def __post_init__(self):
         if self.kind not in PLANNERS:
             raise GralbError(f"unknown planner {self.kind!r}; choose from {list(PLANNERS)}")
 
 
-def rollout_returns(step_fn, reward_fn, obs0, carry0, actions):
+def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
     """Sum of predicted rewards of each action sequence; actions [N, H, A] -> returns [N]."""
 
     def one(seq):
@@ -41,7 +42,7 @@ def rollout_returns(step_fn, reward_fn, obs0, carry0, actions):
             nxt, carry = step_fn(carry, obs, a)
             return (nxt, carry), reward_fn(obs, a, nxt)
 
-        _, rewards = jax.lax.scan(body, (obs0, carry0), seq)
+        _, rewards = jax.lax.scan(body, (obs0, carry0), seq, unroll=unroll)
         return jnp.sum(rewards)
 
     return jax.vmap(one)(actions)
@@ -57,7 +58,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
     H, A = mean.shape
     if cfg.kind == "rs":
         acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
-        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts)
+        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll)
         best = jnp.argmax(ret)
         return acts[best, 0], mean, ret[best]
 
@@ -65,7 +66,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
         eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
-        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts)
+        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll)
         w = jax.nn.softmax((ret - jnp.max(ret)) / cfg.temperature)
         return jnp.einsum("n,nha->ha", w, acts), jnp.max(ret)
 

@@ -4,6 +4,7 @@ problem, random shooting against brute force over its own candidates."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from gralb_jax import planners
 
@@ -38,9 +39,10 @@ def lq_optimum(x0, horizon):
     return u.reshape(horizon, m)
 
 
-def test_rollout_returns_equals_python_loop():
+@pytest.mark.parametrize("unroll", [1, 4, H])
+def test_rollout_returns_equals_python_loop(unroll):
     acts = jax.random.uniform(jax.random.PRNGKey(0), (5, H, 1), minval=-1, maxval=1)
-    got = planners.rollout_returns(lq_step, lq_reward, X0, (), acts)
+    got = planners.rollout_returns(lq_step, lq_reward, X0, (), acts, unroll=unroll)
     for i in range(5):
         x, total = X0, 0.0
         for t in range(H):
