@@ -243,7 +243,7 @@ def test_lost_state_stream_ends_in_safe_stop(tmp_path):
 
 
 def test_killed_robot_process_and_ctrl_c(tmp_path):
-    """The robot as its own process, killed mid-run; then the bridge CLI stopped with SIGINT."""
+    """The robot as its own process, killed mid-run; then the bridge CLI stopped by SIGINT or SIGTERM."""
     env = {**os.environ, "PYTHONPATH": ROOT}
     port = free_port()
     robot = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.sim", "--port", str(port)], env=env,
@@ -263,22 +263,39 @@ def test_killed_robot_process_and_ctrl_c(tmp_path):
         robot.kill()
         robot.wait()
 
+    # SIGINT, also when the bridge was started with SIGINT ignored (as `cmd &` in a script does), and SIGTERM.
+    for sig, ignore_int, label in ((signal.SIGINT, False, "Ctrl-C"), (signal.SIGINT, True, "Ctrl-C"),
+                                   (signal.SIGTERM, False, "SIGTERM")):
+        _bridge_stopped_by_signal(tmp_path / f"{label}_{ignore_int}", env, sig, ignore_int, label)
+
+
+def _bridge_stopped_by_signal(rec, env, sig, ignore_int, label):
     port = free_port()
     stop = threading.Event()
-    sim, _ = start_sim(port, duration=90.0, stop=stop)  # outlives the wait: the bridge must end by SIGINT
+    sim, _ = start_sim(port, duration=90.0, stop=stop)  # outlives the wait: the bridge must end by the signal
     t0 = time.monotonic()
-    rec = str(tmp_path / "sigint")
-    bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.bridge", "--robot", f"udp://127.0.0.1:{port}",
-                               "--duration", "30", "--record", rec], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 60
-    while not os.path.exists(os.path.join(rec, "ticks.jsonl")) or len(read_jsonl(os.path.join(rec, "ticks.jsonl"))) < 5:
-        assert time.monotonic() < deadline and bridge.poll() is None, bridge.communicate()[0]
-        time.sleep(0.1)
-    bridge.send_signal(signal.SIGINT)
-    out, _ = bridge.communicate(timeout=30)
-    assert bridge.returncode == 130, f"after {time.monotonic() - t0:.1f} s: {out}"
-    assert "interrupted (Ctrl-C): robot stopped" in out
+    rec = str(rec)
+    # An ignored SIGINT is inherited across exec, as a shell's `cmd &` passes it on.
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN if ignore_int else signal.default_int_handler)
+    try:
+        bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.bridge", "--robot",
+                                   f"udp://127.0.0.1:{port}", "--duration", "30", "--record", rec], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    try:
+        deadline = time.monotonic() + 60
+        while not os.path.exists(os.path.join(rec, "ticks.jsonl")) or len(read_jsonl(os.path.join(rec, "ticks.jsonl"))) < 5:
+            assert time.monotonic() < deadline and bridge.poll() is None, bridge.communicate()[0]
+            time.sleep(0.1)
+        waited = time.monotonic() - t0
+        bridge.send_signal(sig)
+        out, _ = bridge.communicate(timeout=30)
+    finally:
+        if bridge.poll() is None:
+            bridge.kill()
+    assert bridge.returncode == 130, f"{label} after {waited:.1f} s, exit after {time.monotonic() - t0:.1f} s: {out}"
+    assert f"interrupted ({label}): robot stopped" in out
     assert "Traceback" not in out
     time.sleep(0.1)
     stop.set()

@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import time
 
 import numpy as np
@@ -168,8 +169,8 @@ class Bridge:
                 next_t += period
                 if time.monotonic() > next_t:  # overran a whole period: skip ahead, keep the phase
                     next_t += period * np.ceil((time.monotonic() - next_t) / period)
-        except KeyboardInterrupt:
-            reason = "interrupted (Ctrl-C): robot stopped"
+        except KeyboardInterrupt as e:
+            reason = f"interrupted ({e.args[0] if e.args else 'Ctrl-C'}): robot stopped"
         except RobotStopped as e:
             reason, error = f"safe stop: {e}", e
         finally:
@@ -214,6 +215,21 @@ class Bridge:
         return summary
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
+
+
+def _stop_on_signals() -> None:
+    """SIGINT and SIGTERM end the run through the Ctrl-C path (STOP sent, record closed, exit 130).
+
+    SIGINT is set explicitly: a process started in the background by a non-interactive shell
+    (`cmd &`, nohup, many launchers) inherits SIGINT as ignored, and a robot bridge that cannot be
+    interrupted is not safe.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupt)
+
+
 def main(argv=None):
     from gralb_jax import runtime
     from gralb_jax.robot.controller import ModelPolicy, RandomSafePolicy
@@ -231,6 +247,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     runtime.setup()
+    _stop_on_signals()
     if args.checkpoint:
         policy = ModelPolicy.from_checkpoint(args.checkpoint, args.trajectory, args.algo, args.seed)
         print(f"compiled the control step in {policy.compile_s:.1f} s")
