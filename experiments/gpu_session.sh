@@ -8,6 +8,7 @@
 #   3. the precision study (TF32, bf16) on the GrBAL checkpoint, with returns on tasks PRECISION_TASKS
 # then 4. physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX vs C MuJoCo (PHYSICS_ENVS).
 # BENCH=S first runs `make bench`'s planner, meta-step and iteration parts (paper size) for at most S s.
+# PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
 #   [ENVS=...] [TIME_BUDGET=S] [BENCH=S] [PHYSICS_ENVS=a,b] bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
@@ -21,16 +22,16 @@ python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'ja
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 if [ -n "${BENCH:-}" ]; then
   echo "== bench planner,meta,iteration (timeout $(cap "$BENCH") s)"
-  timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size paper --only planner,meta,iteration \
+  timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size "${SIZE:-paper}" --only planner,meta,iteration \
     --out "$OUTDIR/bench_paper.json" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -30
 fi
 for ENVNAME in ${ENVS:-hc_disabled ant_crippled}; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
     T=$(cap $(( ${TIME_BUDGET:-0} + 200 ))); [ "$T" -le 5 ] && break 2
-    echo "== train $ENVNAME $ALGO paper (timeout $T s)"
+    echo "== train $ENVNAME $ALGO ${PRESET:-paper} (timeout $T s)"
     if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(num_iterations=$ITERS); fi
-    timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset paper --workdir "$WD" \
+    timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset "${PRESET:-paper}" --workdir "$WD" \
       --no-progress --no-eval split_timing=true "${LENGTH[@]}" 2>&1 | grep -v -i "warp\|settotalmass\|compile()" | tail -6
     cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}_metrics.jsonl" 2>/dev/null
   done
@@ -52,7 +53,7 @@ done
 T=$(left)
 if [ "$T" -gt 30 ]; then
   echo "== physics bench (timeout $T s)"
-  timeout "$T" python3 -m benchmarks.run --size paper --only physics --out "$OUTDIR/physics_paper.json" \
+  timeout "$T" python3 -m benchmarks.run --size "${SIZE:-paper}" --only physics --out "$OUTDIR/physics_paper.json" \
     --physics-envs "${PHYSICS_ENVS:-hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force}" 2>&1 \
     | grep -v -i "warp\|settotalmass\|compile()" | tail -30
 fi
