@@ -41,11 +41,22 @@ def read_meta(workdir: str, step: int | None = None) -> tuple[int, dict]:
     return step, meta
 
 
+def _target(leaf):
+    """Shape, dtype and placement to restore a leaf to: the leaf's own sharding where it has one (the
+    current mesh), else the default device, never the saved one, so a state saved on N devices
+    restores on any number (train on several GPUs, evaluate on one)."""
+    sharding = getattr(leaf, "sharding", None)
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
+
+
 def restore(workdir: str, abstract_state, step: int | None = None):
-    """Restore the state saved at `step` (latest if None) into the structure of `abstract_state`."""
+    """Restore the state saved at `step` (latest if None) into the structure of `abstract_state`
+    (arrays or ShapeDtypeStructs), placed as those leaves are."""
     step, meta = read_meta(workdir, step)
     mngr = manager(workdir)
-    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+    target = jax.tree.map(_target, abstract_state)
     try:
         out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
     except Exception as e:

@@ -61,6 +61,26 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim: bool = False):
     return env, learner, OfflineTrainer(cfg, env, learner, (obs, act, nxt))
 
 
+def _restore_extended(workdir, step, saved: Config, trainer, state, collect_sim):
+    """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
+    started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
+    target = state
+    grow = saved.num_iterations != trainer.cfg.num_iterations and saved.env not in OFFLINE_ENVS
+    if grow:
+        _, _, old = build(saved, collect_sim=collect_sim)
+        old_shapes = jax.eval_shape(old.init, jax.random.PRNGKey(0))
+        target = jax.tree.map(lambda a, cur: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=cur.sharding),
+                              old_shapes, state)
+    start, restored, _ = ckpt.restore(workdir, target, step)
+    if grow:
+        new, got = state.data, restored.data
+        n = got.capacity
+        data = new.replace(obs=new.obs.at[:n].set(got.obs), act=new.act.at[:n].set(got.act),
+                           next_obs=new.next_obs.at[:n].set(got.next_obs), num_paths=got.num_paths)
+        restored = restored.replace(data=data)
+    return start, restored
+
+
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
           time_budget_s: float | None = None, collect_sim: bool = False):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, (env, learner)).
@@ -78,14 +98,18 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     state = trainer.init(jax.random.PRNGKey(cfg.seed))
     start = 0
     if resume:
-        start, restored, meta = ckpt.restore(workdir, state)
-        saved = Config.from_dict(meta["config"])
+        step, meta = ckpt.read_meta(workdir)
+        try:
+            saved = Config.from_dict(meta["config"])
+        except (TypeError, GralbError) as e:
+            raise GralbError(f"corrupt checkpoint {workdir}: bad config ({e})") from None
         if saved.replace(num_iterations=cfg.num_iterations) != cfg:
             diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
             raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
-        if cfg.num_iterations != saved.num_iterations:
-            raise GralbError("--resume cannot change num_iterations (the dataset capacity depends on it)")
-        state = restored
+        if cfg.num_iterations < step:
+            raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
+                             f"already run {step} iterations")
+        start, state = _restore_extended(workdir, step, saved, trainer, state, collect_sim)
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
 

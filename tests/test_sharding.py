@@ -75,3 +75,30 @@ def test_weak_scaling_bench_shards_and_all_reduces(tmp_path):
     assert one["collectives_meta_train"] == {} and four["collectives_meta_train"].get("all-reduce", 0) >= 1
     for key in ("iteration_s", "iteration2_s", "efficiency_iteration", "speedup_collect"):
         assert key in four and four[key] > 0, key
+
+
+def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
+    """Train on 4 CPU devices (GRALB_JAX_CPU_DEVICES=4), then load and evaluate the checkpoint in this
+    1-device process: the same parameters come back, placed on this process's device."""
+    wd = str(tmp_path / "four")
+    env = dict(os.environ, PYTHONPATH=ROOT, GRALB_JAX_CPU_DEVICES="4", JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    code = ("import sys, json, jax, numpy as np; from gralb_jax.configs import get_config; from gralb_jax.train import train; "
+            "assert len(jax.devices()) == 4; "
+            "cfg = get_config('hc_disabled', 'grbal', 'tiny', num_envs=4, batch_size=8); "
+            "s, _, _ = train(cfg, sys.argv[1], progress=False); "
+            "print('RESULT ' + json.dumps([float(np.asarray(x).sum()) for x in jax.tree.leaves(s.params)]))")
+    r = subprocess.run([sys.executable, "-c", code, wd], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    sums = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][len("RESULT "):])
+    import jax
+    import numpy as np
+
+    from gralb_jax import eval as eval_lib
+
+    cfg, env_, learner, state = eval_lib.load(wd)
+    leaves = jax.tree.leaves(state.params)
+    assert len(jax.devices()) == 1 and all(len(x.sharding.device_set) == 1 for x in leaves)
+    np.testing.assert_allclose([float(np.asarray(x).sum()) for x in leaves], sums, rtol=1e-6)
+    res = eval_lib.evaluate(cfg, env_, learner, state.params, state.norm, ["a"], 1, jax.random.PRNGKey(0))
+    assert np.isfinite(res["a"]["return_mean"])

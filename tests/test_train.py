@@ -90,6 +90,28 @@ def test_resume_after_stop_equals_uninterrupted(trained, tmp_path):
                  resumed.params, state.params)
 
 
+def test_resume_with_more_iterations_grows_the_dataset(trained, tmp_path):
+    """A finished 2-iteration run resumed with num_iterations=3 continues as a 3-iteration run from the
+    start would: the dataset is grown to the new capacity with the stored paths kept."""
+    cfg, workdir_2, _, _ = trained
+    import shutil
+
+    workdir = str(tmp_path / "extended")
+    shutil.copytree(workdir_2, workdir)
+    cfg3 = cfg.replace(num_iterations=3)
+    extended, history, _ = train(cfg3, workdir, resume=True, progress=False)
+    assert [h["iteration"] for h in history] == [2]
+    straight, _, _ = train(cfg3, str(tmp_path / "straight"), progress=False)
+    assert extended.data.capacity == straight.data.capacity == 3 * cfg.num_envs
+    assert int(extended.data.num_paths) == int(straight.data.num_paths) == 3 * cfg.num_envs
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5),
+                 extended.params, straight.params)
+    # Two compiled programs (capacity 2 x and 3 x num_envs): physics rollouts agree to float noise.
+    np.testing.assert_allclose(np.asarray(extended.data.obs), np.asarray(straight.data.obs), rtol=1e-3, atol=2e-4)
+    with pytest.raises(GralbError, match="already run 3 iterations"):
+        train(cfg, workdir, resume=True, progress=False)
+
+
 def _cli(*args):
     env = dict(os.environ, PYTHONPATH=ROOT)
     return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
