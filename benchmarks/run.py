@@ -163,7 +163,9 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
                 s = benv.reset(k)
                 return jax.lax.scan(lambda s, a: (benv.step(s, a), ()), s, a_seq)[0].obs
 
-            return jax.vmap(one)(keys, acts)
+            # Like for like: our physics runs its matmuls at full float32 (MJXEnv.physics_precision).
+            with jax.default_matmul_precision(env.physics_precision):
+                return jax.vmap(one)(keys, acts)
     except Exception as e:  # brax missing or its env failing: report, don't stop
         theirs, brax_error = None, f"{type(e).__name__}: {e}"
 
@@ -171,7 +173,8 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
         keys = jax.random.split(jax.random.PRNGKey(0), b)
         acts = jax.random.uniform(jax.random.PRNGKey(1), (b, steps, A), minval=-1, maxval=1)
         c, s = timed(ours, keys, acts, repeats=3)
-        row = {"bench": "physics", "env": env_name, "batch": b, "steps_per_s": b * steps / s, "compile_s": c}
+        row = {"bench": "physics", "env": env_name, "batch": b, "steps_per_s": b * steps / s, "compile_s": c,
+               "matmul_precision": env.physics_precision}
         if theirs is not None:
             # brax's env step runs n_frames=5 physics steps per env step.
             bc, bs = timed(theirs, keys, acts, repeats=3)

@@ -14,6 +14,7 @@ from flax import struct
 
 from gralb_jax import planners
 from gralb_jax.transitions import Transitions
+from gralb_jax.update_rules import adapt_or_keep
 
 
 @struct.dataclass
@@ -82,7 +83,7 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
             state, hist, mean = carry
             t = state.step
             # Adapt on the newest M transitions and plan with the adapted model.
-            adapted = learner.adapt(params, norm, hist.window(t - M, t))
+            adapted = adapt_or_keep(learner, params, norm, hist.window(t - M, t))
 
             def step_fn(c, obs, act):
                 return learner.predict(adapted.theta, norm, c, obs, act)
@@ -99,7 +100,7 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
             action, mean = jax.lax.cond(explore, do_random, do_plan, mean)
             # K-step errors of the meta-objective on the most recent K transitions.
             future = hist.window(t - K, t)
-            lagged = learner.adapt(params, norm, hist.window(t - K - M, t - K))
+            lagged = adapt_or_keep(learner, params, norm, hist.window(t - K - M, t - K))
             err_post = learner.loss(lagged, norm, future)
             err_pre = learner.loss(pre_model, norm, future)
             nxt = env.step(state, action)

@@ -48,6 +48,13 @@ def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
     return jax.vmap(one)(actions)
 
 
+def _finite_or_worst(ret):
+    """Predicted returns with non-finite ones (a diverged model on some candidates) set to -inf, so
+    they never win; and whether any candidate is finite."""
+    ok = jnp.isfinite(ret)
+    return jnp.where(ok, ret, -jnp.inf), jnp.any(ok)
+
+
 def init_plan(cfg: PlannerConfig, action_size: int):
     """Initial warm-start mean [H, A]."""
     return jnp.zeros((cfg.horizon, action_size), jnp.float32)
@@ -58,17 +65,19 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
     H, A = mean.shape
     if cfg.kind == "rs":
         acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
-        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll)
+        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
         best = jnp.argmax(ret)
-        return acts[best, 0], mean, ret[best]
+        return jnp.where(any_ok, acts[best, 0], 0.0), mean, ret[best]
 
     def iterate(mean, k):
         eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
         eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
-        ret = rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll)
-        w = jax.nn.softmax((ret - jnp.max(ret)) / cfg.temperature)
-        return jnp.einsum("n,nha->ha", w, acts), jnp.max(ret)
+        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
+        top = jnp.max(ret)
+        w = jax.nn.softmax((ret - jnp.where(any_ok, top, 0.0)) / cfg.temperature)
+        # No finite candidate: keep the warm-start mean rather than average NaNs.
+        return jnp.where(any_ok, jnp.einsum("n,nha->ha", w, acts), mean), top
 
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations))
     action = mean[0]

@@ -51,6 +51,16 @@ class Learner(NamedTuple):
     train_window: int  # M + K (MB: 1)
 
 
+def adapt_or_keep(learner: "Learner", params, norm, tr) -> Adapted:
+    """Online adaptation that never makes things worse than NaN: the adapted model where every
+    adapted weight and state is finite, else the unadapted one (a test-time window far from the
+    training data can make one gradient step diverge)."""
+    adapted = learner.adapt(params, norm, tr)
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(adapted)] or [jnp.bool_(True)]))
+    keep = learner.unadapted(params)
+    return jax.tree.map(lambda a, b: jnp.where(ok, a, b), adapted, keep)
+
+
 def masked_mean(err, mask):
     """sum(mask * err) / max(sum(mask), 1) over the last axis."""
     return jnp.sum(err * mask, axis=-1) / jnp.maximum(jnp.sum(mask, axis=-1), 1.0)

@@ -334,3 +334,17 @@ def test_every_registered_task_steps_without_nan():
         other = jax.tree.map(lambda *x: jnp.stack(x), *[env.sample_train_task(jax.random.PRNGKey(k)) for k in range(len(tasks))])
         f(jax.random.PRNGKey(0), other)
         assert len(traces) == 1, name
+
+
+def test_physics_matmuls_run_at_full_precision_whatever_the_default(ant):
+    """Every dot in the lowered env step is HIGHEST even under a bf16 process default: TF32 / bf16
+    would destabilise MJX's solver on a GPU, while the model's matmuls follow the default."""
+    import re
+
+    state = ant.reset(jax.random.PRNGKey(0), ant.constant_task())
+    with jax.default_matmul_precision("bfloat16"):
+        text = jax.jit(ant.step).lower(state, jnp.zeros(ant.action_size)).as_text()
+        model_text = jax.jit(lambda a, b: a @ b).lower(jnp.ones((4, 4)), jnp.ones((4, 4))).as_text()
+    dots = re.findall(r"stablehlo.dot_general[^\n]*", text)
+    assert dots and all("HIGHEST" in d for d in dots), [d for d in dots if "HIGHEST" not in d][:2]
+    assert "HIGHEST" not in model_text  # the default itself is untouched

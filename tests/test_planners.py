@@ -84,3 +84,38 @@ def test_random_shooting_picks_best_candidate():
     rets = np.asarray(planners.rollout_returns(lq_step, lq_reward, X0, (), cands))
     assert float(best) == rets.max()
     np.testing.assert_allclose(action, cands[rets.argmax(), 0])
+
+
+def _nan_when_pushing(carry, x, u):
+    """LQ dynamics that diverge (NaN) for any first action above 0.2: a model broken on part of the space."""
+    nxt, carry = lq_step(carry, x, u)
+    return jnp.where(u[0] > 0.2, jnp.nan, nxt), carry
+
+
+def test_non_finite_candidates_never_win():
+    key = jax.random.PRNGKey(5)
+    cfg = planners.PlannerConfig(kind="rs", num_samples=300, horizon=H)
+    action, _, best = planners.plan(key, cfg, _nan_when_pushing, lq_reward, X0, (), planners.init_plan(cfg, 1))
+    cands = np.asarray(jax.random.uniform(key, (300, H, 1), minval=-1.0, maxval=1.0))
+    rets = np.asarray(planners.rollout_returns(_nan_when_pushing, lq_reward, X0, (), jnp.asarray(cands)))
+    assert np.isnan(rets).any() and np.isfinite(rets).any()
+    i = np.nanargmax(rets)  # brute force over the finite candidates
+    assert float(best) == rets[i]
+    np.testing.assert_allclose(action, cands[i, 0])
+    mcfg = planners.PlannerConfig(kind="mppi", num_samples=300, horizon=H, noise_std=0.5)
+    action, mean, _ = planners.plan(key, mcfg, _nan_when_pushing, lq_reward, X0, (), planners.init_plan(mcfg, 1))
+    assert np.all(np.isfinite(mean)) and float(action[0]) <= 0.2 + 1e-6
+
+
+def test_no_finite_candidate_keeps_the_plan():
+    def broken(carry, x, u):
+        return jnp.full_like(x, jnp.nan), carry
+
+    warm = 0.3 * jnp.ones((H, 1))
+    mcfg = planners.PlannerConfig(kind="mppi", num_samples=50, horizon=H)
+    action, nxt, _ = planners.plan(jax.random.PRNGKey(6), mcfg, broken, lq_reward, X0, (), warm)
+    np.testing.assert_allclose(action, warm[0])
+    np.testing.assert_allclose(nxt[:-1], warm[1:])
+    rcfg = planners.PlannerConfig(kind="rs", num_samples=50, horizon=H)
+    action, _, _ = planners.plan(jax.random.PRNGKey(6), rcfg, broken, lq_reward, X0, (), warm)
+    np.testing.assert_array_equal(action, np.zeros(1))

@@ -185,3 +185,21 @@ def test_model_dtype_config_is_checked():
         get_config("hc_disabled", "grbal", "tiny", model_dtype="float16")
     with pytest.raises(GralbError, match="not rebal"):
         get_config("hc_disabled", "rebal", "tiny", model_dtype="bfloat16")
+
+
+def test_online_adaptation_falls_back_when_the_step_diverges():
+    """adapt_or_keep: the adapted model when finite, the unadapted one when the step is not (here an
+    enormous step size on a window of huge values overflows float32)."""
+    learner = ur.make_grbal(O, A, (8,), M=4, K=4, inner_lr=0.01)
+    params = learner.init(jax.random.PRNGKey(0))
+    tr = _window(jax.random.PRNGKey(1), 4)
+    norm = _norm(tr)
+    good = ur.adapt_or_keep(learner, params, norm, tr)
+    chex.assert_trees_all_close(good.theta, learner.adapt(params, norm, tr).theta)
+    assert not np.allclose(good.theta["Dense_0"]["kernel"], params["theta"]["Dense_0"]["kernel"])
+    wild = jax.tree.map(lambda x: jnp.full_like(x, 1e30), params["psi"])
+    huge = tr.replace(obs=tr.obs * 1e20)
+    bad_params = {**params, "psi": wild}
+    assert not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(learner.adapt(bad_params, norm, huge).theta))
+    kept = ur.adapt_or_keep(learner, bad_params, norm, huge)
+    chex.assert_trees_all_equal(kept.theta, params["theta"])

@@ -97,6 +97,10 @@ class MJXEnv:
     num_segments: int = 4
     reset_qpos_noise: float = 0.01
     reset_qvel_noise: float = 0.1
+    # Matmuls inside the physics (constraint solver, kinematics) run at full float32 whatever the
+    # process default: TF32, JAX's GPU default, makes MJX's solver unstable (Playground sets
+    # JAX_DEFAULT_MATMUL_PRECISION=highest); the learned model keeps its own precision.
+    physics_precision: str = "highest"
 
     def __init__(self):
         self.mj_model: mujoco.MjModel = self._build_mj_model()
@@ -190,7 +194,8 @@ class MJXEnv:
         dtype = self._data0.qpos.dtype  # float64 under jax_enable_x64 (used by the C-engine parity test)
         data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
         data = self._apply_task_data(data, task.at(jnp.int32(0)))
-        data = self._kinematics(model, data)
+        with jax.default_matmul_precision(self.physics_precision):
+            data = self._kinematics(model, data)
         obs = self.observation(data)
         return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
 
@@ -204,9 +209,10 @@ class MJXEnv:
         model = self._apply_task(self.model, params)
         ctrl = self.action_to_ctrl(action.astype(self._ctrl_lo.dtype), params)
         data = self._apply_task_data(state.data.replace(ctrl=ctrl), params)
-        data = mjx.step(model, data)
-        # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
-        data = self._kinematics(model, data)
+        with jax.default_matmul_precision(self.physics_precision):
+            data = mjx.step(model, data)
+            # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
+            data = self._kinematics(model, data)
         obs = self.observation(data)
         reward = self.reward(state.obs, action, obs).astype(jnp.float32)
         return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1)

@@ -19,6 +19,7 @@ import numpy as np
 from gralb_jax import planners
 from gralb_jax.robot import millirobot as mr
 from gralb_jax.transitions import Transitions
+from gralb_jax.update_rules import adapt_or_keep
 
 
 def make_control_step(learner, planner_cfg: planners.PlannerConfig):
@@ -29,7 +30,7 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
     """
 
     def step(params, norm, window, obs, path, mean, key):
-        adapted = learner.adapt(params, norm, window)
+        adapted = adapt_or_keep(learner, params, norm, window)
 
         def step_fn(c, o, a):
             return learner.predict(adapted.theta, norm, c, o, a)
