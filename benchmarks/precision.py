@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.run import write_json
+
 VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float32"),
             "default": ("default", "float32"), "bf16pass": ("bfloat16", "float32"), "bf16": ("default", "bfloat16")}
 
@@ -82,14 +84,8 @@ def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, se
         out["rows"].append(row)
         print(json.dumps(row), flush=True)
         if out_path:
-            _write(out_path, out)  # partial results survive a timeout
+            write_json(out_path, out)  # partial results survive a timeout
     return out
-
-
-def _write(path, result):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(result, f, indent=1)
 
 
 def table(result) -> str:

@@ -214,6 +214,31 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
         rows.append({"bench": "physics_c_mujoco_rollout", "env": env_name, "error": f"{type(e).__name__}: {e}"})
 
 
+def timed_iterations(trainer, n: int):
+    """Compile collection and meta-training apart (ahead of time), then run n iterations of Alg. 1.
+
+    Returns (compile_s, [(collect_s, meta_train_s, train_steps)] per iteration, {"collect": compiled,
+    "meta_train": compiled, "state": final state}). A compiled program raises on any change of shape
+    or sharding, so finishing means nothing recompiled.
+    """
+    state = trainer.init(jax.random.PRNGKey(0))
+    t0 = time.perf_counter()
+    collect = jax.jit(trainer.collect).lower(state).compile()
+    after = jax.eval_shape(trainer.collect, state)[0]
+    train = jax.jit(trainer.meta_train).lower(after).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        state, _ = collect(state)
+        jax.block_until_ready(state)
+        t1 = time.perf_counter()
+        state, m = train(state)
+        jax.block_until_ready(state)
+        times.append((t1 - t, time.perf_counter() - t1, int(m["train_steps"])))
+    return compile_s, times, {"collect": collect, "meta_train": train, "state": state}
+
+
 def bench_iteration(env_name, preset, rows, **overrides):
     """One Algorithm 1 iteration after the random-action one, split into collection and meta-training."""
     from gralb_jax import envs
@@ -224,21 +249,8 @@ def bench_iteration(env_name, preset, rows, **overrides):
     cfg = get_config(env_name, "grbal", preset, **overrides)
     env = envs.make(env_name)
     trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size))
-    state = trainer.init(jax.random.PRNGKey(0))
-    t0 = time.perf_counter()
-    collect = jax.jit(trainer.collect).lower(state).compile()
-    after = jax.eval_shape(trainer.collect, state)[0]
-    train = jax.jit(trainer.meta_train).lower(after).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(2):  # iteration 0 (random actions), then iteration 1 (planning): time the second
-        t = time.perf_counter()
-        state, _ = collect(state)
-        jax.block_until_ready(state)
-        t1 = time.perf_counter()
-        state, m = train(state)
-        jax.block_until_ready(state)
-        times.append((t1 - t, time.perf_counter() - t1, int(m["train_steps"])))
+    # iteration 0 (random actions), then iteration 1 (planning): time the second
+    compile_s, times, _ = timed_iterations(trainer, 2)
     c, tr, steps = times[-1]
     rows.append({"bench": "alg1_iteration", "env": env_name, "preset": preset, "num_envs": cfg.num_envs,
                  "episode_length": cfg.episode_length, "collect_s": c, "meta_train_s": tr, "train_steps": steps,
@@ -288,7 +300,7 @@ def main(argv=None):
             for env_name, (n, h) in z["planner"].items():
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
                               unroll=h if un == "full" else int(un), torch_peer=i == 0)
-                _write(out, result, rows)
+                write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)
     if "iteration" in parts:
@@ -298,17 +310,18 @@ def main(argv=None):
         names = [n for n in args.physics_envs.split(",") if n]
         for name in names:
             bench_physics(name, BRAX_NAMES.get(name), z["physics_batches"], z["physics_steps"], rows)
-            _write(out, result, rows)  # partial results survive a timeout
+            write_json(out, {**result, "rows": rows})  # partial results survive a timeout
     for r in rows:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
-    _write(out, result, rows)
+    write_json(out, {**result, "rows": rows})
     print(f"wrote {out}")
 
 
-def _write(out, result, rows):
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({**result, "rows": rows}, f, indent=1)
+def write_json(path, result):
+    """Write a result dict as JSON (creating folders); the benchmarks call it after each part."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -24,9 +24,10 @@ import json
 import os
 import platform
 import re
-import time
 
 import jax
+
+from benchmarks.run import timed_iterations, write_json
 
 COLLECTIVES = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute")
 
@@ -59,21 +60,9 @@ def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: 
     env = envs.make(env_name)
     mesh = data_mesh(jax.devices()[:n])
     trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size), mesh=mesh)
-    state = trainer.init(jax.random.PRNGKey(0))
-    t0 = time.perf_counter()
-    collect = jax.jit(trainer.collect).lower(state).compile()
-    after = jax.eval_shape(trainer.collect, state)[0]
-    train = jax.jit(trainer.meta_train).lower(after).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(3):  # iteration 0 random actions, 1 planning (timed), 2 planning (re-use check)
-        t = time.perf_counter()
-        state, _ = collect(state)
-        jax.block_until_ready(state)
-        t1 = time.perf_counter()
-        state, m = train(state)
-        jax.block_until_ready(state)
-        times.append((t1 - t, time.perf_counter() - t1, int(m["train_steps"])))
+    # iteration 0 random actions, 1 planning (timed), 2 planning (re-use check)
+    compile_s, times, out = timed_iterations(trainer, 3)
+    collect, train, state = out["collect"], out["meta_train"], out["state"]
     c, tr, steps = times[1]
     row = {"bench": "weak_scaling", "env": env_name, "preset": preset, "devices": n,
            "num_envs": cfg.num_envs, "batch_size": cfg.batch_size, "epochs": cfg.epochs,
@@ -133,7 +122,7 @@ def main(argv=None):
             base = base or row
             rows.append(row)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-            _write(out, result, rows)  # partial results survive a timeout
+            write_json(out, {**result, "rows": rows})  # partial results survive a timeout
     print(table(rows))
     print(f"wrote {out}")
 
@@ -150,12 +139,6 @@ def table(rows) -> str:
                      f"{r['meta_train_s']:.2f} | {r['env_steps_per_s']:.0f} | {r['windows_per_s']:.0f} | {sp} | "
                      f"{r.get('efficiency_iteration', 1.0):.2f} |")
     return "\n".join(lines)
-
-
-def _write(out, result, rows):
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({**result, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,11 @@ def make_optimizer(cfg, params) -> optax.GradientTransformation:
     return optax.apply_if_finite(inner, max_consecutive_errors=1_000_000)
 
 
+def dataset_capacity(cfg) -> int:
+    """Paths the on-device dataset of an online run holds: every rollout of every iteration."""
+    return cfg.num_iterations * cfg.num_envs
+
+
 def planner_config(cfg, test: bool) -> planners.PlannerConfig:
     return planners.PlannerConfig(
         kind=cfg.planner,
@@ -81,9 +86,7 @@ class Trainer:
         key_params, key = jax.random.split(key)
         params = self.learner.init(key_params)
         opt_state = make_optimizer(cfg, params).init(params)
-        data = ds_lib.Dataset.create(
-            cfg.num_iterations * cfg.num_envs, cfg.episode_length, env.observation_size, env.action_size
-        )
+        data = ds_lib.Dataset.create(dataset_capacity(cfg), cfg.episode_length, env.observation_size, env.action_size)
         norm = Normalizer.identity(env.observation_size, env.action_size)
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
         if isinstance(key, _Tracer):  # under jit / eval_shape: placement is the caller's

@@ -19,7 +19,7 @@ from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs
 from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS, Config, get_config, parse_overrides
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import Trainer
+from gralb_jax.meta_train import Trainer, dataset_capacity
 from gralb_jax.update_rules import make_learner
 
 
@@ -61,16 +61,19 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim: bool = False):
     return env, learner, OfflineTrainer(cfg, env, learner, (obs, act, nxt))
 
 
-def _restore_extended(workdir, step, saved: Config, trainer, state, collect_sim):
+def _restore_extended(workdir, step, saved: Config, state):
     """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
     started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
     target = state
-    grow = saved.num_iterations != trainer.cfg.num_iterations and saved.env not in OFFLINE_ENVS
+    old_cap = dataset_capacity(saved)
+    grow = saved.env not in OFFLINE_ENVS and old_cap != state.data.capacity
     if grow:
-        _, _, old = build(saved, collect_sim=collect_sim)
-        old_shapes = jax.eval_shape(old.init, jax.random.PRNGKey(0))
-        target = jax.tree.map(lambda a, cur: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=cur.sharding),
-                              old_shapes, state)
+        def saved_shape(x):
+            return jax.ShapeDtypeStruct((old_cap, *x.shape[1:]), x.dtype, sharding=x.sharding)
+
+        d = state.data
+        target = state.replace(data=d.replace(obs=saved_shape(d.obs), act=saved_shape(d.act),
+                                              next_obs=saved_shape(d.next_obs)))
     start, restored, _ = ckpt.restore(workdir, target, step)
     if grow:
         new, got = state.data, restored.data
@@ -109,7 +112,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
         if cfg.num_iterations < step:
             raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
                              f"already run {step} iterations")
-        start, state = _restore_extended(workdir, step, saved, trainer, state, collect_sim)
+        start, state = _restore_extended(workdir, step, saved, state)
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
 
