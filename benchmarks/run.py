@@ -135,10 +135,8 @@ SIZES = {
 }
 
 
-def bench_physics(env_name, brax_name, batches, steps, rows):
-    """Physics steps/s: our env vs brax's own MJX env (same robot, its own solver settings) vs C MuJoCo."""
-    import mujoco
-
+def _physics_programs(env_name, brax_name, batches, steps):
+    """[(env_name, batch, who, fn, args, n_frames)] for our env and brax's (if any), plus brax's error."""
     from gralb_jax import envs
 
     env = envs.make(env_name)
@@ -151,12 +149,14 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
 
         return jax.vmap(one)(keys, acts)
 
+    theirs, brax_error, n_frames = None, None, 1
     try:
         if brax_name is None:
             raise LookupError("brax has no version of this env")
         from brax import envs as brax_envs
 
         benv = brax_envs.get_environment(brax_name, backend="mjx")
+        n_frames = getattr(benv, "_n_frames", 1)  # brax's env step runs n_frames physics steps
 
         def theirs(keys, acts):
             def one(k, a_seq):
@@ -167,24 +167,74 @@ def bench_physics(env_name, brax_name, batches, steps, rows):
             with jax.default_matmul_precision(env.physics_precision):
                 return jax.vmap(one)(keys, acts)
     except Exception as e:  # brax missing or its env failing: report, don't stop
-        theirs, brax_error = None, f"{type(e).__name__}: {e}"
-
+        brax_error = f"{type(e).__name__}: {e}"
+    progs = []
     for b in batches:
         keys = jax.random.split(jax.random.PRNGKey(0), b)
         acts = jax.random.uniform(jax.random.PRNGKey(1), (b, steps, A), minval=-1, maxval=1)
-        c, s = timed(ours, keys, acts, repeats=3)
-        row = {"bench": "physics", "env": env_name, "batch": b, "steps_per_s": b * steps / s, "compile_s": c,
-               "matmul_precision": env.physics_precision}
+        progs.append((env_name, b, "ours", ours, (keys, acts), 1))
         if theirs is not None:
-            # brax's env step runs n_frames=5 physics steps per env step.
-            bc, bs = timed(theirs, keys, acts, repeats=3)
-            n_frames = getattr(benv, "_n_frames", 1)
-            row.update(brax_physics_steps_per_s=b * steps * n_frames / bs, brax_n_frames=n_frames, brax_compile_s=bc,
-                       ratio_ours_over_brax=(b * steps / s) / (b * steps * n_frames / bs))
-        else:
-            row["brax"] = brax_error
-        rows.append(row)
-    # Plain MuJoCo on the CPU: one env with mj_step, and mujoco.rollout over all CPU threads.
+            progs.append((env_name, b, "brax", theirs, (keys, acts), n_frames))
+    return env, progs, brax_error
+
+
+def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
+    """Physics steps/s of each env in `names`: ours vs brax's own MJX env (same robot, its own solver
+    settings) vs C MuJoCo. Every program is compiled first, in parallel threads (XLA compiles off the
+    GIL); with `after_file`, timing then waits until that file exists, so untimed jobs may share the
+    machine while this compiles."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    built = {n: _physics_programs(n, BRAX_NAMES.get(n), batches, steps) for n in names}
+    jobs = [p for n in names for p in built[n][1]]
+
+    def compile_one(p):
+        t = time.perf_counter()
+        c = jax.jit(p[3]).lower(*p[4]).compile()
+        return c, time.perf_counter() - t
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(1, min(len(jobs), (os.cpu_count() or 2) // 2))) as ex:
+        compiled = list(ex.map(compile_one, jobs))
+    print(f"physics: compiled {len(jobs)} programs in {time.perf_counter() - t0:.0f} s", flush=True)
+    if after_file:
+        while not os.path.exists(after_file):
+            time.sleep(0.5)
+    results = {}
+    for n in names:
+        for p, (c, cs) in zip(jobs, compiled, strict=True):
+            if p[0] != n:
+                continue
+            jax.block_until_ready(c(*p[4]))
+            runs = []
+            for _ in range(3):
+                t = time.perf_counter()
+                jax.block_until_ready(c(*p[4]))
+                runs.append(time.perf_counter() - t)
+            results[p[:3]] = (p[1] * steps * p[5] / statistics.median(runs), cs, p[5])
+        env, _, brax_error = built[n]
+        for b in batches:
+            sps, cs, _ = results[(n, b, "ours")]
+            # compile_s is wall time inside the parallel pool: an upper bound on a lone compile.
+            row = {"bench": "physics", "env": n, "batch": b, "steps_per_s": sps, "compile_s": cs,
+                   "matmul_precision": env.physics_precision}
+            if (n, b, "brax") in results:
+                bsps, bcs, nf = results[(n, b, "brax")]
+                row.update(brax_physics_steps_per_s=bsps, brax_n_frames=nf, brax_compile_s=bcs,
+                           ratio_ours_over_brax=sps / bsps)
+            else:
+                row["brax"] = brax_error
+            rows.append(row)
+        bench_c_mujoco(n, env, rows)
+        if out_fn:
+            out_fn()  # partial results survive a timeout
+
+
+def bench_c_mujoco(env_name, env, rows):
+    """Plain MuJoCo on the CPU: one env with mj_step, and mujoco.rollout over all CPU threads."""
+    import mujoco
+
+    A = env.action_size
     m = env._build_mj_model()
     d = mujoco.MjData(m)
     lo, hi = m.actuator_ctrlrange.T
@@ -268,6 +318,8 @@ def main(argv=None):
     p.add_argument("--only", default="planner,meta,iteration,physics",
                    help="comma-separated parts to run: planner, meta, iteration, physics")
     p.add_argument("--physics-envs", default="hc_disabled,ant_crippled,hc_slope,hc_pier,arm_force")
+    p.add_argument("--physics-after", default=None, metavar="FILE",
+                   help="compile the physics programs, then wait for FILE to exist before timing them")
     p.add_argument("--planner-variants", default=None,
                    help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
                         "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
@@ -308,9 +360,8 @@ def main(argv=None):
         bench_iteration("hc_disabled", preset, rows, **overrides)
     if "physics" in parts:
         names = [n for n in args.physics_envs.split(",") if n]
-        for name in names:
-            bench_physics(name, BRAX_NAMES.get(name), z["physics_batches"], z["physics_steps"], rows)
-            write_json(out, {**result, "rows": rows})  # partial results survive a timeout
+        bench_physics(names, z["physics_batches"], z["physics_steps"], rows, after_file=args.physics_after,
+                      out_fn=lambda: write_json(out, {**result, "rows": rows}))
     for r in rows:
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     write_json(out, {**result, "rows": rows})
