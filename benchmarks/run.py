@@ -142,14 +142,17 @@ def _physics_programs(env_name, brax_name, batches, steps):
     env = envs.make(env_name)
     A = env.action_size
 
-    def ours(keys, acts):
-        def one(k, a_seq):
-            s = env.reset(k, env.constant_task())
-            return jax.lax.scan(lambda s, a: (env.step(s, a), ()), s, a_seq)[0].obs
+    def rollout_of(e):
+        def run(keys, acts):
+            def one(k, a_seq):
+                s = e.reset(k, e.constant_task())
+                return jax.lax.scan(lambda s, a: (e.step(s, a), ()), s, a_seq)[0].obs
 
-        return jax.vmap(one)(keys, acts)
+            return jax.vmap(one)(keys, acts)
 
-    theirs, brax_error, n_frames = None, None, 1
+        return run
+
+    ours, like, theirs, brax_error, n_frames = rollout_of(env), None, None, None, 1
     try:
         if brax_name is None:
             raise LookupError("brax has no version of this env")
@@ -157,6 +160,7 @@ def _physics_programs(env_name, brax_name, batches, steps):
 
         benv = brax_envs.get_environment(brax_name, backend="mjx")
         n_frames = getattr(benv, "_n_frames", 1)  # brax's env step runs n_frames physics steps
+        like = rollout_of(_with_solver_of(env, benv.sys.opt))
 
         def theirs(keys, acts):
             def one(k, a_seq):
@@ -175,7 +179,25 @@ def _physics_programs(env_name, brax_name, batches, steps):
         progs.append((env_name, b, "ours", ours, (keys, acts), 1))
         if theirs is not None:
             progs.append((env_name, b, "brax", theirs, (keys, acts), n_frames))
+            progs.append((env_name, b, "like", like, (keys, acts), 1))
     return env, progs, brax_error
+
+
+def _with_solver_of(env, opt):
+    """A copy of `env` whose physics uses brax's solver options `opt` (timestep, integrator, solver,
+    iterations, line search, disable flags): the like-for-like engine comparison. Only for timing:
+    the env's reward keeps its own dt."""
+    import copy
+
+    from mujoco import mjx
+
+    m = copy.deepcopy(env.mj_model)
+    for f in ("timestep", "integrator", "solver", "iterations", "ls_iterations", "disableflags", "cone",
+              "tolerance", "ls_tolerance", "impratio"):
+        setattr(m.opt, f, type(getattr(m.opt, f))(np.asarray(getattr(opt, f))))
+    e = copy.copy(env)
+    e.mj_model, e.model, e._data0 = m, mjx.put_model(m), mjx.make_data(m)
+    return e
 
 
 def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
@@ -220,8 +242,11 @@ def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
                    "matmul_precision": env.physics_precision}
             if (n, b, "brax") in results:
                 bsps, bcs, nf = results[(n, b, "brax")]
+                lsps = results[(n, b, "like")][0]
+                # like_brax: our env stepping with brax's solver options, the same-settings comparison.
                 row.update(brax_physics_steps_per_s=bsps, brax_n_frames=nf, brax_compile_s=bcs,
-                           ratio_ours_over_brax=sps / bsps)
+                           ratio_ours_over_brax=sps / bsps, like_brax_steps_per_s=lsps,
+                           ratio_like_for_like=lsps / bsps)
             else:
                 row["brax"] = brax_error
             rows.append(row)
