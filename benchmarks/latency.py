@@ -1,0 +1,134 @@
+"""Where the batch-1 planning time goes: one MPPI control step timed two ways, under XLA flag sets.
+
+    python -m benchmarks.latency [--env hc_disabled] [--samples 2500] [--horizon 15] [--batch 1]
+                                 [--dtype float32] [--unroll 1] [--scan-steps 32] [--out FILE]
+    python -m benchmarks.latency --sweep [same options]   # each XLA flag set in its own process
+
+Per call: one jitted `plan` call from Python (what `make bench` reports; includes dispatch).
+In scan: `--scan-steps` control steps inside one `lax.scan` (warm start shifted, the observation
+advanced by the model), divided by the step count: what Algorithm 2 pays per step, without the
+per-call dispatch. Also the same rollout at horizon 1 (the fixed cost of a step outside the
+horizon loop) and the per-horizon-step slope between them. Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+# Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
+FLAG_SETS = {
+    "default": "",
+    "no_command_buffer": "--xla_gpu_enable_command_buffer=",
+    "command_buffer_with_loops": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
+    "graph_min_size_1": "--xla_gpu_graph_min_graph_size=1",
+    "no_triton_gemm": "--xla_gpu_enable_triton_gemm=false",
+    "autotune_4": "--xla_gpu_autotune_level=4",
+}
+
+
+def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden=(512, 512, 512)):
+    import statistics
+
+    import jax
+    import jax.numpy as jnp
+
+    from gralb_jax import envs, planners
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.update_rules import make_grbal
+
+    env = envs.make(env_name)
+    O, A = env.observation_size, env.action_size
+    learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
+    params = learner.init(jax.random.PRNGKey(0))
+    norm = Normalizer.identity(O, A)
+    model = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
+
+    def planner(h):
+        cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=h, unroll=min(unroll, h))
+
+        def plan_batch(keys, obs, means):
+            return jax.vmap(lambda k, o, m: planners.plan(k, cfg, model, env.reward, o, (), m)[:2])(keys, obs, means)
+
+        def in_scan(keys, obs, means):
+            def step(c, k):
+                o, m = c
+                act, m = plan_batch(jax.random.split(k, batch), o, m)
+                o, _ = jax.vmap(model, in_axes=(None, 0, 0))((), o, act)
+                return (o, m), ()
+
+            return jax.lax.scan(step, (obs, means), jax.random.split(keys[0], scan_steps))[0]
+
+        return plan_batch, in_scan
+
+    def time_of(fn, args, repeats=7):
+        c = jax.jit(fn).lower(*args).compile()
+        jax.block_until_ready(c(*args))
+        runs = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            runs.append(time.perf_counter() - t)
+        return statistics.median(runs)
+
+    out = {}
+    for h in (horizon, 1):
+        keys = jax.random.split(jax.random.PRNGKey(1), batch)
+        obs = jax.random.normal(jax.random.PRNGKey(2), (batch, O))
+        means = jnp.zeros((batch, h, A))
+        per_call, in_scan = planner(h)
+        out[h] = (time_of(per_call, (keys, obs, means)), time_of(in_scan, (keys, obs, means)) / scan_steps)
+    (call_h, scan_h), (call_1, scan_1) = out[horizon], out[1]
+    return {"env": env_name, "samples": samples, "horizon": horizon, "batch": batch, "dtype": dtype,
+            "unroll": unroll, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+            "per_call_ms": 1e3 * call_h, "in_scan_ms": 1e3 * scan_h, "per_call_h1_ms": 1e3 * call_1,
+            "in_scan_h1_ms": 1e3 * scan_1,
+            "per_horizon_step_us": 1e6 * (scan_h - scan_1) / max(horizon - 1, 1)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.latency")
+    p.add_argument("--env", default="hc_disabled")
+    p.add_argument("--samples", type=int, default=2500)
+    p.add_argument("--horizon", type=int, default=15)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--unroll", type=int, default=1)
+    p.add_argument("--scan-steps", type=int, default=32)
+    p.add_argument("--hidden", default="512,512,512")
+    p.add_argument("--sweep", action="store_true", help="run each XLA flag set of FLAG_SETS in its own process")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    if not args.sweep:
+        from gralb_jax import runtime
+
+        runtime.setup()
+        row = measure(args.env, args.samples, args.horizon, args.batch, args.dtype, args.unroll, args.scan_steps, hidden)
+        row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+        print(json.dumps(row))
+        return row
+    rows = []
+    child = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--sweep"]
+    child = [a for i, a in enumerate(child) if a != "--out" and (i == 0 or child[i - 1] != "--out")]
+    for name, flags in FLAG_SETS.items():
+        env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + flags).strip()}
+        r = subprocess.run([sys.executable, "-m", "benchmarks.latency", *child], env=env, capture_output=True,
+                           text=True, timeout=300)
+        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+        row = {"flag_set": name, "flags": flags, **(json.loads(lines[-1]) if lines and r.returncode == 0 else
+                                                      {"error": (r.stderr.strip().splitlines() or ["?"])[-1][:300]})}
+        rows.append(row)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(rows, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
