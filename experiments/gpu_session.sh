@@ -13,7 +13,7 @@
 #      vs C MuJoCo
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...] [TIME_BUDGET=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
+#   [ENVS=...] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -34,7 +34,7 @@ ENVS=${ENVS:-hc_disabled ant_crippled}
 for ENVNAME in $ENVS; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
-    T=$(cap $(( ${TIME_BUDGET:-0} + 200 ))); [ "$T" -le 5 ] && break 2
+    T=$(cap "${TRAIN_TIMEOUT:-$(( ${TIME_BUDGET:-160} + 120 ))}"); [ "$T" -le 5 ] && break 2
     echo "== $(( $(date +%s) - START )) s: train $ENVNAME $ALGO ${PRESET:-paper} (timeout $T s)"
     if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(num_iterations=$ITERS); fi
     timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset "${PRESET:-paper}" --workdir "$WD" \
