@@ -11,9 +11,11 @@
 #      checkpoint, returns on PRECISION_TASKS; the physics bench's compilation (PHYSICS_ENVS)
 #   3. timed, alone, once 2 is done: physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX
 #      vs C MuJoCo
+#   4. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
+#      dtype in LATENCY_DTYPES (default float32 bfloat16)
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
+#   [ENVS=...|none] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -31,6 +33,7 @@ if [ -n "${BENCH:-}" ]; then
     --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -30
 fi
 ENVS=${ENVS:-hc_disabled ant_crippled}
+[ "$ENVS" = none ] && ENVS=""
 for ENVNAME in $ENVS; do
   for ALGO in grbal mb; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
@@ -75,4 +78,15 @@ if [ -n "${PHYS_PID:-}" ]; then
   wait "$PHYS_PID"; echo "-- physics"; quiet < "$OUTDIR/physics.log" | tail -32
 fi
 rm -f "$BARRIER"
+if [ -n "${LATENCY:-}" ]; then
+  for DT in ${LATENCY_DTYPES:-float32 bfloat16}; do
+    T=$(cap 200); [ "$T" -le 20 ] && break
+    echo "== $(( $(date +%s) - START )) s: batch-1 planner latency sweep $DT (timeout $T s)"
+    timeout "$T" python3 -m benchmarks.latency --sweep --dtype "$DT" --out "$OUTDIR/latency_$DT.json" 2>&1 | quiet \
+      | python3 -c "import sys, json
+for l in sys.stdin:
+    r = json.loads(l) if l.startswith('{') else None
+    print({k: r.get(k) for k in ('flag_set', 'per_call_ms', 'in_scan_ms', 'in_scan_h1_ms', 'per_horizon_step_us', 'error') if k in r} if r else l.rstrip())"
+  done
+fi
 echo "total $(( $(date +%s) - START )) s"
