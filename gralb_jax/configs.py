@@ -56,7 +56,12 @@ class Config:
     train_horizon: int = 5
     test_num_samples: int = 128
     test_horizon: int = 8
-    mppi_temperature: float = 1.0
+    # MPPI's lambda as a fraction of the spread (std) of the candidates' predicted returns: the
+    # same setting means the same selectivity in every env, whatever its reward scale. Chosen with
+    # the env's own physics as the model on training tasks (benchmarks/NOTES.md, session 4):
+    # half-cheetah return over 300 steps 633 at 0.1 x std vs 7 at the old fixed lambda of 1.0.
+    mppi_temperature: float = 0.1
+    mppi_temperature_scale: str = "std"
     mppi_noise_std: float = 0.5
     mppi_iterations: int = 1
     planner_unroll: int = 1  # unroll of the planner's horizon scan (>= H: no loop; see benchmarks/NOTES.md)
@@ -87,6 +92,8 @@ class Config:
             raise GralbError(f"config has unknown fields {sorted(unknown)}")
         if "hidden_sizes" in d:
             d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        if "mppi_temperature" in d and "mppi_temperature_scale" not in d:
+            d["mppi_temperature_scale"] = "absolute"  # saved before the scale existed: keep its meaning
         return cls(**d)
 
 
@@ -216,6 +223,10 @@ def validate(cfg: Config) -> None:
         raise GralbError("num_tasks, num_envs and num_iterations must be at least 1")
     if cfg.planner not in ("mppi", "rs"):
         raise GralbError(f"unknown planner {cfg.planner!r}; choose from ['mppi', 'rs']")
+    if cfg.mppi_temperature_scale not in ("absolute", "std"):
+        raise GralbError(f"unknown mppi_temperature_scale {cfg.mppi_temperature_scale!r}; choose from ['absolute', 'std']")
+    if not cfg.mppi_temperature > 0:
+        raise GralbError(f"mppi_temperature must be positive, got {cfg.mppi_temperature}")
     if cfg.rnn_cell not in ("gru", "lstm"):
         raise GralbError(f"unknown rnn_cell {cfg.rnn_cell!r}; choose from ['gru', 'lstm']")
     if cfg.matmul_precision not in ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32"):

@@ -19,7 +19,7 @@ from gralb_jax.configs import apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
 
 # Fields that change only the test-time procedure (planner, adaptation window and step), not the model.
-EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_noise_std", "mppi_iterations", "planner_unroll",
+EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_temperature_scale", "mppi_noise_std", "mppi_iterations", "planner_unroll",
                "M", "K", "inner_lr", "eval_episodes", "eval_episode_length", "matmul_precision", "model_dtype"}
 
 

@@ -58,6 +58,7 @@ def planner_config(cfg, test: bool) -> planners.PlannerConfig:
         num_samples=cfg.test_num_samples if test else cfg.train_num_samples,
         horizon=cfg.test_horizon if test else cfg.train_horizon,
         temperature=cfg.mppi_temperature,
+        temperature_scale=cfg.mppi_temperature_scale,
         noise_std=cfg.mppi_noise_std,
         num_iterations=cfg.mppi_iterations,
         unroll=cfg.planner_unroll,

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from gralb_jax.errors import GralbError
 
 PLANNERS = ("mppi", "rs")
+TEMPERATURE_SCALES = ("absolute", "std")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,7 +24,8 @@ class PlannerConfig:
     kind: str = "mppi"  # 'mppi' or 'rs' (random shooting)
     num_samples: int = 1000  # n_A
     horizon: int = 10  # H
-    temperature: float = 1.0  # MPPI lambda, in units of return
+    temperature: float = 0.1  # MPPI lambda: in units of return, or of the returns' std (below)
+    temperature_scale: str = "std"  # 'absolute' or 'std' (lambda = temperature x std of candidates' returns)
     noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
     num_iterations: int = 1  # MPPI refinement iterations per control step
     unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
@@ -31,6 +33,10 @@ class PlannerConfig:
     def __post_init__(self):
         if self.kind not in PLANNERS:
             raise GralbError(f"unknown planner {self.kind!r}; choose from {list(PLANNERS)}")
+        if self.temperature_scale not in TEMPERATURE_SCALES:
+            raise GralbError(f"unknown temperature scale {self.temperature_scale!r}; choose from {list(TEMPERATURE_SCALES)}")
+        if not self.temperature > 0:
+            raise GralbError(f"MPPI temperature must be positive, got {self.temperature}")
 
 
 def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
@@ -75,7 +81,14 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
         ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
         top = jnp.max(ret)
-        w = jax.nn.softmax((ret - jnp.where(any_ok, top, 0.0)) / cfg.temperature)
+        lam = cfg.temperature
+        if cfg.temperature_scale == "std":
+            finite = jnp.isfinite(ret)
+            n = jnp.maximum(jnp.sum(finite), 1)
+            mu = jnp.sum(jnp.where(finite, ret, 0.0)) / n
+            sd = jnp.sqrt(jnp.sum(jnp.where(finite, jnp.square(ret - mu), 0.0)) / n)
+            lam = cfg.temperature * jnp.maximum(sd, 1e-6)
+        w = jax.nn.softmax((ret - jnp.where(any_ok, top, 0.0)) / lam)
         # No finite candidate: keep the warm-start mean rather than average NaNs.
         return jnp.where(any_ok, jnp.einsum("n,nha->ha", w, acts), mean), top
 

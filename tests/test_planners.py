@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from gralb_jax import planners
+from gralb_jax.errors import GralbError
 
 A_MAT = jnp.array([[1.0, 0.1], [0.0, 1.0]])
 B_MAT = jnp.array([[0.0], [0.5]])
@@ -52,12 +53,14 @@ def test_rollout_returns_equals_python_loop(unroll):
         np.testing.assert_allclose(got[i], total, rtol=1e-5)
 
 
-def test_mppi_approaches_lq_optimum():
+@pytest.mark.parametrize("scale,temperature", [("absolute", 0.01), ("std", 0.1)])
+def test_mppi_approaches_lq_optimum(scale, temperature):
     u_star = lq_optimum(X0, H)
     assert np.abs(u_star).max() < 1.0  # inside the action bounds, so the optimum is feasible
     best = float(planners.rollout_returns(lq_step, lq_reward, X0, (), jnp.asarray(u_star)[None])[0])
     zero = float(planners.rollout_returns(lq_step, lq_reward, X0, (), jnp.zeros((1, H, 1)))[0])
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=2000, horizon=H, temperature=0.01, noise_std=0.3, num_iterations=8)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=2000, horizon=H, temperature=temperature,
+                                 temperature_scale=scale, noise_std=0.3, num_iterations=8)
     mean = planners.init_plan(cfg, 1)
     action, next_mean, _ = jax.jit(lambda k, m: planners.plan(k, cfg, lq_step, lq_reward, X0, (), m))(jax.random.PRNGKey(1), mean)
     # next_mean is the plan shifted by one; rebuild the full plan to score it.
@@ -65,6 +68,34 @@ def test_mppi_approaches_lq_optimum():
     got = float(planners.rollout_returns(lq_step, lq_reward, X0, (), plan[None])[0])
     assert (best - got) < 0.02 * (best - zero), (best, got, zero)
     np.testing.assert_allclose(np.asarray(action), u_star[0], atol=0.05)
+
+
+def test_mppi_std_temperature_weights_and_scale_freedom():
+    """'std' scale: weights softmax((R - max R) / (temperature * std R)), computed here by hand from
+    the same candidates; so scaling every reward by 100 leaves the plan unchanged, while the
+    'absolute' scale changes it."""
+    key, mean = jax.random.PRNGKey(7), jnp.zeros((H, 1))
+    scaled = lambda x, u, xn: 100.0 * lq_reward(x, u, xn)
+
+    def run(scale, reward):
+        cfg = planners.PlannerConfig(kind="mppi", num_samples=256, horizon=H, temperature=0.5, temperature_scale=scale)
+        return np.asarray(planners.plan(key, cfg, lq_step, reward, X0, (), mean)[0])
+
+    eps = 0.5 * jax.random.normal(jax.random.split(key, 1)[0], (256, H, 1))
+    acts = jnp.clip(eps.at[0].set(0.0), -1.0, 1.0)
+    ret = np.asarray(planners.rollout_returns(lq_step, lq_reward, X0, (), acts), np.float64)
+    w = np.exp((ret - ret.max()) / (0.5 * ret.std()))
+    want = (w / w.sum()) @ np.asarray(acts[:, 0, 0], np.float64)
+    np.testing.assert_allclose(run("std", lq_reward), [want], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(run("std", scaled), run("std", lq_reward), rtol=1e-4, atol=1e-6)
+    assert np.abs(run("absolute", scaled) - run("absolute", lq_reward)).max() > 1e-3
+
+
+def test_planner_config_rejects_bad_temperature():
+    with pytest.raises(GralbError, match="temperature scale"):
+        planners.PlannerConfig(temperature_scale="relative")
+    with pytest.raises(GralbError, match="positive"):
+        planners.PlannerConfig(temperature=0.0)
 
 
 def test_mppi_warm_start_shifts():
