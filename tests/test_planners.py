@@ -150,3 +150,15 @@ def test_no_finite_candidate_keeps_the_plan():
     rcfg = planners.PlannerConfig(kind="rs", num_samples=50, horizon=H)
     action, _, _ = planners.plan(jax.random.PRNGKey(6), rcfg, broken, lq_reward, X0, (), warm)
     np.testing.assert_array_equal(action, np.zeros(1))
+
+
+def test_default_mppi_with_the_true_physics_runs_forward():
+    """The shipped MPPI settings plan: with the env's own physics as the model the half-cheetah
+    moves forward (measured 36.6 over 60 steps; the old fixed lambda of 1.0 gave 1.6, standing)."""
+    from benchmarks.oracle_planner import oracle_return
+    from gralb_jax.configs import Config
+
+    d = Config()
+    ret = oracle_return("hc_disabled", "mppi", d.mppi_temperature_scale, d.mppi_temperature, samples=64, horizon=8,
+                        steps=60, noise_std=d.mppi_noise_std)
+    assert ret > 15.0, ret
