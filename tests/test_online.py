@@ -61,6 +61,10 @@ def _oracle(hc, cfg, learner, params, norm, key, task):
 
 def test_rollout_equals_python_loop(hc):
     cfg, learner, params, norm = _setup(hc)
+    # A smooth MPPI weighting: the default (0.1 x the returns' std) is near-argmax on an untrained
+    # model, which turns float-order differences between the compiled scan and the eager loop into
+    # different candidates after a few steps; this test is about the rollout's structure.
+    cfg = cfg.replace(mppi_temperature_scale="absolute", mppi_temperature=1.0)
     task = hc.constant_task(hc.disabled_joint(2))
     rollout = jax.jit(online.make_rollout(hc, learner, planner_config(cfg, test=False), cfg.M, cfg.K, T))
     out = rollout(jax.random.PRNGKey(5), params, norm, task, jnp.bool_(False))
