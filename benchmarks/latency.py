@@ -18,7 +18,8 @@ import json
 import os
 import subprocess
 import sys
-import time
+
+from benchmarks.run import write_json
 
 # Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
 FLAG_SETS = {
@@ -32,11 +33,10 @@ FLAG_SETS = {
 
 
 def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden=(512, 512, 512)):
-    import statistics
-
     import jax
     import jax.numpy as jnp
 
+    from benchmarks.run import timed
     from gralb_jax import envs, planners
     from gralb_jax.models.normalizer import Normalizer
     from gralb_jax.update_rules import make_grbal
@@ -65,15 +65,8 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
 
         return plan_batch, in_scan
 
-    def time_of(fn, args, repeats=7):
-        c = jax.jit(fn).lower(*args).compile()
-        jax.block_until_ready(c(*args))
-        runs = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(c(*args))
-            runs.append(time.perf_counter() - t)
-        return statistics.median(runs)
+    def time_of(fn, args):
+        return timed(fn, *args, repeats=7)[1]
 
     out = {}
     for h in (horizon, 1):
@@ -125,8 +118,7 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
         if args.out:
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
+            write_json(args.out, {"flag_sets": rows})
     return rows
 
 

@@ -17,6 +17,8 @@ import time
 
 import jax
 
+from benchmarks.run import write_json
+
 
 def oracle_return(env_name: str, kind: str, scale: str, temperature: float, samples: int, horizon: int,
                   steps: int, seed: int = 0, noise_std: float = 0.5) -> float:
@@ -76,8 +78,7 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=1)
+        write_json(args.out, {"device": jax.devices()[0].device_kind, "rows": rows})
     return rows
 
 

@@ -24,18 +24,23 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def timed(fn, *args, repeats=5):
-    """(compile_s, median run seconds) of a jitted fn."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
+def median_run_s(compiled, *args, repeats=5):
+    """Median seconds of `repeats` calls of a compiled program, after one warm-up call."""
     jax.block_until_ready(compiled(*args))
     runs = []
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - t)
-    return compile_s, statistics.median(runs)
+    return statistics.median(runs)
+
+
+def timed(fn, *args, repeats=5):
+    """(compile_s, median run seconds) of a jitted fn."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    return compile_s, median_run_s(compiled, *args, repeats=repeats)
 
 
 def matmul_rate(n: int, dtype=jnp.float32) -> float:
@@ -227,13 +232,7 @@ def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
         for p, (c, cs) in zip(jobs, compiled, strict=True):
             if p[0] != n:
                 continue
-            jax.block_until_ready(c(*p[4]))
-            runs = []
-            for _ in range(3):
-                t = time.perf_counter()
-                jax.block_until_ready(c(*p[4]))
-                runs.append(time.perf_counter() - t)
-            results[p[:3]] = (p[1] * steps * p[5] / statistics.median(runs), cs, p[5])
+            results[p[:3]] = (p[1] * steps * p[5] / median_run_s(c, *p[4], repeats=3), cs, p[5])
         env, _, brax_error = built[n]
         for b in batches:
             sps, cs, _ = results[(n, b, "ours")]
