@@ -37,7 +37,7 @@ class Config:
     num_envs: int = 8  # rollouts per iteration (# TS/itr = num_envs * T)
     num_tasks: int = 8  # tasks sampled per iteration; env i gets task i % num_tasks
     epochs: int = 5
-    batch_size: int = 64  # windows (GrBAL/ReBAL) or transitions (MB)
+    batch_size: int = 64  # per gradient step: windows of M + K (GrBAL/ReBAL) or transitions (MB); presets convert
     lr: float = 1e-3
     psi_lr: float = 1e-3  # eta, Algorithm 1 line 14
     max_grad_norm: float = 10.0
@@ -168,8 +168,25 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         fields.update(_TINY)
         if env in OFFLINE_ENVS:
             fields.update(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs")
+    if preset != "tiny" and algo in ("grbal", "rebal"):
+        fields["batch_size"] = windows_per_batch(fields["batch_size"], fields["M"], fields["K"])
     cfg = Config(**fields)
     return apply_overrides(cfg, overrides)
+
+
+def windows_per_batch(transitions: int, M: int, K: int) -> int:
+    """Windows of M + K transitions per meta-gradient step that hold about `transitions` transitions.
+
+    The paper's tables give one "batch size" for every algorithm (500 for half-cheetah and ant);
+    for MB it counts transitions, and the reference code's GrBAL meta-batch is 20 windows of 2 x 16
+    transitions (640), so the presets read it as transitions per step for GrBAL and ReBAL too:
+    half-cheetah 500 / 64 -> 8 windows, ant 500 / 26 -> 19 (rounded to an even count, 20, so that
+    two devices can share it). Read as 500 windows, an epoch over 64k transitions is 2 steps and the
+    meta-model stays far under-trained (a measured training loss 5x MB's at the same data).
+    A `batch_size=` override is taken as windows.
+    """
+    w = max(1, round(transitions / (M + K)))
+    return w + (w % 2) if w > 1 else w
 
 
 def _coerce(name: str, value: Any, default: Any):

@@ -46,15 +46,31 @@ class Dataset:
         return jnp.minimum(self.num_paths, self.capacity) * self.episode_length
 
 
+def finite_paths(obs, act, next_obs) -> jax.Array:
+    """[N] True where every value of the path ([N, T, ...]) is finite."""
+    return jnp.all(jnp.isfinite(obs), axis=(1, 2)) & jnp.all(jnp.isfinite(act), axis=(1, 2)) & \
+        jnp.all(jnp.isfinite(next_obs), axis=(1, 2))
+
+
 def add_paths(ds: Dataset, obs, act, next_obs) -> Dataset:
-    """Append N paths ([N, T, ...]); once full, the oldest paths are overwritten."""
-    n = obs.shape[0]
-    idx = (ds.num_paths + jnp.arange(n)) % ds.capacity
+    """Append the finite ones of N paths ([N, T, ...]); once full, the oldest paths are overwritten.
+
+    A path with a NaN or inf anywhere (a diverged simulation) is left out: one such path would
+    poison the normalisation statistics and every gradient step after it.
+    """
+    ok = finite_paths(obs, act, next_obs)
+    rank = jnp.cumsum(ok) - 1
+    # Left-out paths get an out-of-range index, which mode="drop" ignores.
+    idx = jnp.where(ok, (ds.num_paths + rank) % ds.capacity, ds.capacity)
+
+    def put(buf, x):
+        return buf.at[idx].set(x, mode="drop")
+
     return ds.replace(
-        obs=ds.obs.at[idx].set(obs),
-        act=ds.act.at[idx].set(act),
-        next_obs=ds.next_obs.at[idx].set(next_obs),
-        num_paths=ds.num_paths + n,
+        obs=put(ds.obs, obs),
+        act=put(ds.act, act),
+        next_obs=put(ds.next_obs, next_obs),
+        num_paths=ds.num_paths + jnp.sum(ok).astype(ds.num_paths.dtype),
     )
 
 

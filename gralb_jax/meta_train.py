@@ -105,11 +105,19 @@ class Trainer:
         roll = self.rollout(keys, state.params, state.norm, tasks, explore)
         data = ds_lib.add_paths(state.data, roll.obs, roll.act, roll.next_obs)
         norm = ds_lib.fit(data)
-        valid = jnp.maximum(jnp.sum(roll.err_valid), 1.0)
+        # Metrics of the paths kept in the dataset; a non-finite path is counted, not averaged.
+        kept = ds_lib.finite_paths(roll.obs, roll.act, roll.next_obs)
+        w = jnp.where(kept[:, None], roll.err_valid, 0.0)
+        valid = jnp.maximum(jnp.sum(w), 1.0)
+
+        def err(e):
+            return jnp.sum(jnp.where(w > 0, e, 0.0) * w) / valid
+
         metrics = {
-            "return": jnp.mean(jnp.sum(roll.reward, axis=-1)),
-            "collect_err_pre": jnp.sum(roll.err_pre * roll.err_valid) / valid,
-            "collect_err_post": jnp.sum(roll.err_post * roll.err_valid) / valid,
+            "return": jnp.sum(jnp.where(kept, jnp.sum(roll.reward, axis=-1), 0.0)) / jnp.maximum(jnp.sum(kept), 1),
+            "collect_err_pre": err(roll.err_pre),
+            "collect_err_post": err(roll.err_post),
+            "dropped_paths": jnp.sum(~kept).astype(jnp.float32),
             "explore": explore.astype(jnp.float32),
         }
         return state.replace(data=data, norm=norm, key=key), metrics

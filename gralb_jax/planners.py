@@ -61,6 +61,31 @@ def _finite_or_worst(ret):
     return jnp.where(ok, ret, -jnp.inf), jnp.any(ok)
 
 
+def mppi_weights(ret, any_ok, temperature: float, scale: str):
+    """Softmax weights [N] of returns [N] (non-finite as -inf) at temperature lambda, and the top return.
+
+    Returns are shifted by the best and, under the 'std' scale, divided by their spread before
+    exponentiation, so a model that predicts returns near the float32 limit (a diverged adaptation)
+    still gives finite weights; with no finite candidate the weights are uniform and unused.
+    """
+    top = jnp.max(ret)
+    adv = jnp.where(any_ok, ret - top, 0.0)  # <= 0; -inf for non-finite candidates
+    finite = jnp.isfinite(adv)
+    if scale == "std":
+        # Std of the finite advantages, computed on rescaled values so that it cannot overflow.
+        span = jnp.max(jnp.where(finite, -adv, 0.0))
+        unit = jnp.where(span > 0, span, 1.0)
+        z = jnp.where(finite, adv / unit, 0.0)
+        n = jnp.maximum(jnp.sum(finite), 1)
+        mu = jnp.sum(z) / n
+        sd = jnp.sqrt(jnp.sum(jnp.where(finite, jnp.square(z - mu), 0.0)) / n)
+        logits = jnp.where(finite, z / (temperature * jnp.maximum(sd, 1e-6 / unit)), -jnp.inf)
+    else:
+        logits = jnp.where(finite, adv / temperature, -jnp.inf)
+    logits = jnp.where(any_ok, logits, 0.0)
+    return jax.nn.softmax(logits), top
+
+
 def init_plan(cfg: PlannerConfig, action_size: int):
     """Initial warm-start mean [H, A]."""
     return jnp.zeros((cfg.horizon, action_size), jnp.float32)
@@ -80,17 +105,10 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
         ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
-        top = jnp.max(ret)
-        lam = cfg.temperature
-        if cfg.temperature_scale == "std":
-            finite = jnp.isfinite(ret)
-            n = jnp.maximum(jnp.sum(finite), 1)
-            mu = jnp.sum(jnp.where(finite, ret, 0.0)) / n
-            sd = jnp.sqrt(jnp.sum(jnp.where(finite, jnp.square(ret - mu), 0.0)) / n)
-            lam = cfg.temperature * jnp.maximum(sd, 1e-6)
-        w = jax.nn.softmax((ret - jnp.where(any_ok, top, 0.0)) / lam)
+        w, top = mppi_weights(ret, any_ok, cfg.temperature, cfg.temperature_scale)
+        new = jnp.einsum("n,nha->ha", w, acts)
         # No finite candidate: keep the warm-start mean rather than average NaNs.
-        return jnp.where(any_ok, jnp.einsum("n,nha->ha", w, acts), mean), top
+        return jnp.where(any_ok & jnp.all(jnp.isfinite(new)), new, mean), top
 
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations))
     action = mean[0]

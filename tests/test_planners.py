@@ -152,6 +152,35 @@ def test_no_finite_candidate_keeps_the_plan():
     np.testing.assert_array_equal(action, np.zeros(1))
 
 
+def _huge_reward(x, u, x_next):
+    """Rewards of a model after a diverged adaptation step: returns near -1e36 (a real run saw -6e37),
+    whose squares overflow float32."""
+    return 1e35 * lq_reward(x, u, x_next)
+
+
+@pytest.mark.parametrize("scale", ["std", "absolute"])
+def test_mppi_with_returns_near_the_float32_limit_gives_a_finite_plan(scale):
+    """Some candidates diverge (NaN), the rest have returns whose std overflows float32: the plan must
+    stay finite (a NaN action once poisoned a whole training run) and, under the 'std' scale, equal
+    the weighting formula evaluated in float64 over the finite candidates."""
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=200, horizon=H, temperature_scale=scale)
+    key = jax.random.PRNGKey(8)
+    eps = 0.5 * jax.random.normal(jax.random.split(key, 1)[0], (200, H, 1))
+    acts = jnp.clip(eps.at[0].set(0.0), -1.0, 1.0)
+    ret = np.asarray(planners.rollout_returns(_nan_when_pushing, _huge_reward, X0, (), acts))
+    ok = np.isfinite(ret)
+    assert ok.any() and not ok.all() and np.abs(ret[ok]).max() > 1e35
+    with np.errstate(over="ignore"):
+        assert not np.isfinite(np.square(ret[ok]).sum())
+    action, mean, _ = planners.plan(key, cfg, _nan_when_pushing, _huge_reward, X0, (), planners.init_plan(cfg, 1))
+    assert np.all(np.isfinite(np.asarray(mean))) and float(action[0]) <= 0.2 + 1e-6
+    if scale == "std":
+        r = ret[ok].astype(np.float64)
+        w = np.exp((r - r.max()) / (0.1 * r.std()))
+        want = (w / w.sum()) @ np.asarray(acts[:, 0, 0], np.float64)[ok]
+        np.testing.assert_allclose(action, [want], rtol=1e-3, atol=1e-5)
+
+
 def test_default_mppi_with_the_true_physics_runs_forward():
     """The shipped MPPI settings plan: with the env's own physics as the model the half-cheetah
     moves forward (measured 36.6 over 60 steps; the old fixed lambda of 1.0 gave 1.6, standing)."""

@@ -171,7 +171,11 @@ def test_every_env_algo_preset_has_a_valid_config():
                 if env in OFFLINE_ENVS:
                     assert cfg.dataset and cfg.planner == "rs"
     paper = get_config("hc_slope", "grbal", "paper")
-    assert (paper.M, paper.K, paper.batch_size, paper.test_num_samples) == (32, 32, 500, 2500)  # Table 3
+    assert (paper.M, paper.K, paper.test_num_samples) == (32, 32, 2500)  # Table 3
+    # Table 3's batch of 500 transitions: MB's are single transitions, GrBAL's windows of M + K = 64.
+    assert paper.batch_size == 8 and get_config("hc_slope", "mb", "paper").batch_size == 500
+    assert get_config("ant_crippled", "grbal", "paper").batch_size == 20  # 500 / 26, even
+    assert get_config("ant_crippled", "grbal", "paper", batch_size=7).batch_size == 7  # overrides are windows
     arm = get_config("arm_force", "mb", "paper")
     assert (arm.batch_size, arm.epochs) == (10000, 70)  # Table 5
 

@@ -45,6 +45,7 @@ def masked_moments(x, mask):
     w = mask[..., None].astype(x.dtype)
     n = jnp.maximum(jnp.sum(w), 1.0)
     axes = tuple(range(x.ndim - 1))
+    x = jnp.where(w > 0, x, 0.0)  # masked-out slots (empty or left-out) may hold anything, NaN included
     mean = jnp.sum(x * w, axis=axes) / n
     var = jnp.sum(jnp.square(x - mean) * w, axis=axes) / n
     return mean, jnp.sqrt(var) + EPS
