@@ -191,3 +191,16 @@ def test_precision_study_on_a_checkpoint(trained):
     assert ref["pred_dev_max"] == 0.0 and 0 < bf["pred_dev_mean"] < 0.05
     assert abs(bf["loss_post"] - ref["loss_post"]) < 0.05 * ref["loss_post"] + 1e-3
     assert set(bf["returns"]) == {"a"} and np.isfinite(bf["returns"]["a"])
+
+
+def test_per_part_returns_on_a_checkpoint(trained):
+    """experiments/per_part.py: one return per disabled joint, finite, and differing between joints
+    (each task really disables its joint)."""
+    sys.path.insert(0, os.path.join(ROOT, "experiments"))
+    import per_part
+
+    _, workdir, _, _ = trained
+    res = per_part.per_part(workdir, episodes=1, seed=0, test_planner=False)
+    assert list(res) == [f"joint {j}" for j in range(6)]
+    rets = np.array([v["return_mean"] for v in res.values()])
+    assert np.all(np.isfinite(rets)) and len(set(np.round(rets, 6))) > 1
