@@ -94,8 +94,10 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         rows.append(row)
 
 
-def bench_meta_step(batch, hidden, M, K, rows):
-    """One GrBAL second-order meta-training step (vmapped inner steps + Adam) on half-cheetah sizes."""
+def bench_meta_step(batches, hidden, M, K, rows, loop_steps=50):
+    """GrBAL second-order meta-training steps (vmapped inner steps + Adam) on half-cheetah sizes, per
+    window batch; `loop_steps` steps inside one `fori_loop`, as Algorithm 1 runs them (so dispatch
+    overhead is not counted)."""
     import optax
 
     from gralb_jax.models.dynamics import count_macs
@@ -109,33 +111,39 @@ def bench_meta_step(batch, hidden, M, K, rows):
     opt = optax.adam(1e-3)
     opt_state = opt.init(params)
     norm = Normalizer.identity(O, A)
-    k = jax.random.split(jax.random.PRNGKey(1), 3)
-    win = Transitions(jax.random.normal(k[0], (batch, M + K, O)), jax.random.normal(k[1], (batch, M + K, A)),
-                      jax.random.normal(k[2], (batch, M + K, O)), jnp.ones((batch, M + K)))
+    for batch in batches:
+        k = jax.random.split(jax.random.PRNGKey(1), 3)
+        win = Transitions(jax.random.normal(k[0], (batch, M + K, O)), jax.random.normal(k[1], (batch, M + K, A)),
+                          jax.random.normal(k[2], (batch, M + K, O)), jnp.ones((batch, M + K)))
 
-    def step(params, opt_state):
-        def loss(p):
-            return jnp.mean(jax.vmap(learner.train_loss, in_axes=(None, None, 0))(p, norm, win)[0])
+        def steps(params, opt_state, win=win):
+            def loss(p):
+                return jnp.mean(jax.vmap(learner.train_loss, in_axes=(None, None, 0))(p, norm, win)[0])
 
-        g = jax.grad(loss)(params)
-        u, opt_state = opt.update(g, opt_state, params)
-        return optax.apply_updates(params, u), opt_state
+            def body(_, c):
+                params, opt_state = c
+                u, opt_state = opt.update(jax.grad(loss)(params), opt_state, params)
+                return optax.apply_updates(params, u), opt_state
 
-    c, s = timed(step, params, opt_state)
-    rows.append({"bench": "grbal_meta_step", "batch_windows": batch, "M": M, "K": K, "steps_per_s": 1 / s,
-                 "ms_per_step": 1e3 * s, "model_macs": count_macs(hidden, O, A), "compile_s": c})
+            return jax.lax.fori_loop(0, loop_steps, body, (params, opt_state))
+
+        c, s = timed(steps, params, opt_state)
+        s /= loop_steps
+        rows.append({"bench": "grbal_meta_step", "batch_windows": batch, "M": M, "K": K, "steps_per_s": 1 / s,
+                     "ms_per_step": 1e3 * s, "transitions_per_s": batch * (M + K) / s,
+                     "model_macs": count_macs(hidden, O, A), "compile_s": c})
 
 
 BRAX_NAMES = {"hc_disabled": "halfcheetah", "ant_crippled": "ant"}
-# Per size: model, planner (n_A, H) per env, batches, meta batch, Alg. 1 preset, physics batches and steps.
+# Per size: model, planner (n_A, H) per env, batches, meta batches (windows: the preset's, then the old reading), Alg. 1 preset, physics batches and steps.
 SIZES = {
     "paper": dict(matmul=8192, hidden=(512, 512, 512), planner={"hc_disabled": (2500, 15), "ant_crippled": (1000, 15)},
-                  plan_batches=(1, 32), meta_batch=500, iteration=("paper", {}), physics_batches=(1, 1024, 8192),
+                  plan_batches=(1, 32), meta_batch=(8, 500), iteration=("paper", {}), physics_batches=(1, 1024, 8192),
                   physics_steps=100),
     "small": dict(matmul=1024, hidden=(128, 128), planner={"hc_disabled": (128, 5), "ant_crippled": (128, 5)},
-                  plan_batches=(1, 4), meta_batch=16, iteration=("small", dict(num_iterations=2, num_envs=4, epochs=2)),
+                  plan_batches=(1, 4), meta_batch=(2, 16), iteration=("small", dict(num_iterations=2, num_envs=4, epochs=2)),
                   physics_batches=(1, 16), physics_steps=20),
-    "tiny": dict(matmul=256, hidden=(16,), planner={"hc_disabled": (8, 2)}, plan_batches=(1,), meta_batch=2,
+    "tiny": dict(matmul=256, hidden=(16,), planner={"hc_disabled": (8, 2)}, plan_batches=(1,), meta_batch=(2,),
                  iteration=("tiny", {}), physics_batches=(1,), physics_steps=3),
 }
 
