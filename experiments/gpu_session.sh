@@ -2,7 +2,7 @@
 # Every GPU run in one device call, under a global deadline; each step's timeout is cut to the time
 # left and every result is copied to $OUT as it lands. Timed work runs alone; untimed work (evaluation
 # returns, the precision study, physics compilation) shares the machine.
-#   0. BENCH=S: `make bench`'s planner, meta-step and iteration parts (paper size), at most S s
+#   0. BENCH=S: `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
 #   1. timed, one at a time, per env in ENVS (default both): paper presets of GrBAL and MB, collection
 #      and meta-training timed apart (split_timing): ITERS iterations, or with TIME_BUDGET=S the
 #      preset's iterations until S seconds of training
@@ -29,7 +29,7 @@ python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'ja
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 if [ -n "${BENCH:-}" ]; then
   echo "== bench planner,meta,iteration (timeout $(cap "$BENCH") s)"
-  timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size "${SIZE:-paper}" --only planner,meta,iteration \
+  timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size "${SIZE:-paper}" --only "${BENCH_PARTS:-planner,meta,iteration}" \
     --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -30
 fi
 ENVS=${ENVS:-hc_disabled ant_crippled}
