@@ -12,13 +12,11 @@ import argparse
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax import online
+from gralb_jax.envs.ant import LEG_GEOMS
 from gralb_jax.errors import GralbError
-from gralb_jax.eval import load
-from gralb_jax.meta_train import planner_config
+from gralb_jax.eval import load, run_tasks
 
 
 def parts(env):
@@ -26,7 +24,7 @@ def parts(env):
     if hasattr(env, "disabled_joint"):
         return [(f"joint {j}", env.make_task([(0, env.disabled_joint(j))])) for j in range(env.action_size)]
     if hasattr(env, "crippled_leg"):
-        return [(f"leg {k}", env.make_task([(0, env.crippled_leg(k))])) for k in range(4)]
+        return [(f"leg {k}", env.make_task([(0, env.crippled_leg(k))])) for k in range(len(LEG_GEOMS))]
     raise GralbError(f"{type(env).__name__} has no joints or legs to disable")
 
 
@@ -34,11 +32,8 @@ def per_part(checkpoint: str, episodes: int, seed: int, test_planner: bool) -> d
     cfg, env, learner, state = load(checkpoint)
     labelled = parts(env)
     tasks = [t for _, t in labelled for _ in range(episodes)]
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
-    rollout = jax.jit(online.make_batched_rollout(env, learner, planner_config(cfg, test=test_planner),
-                                                  cfg.M, cfg.K, cfg.episode_length))
-    roll = rollout(jax.random.split(jax.random.PRNGKey(seed), len(tasks)), state.params, state.norm, batch,
-                   jnp.bool_(False))
+    roll = run_tasks(cfg, env, learner, state.params, state.norm, tasks, jax.random.PRNGKey(seed), cfg.episode_length,
+                     test_planner=test_planner)
     ret = np.asarray(roll.reward.sum(-1)).reshape(len(labelled), episodes)
     return {label: {"return_mean": float(r.mean()), "return_std": float(r.std())} for (label, _), r in zip(labelled, ret, strict=True)}
 

@@ -182,7 +182,7 @@ def windows_per_batch(transitions: int, M: int, K: int) -> int:
     transitions (640), so the presets read it as transitions per step for GrBAL and ReBAL too:
     half-cheetah 500 / 64 -> 8 windows, ant 500 / 26 -> 19 (rounded to an even count, 20, so that
     two devices can share it). Read as 500 windows, an epoch over 64k transitions is 2 steps and the
-    meta-model stays far under-trained (a measured training loss 5x MB's at the same data).
+    meta-model stays far under-trained (a measured training loss 4x MB's at the same data).
     A `batch_size=` override is taken as windows.
     """
     w = max(1, round(transitions / (M + K)))

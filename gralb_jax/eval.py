@@ -31,17 +31,23 @@ def resolve_tasks(env, spec: str, episode_length: int) -> list[str]:
     return letters
 
 
-def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episode_length: int | None = None):
-    """Run every (task, episode) pair in one vmapped call; returns {letter: stats}."""
+def run_tasks(cfg, env, learner, params, norm, tasks: list, key, episode_length: int, test_planner: bool = True):
+    """Algorithm 2 on every task of `tasks` (one episode each) in one vmapped call; the Rollout, on
+    the host, with leaves [len(tasks), T, ...]."""
     from gralb_jax.meta_train import planner_config
 
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
+    rollout = jax.jit(online.make_batched_rollout(env, learner, planner_config(cfg, test=test_planner), cfg.M, cfg.K,
+                                                  episode_length))
+    return jax.device_get(rollout(jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False)))
+
+
+def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episode_length: int | None = None):
+    """Run every (task, episode) pair in one vmapped call; returns {letter: stats}."""
     T = episode_length or cfg.eval_episode_length or cfg.episode_length
     tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
-    rollout = jax.jit(online.make_batched_rollout(env, learner, planner_config(cfg, test=True), cfg.M, cfg.K, T))
     t0 = time.perf_counter()
-    roll = rollout(jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False))
-    roll = jax.device_get(roll)
+    roll = run_tasks(cfg, env, learner, params, norm, tasks, key, T)
     seconds = time.perf_counter() - t0
     out = {}
     for i, letter in enumerate(letters):

@@ -82,7 +82,6 @@ def mppi_weights(ret, any_ok, temperature: float, scale: str):
         logits = jnp.where(finite, z / (temperature * jnp.maximum(sd, 1e-6 / unit)), -jnp.inf)
     else:
         logits = jnp.where(finite, adv / temperature, -jnp.inf)
-    logits = jnp.where(any_ok, logits, 0.0)
     return jax.nn.softmax(logits), top
 
 
@@ -108,7 +107,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         w, top = mppi_weights(ret, any_ok, cfg.temperature, cfg.temperature_scale)
         new = jnp.einsum("n,nha->ha", w, acts)
         # No finite candidate: keep the warm-start mean rather than average NaNs.
-        return jnp.where(any_ok & jnp.all(jnp.isfinite(new)), new, mean), top
+        return jnp.where(any_ok, new, mean), top
 
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations))
     action = mean[0]
