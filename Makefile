@@ -36,8 +36,9 @@ millirobot:
 eval:
 	$(PY) -m gralb_jax.eval --checkpoint $(CHECKPOINT) $(if $(TASKS),--tasks $(TASKS)) $(if $(EPISODES),--episodes $(EPISODES))
 
+# One worker per core; a test file stays on one worker so its module fixtures are built once.
 test:
-	$(PY) -m pytest tests
+	$(PY) -m pytest -n auto --dist loadfile tests
 
 bench:
 	$(PY) -m benchmarks.run $(ARGS)

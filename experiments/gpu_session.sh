@@ -15,7 +15,7 @@
 #      dtype in LATENCY_DTYPES (default float32 bfloat16)
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...|none] [ALGOS="grbal mb"] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
+#   [ENVS=...|none] [ALGOS="grbal mb"] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -34,7 +34,8 @@ if [ -n "${BENCH:-}" ]; then
 fi
 ENVS=${ENVS:-hc_disabled ant_crippled}
 [ "$ENVS" = none ] && ENVS=""
-for ENVNAME in $ENVS; do
+TRAIN_ENVS=$ENVS; [ "${TRAIN:-1}" = 0 ] && TRAIN_ENVS=""  # TRAIN=0: evaluate checkpoints left by an earlier call
+for ENVNAME in $TRAIN_ENVS; do
   for ALGO in ${ALGOS:-grbal mb}; do
     WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
     T=$(cap "${TRAIN_TIMEOUT:-$(( ${TIME_BUDGET:-160} + 120 ))}"); [ "$T" -le 5 ] && break 2
