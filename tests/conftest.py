@@ -1,12 +1,21 @@
 import os
 
+# Compilation is half the suite's time on a 2-core CPU and the tiny programs run for milliseconds, so
+# the tests (and the processes they start, which inherit this) compile at XLA's lowest backend
+# optimisation level: it took MJX step compiles from 31.5 to 19.8 s (ant) and 14.2 to 6.1 s
+# (half-cheetah) here. Set XLA_FLAGS naming the flag to test at another level.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# One compilation cache for this process and the CLI processes the tests start.
+os.environ.setdefault("GRALB_JAX_CACHE", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".jax_cache"))
+
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
 import gralb_jax  # noqa: F401  (sets the XLA CPU flag before jax starts a backend)
 
 # Tests share a persistent compilation cache so reruns skip XLA compilation.
-jax.config.update("jax_compilation_cache_dir", os.environ.get("GRALB_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")))
+jax.config.update("jax_compilation_cache_dir", os.environ["GRALB_JAX_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

@@ -1,5 +1,7 @@
 """Environments: parity with MuJoCo's C engine, task effects, batching, no recompilation."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -51,6 +53,48 @@ def _mjx_rollout(env, task, key, actions):
     return s0, np.asarray(traj)
 
 
+B = 6  # tasks per batched rollout: the most any test below needs (parity + 3 test tasks + a train task)
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(name):
+    """(jit(vmap(reset + STEPS steps)), trace log) for env `name`: one compiled program per env serves
+    every float32 rollout test below. Per element: key, task, a qpos shift applied after reset, actions
+    [STEPS, nu]; returns the reset (qpos, qvel) and the per-step (qpos, qvel, obs)."""
+    env = envs.make(name)
+    traces = []
+
+    def one(key, task, qpos_shift, actions):
+        traces.append(1)
+        s = env.reset(key, task)
+        s = s.replace(data=s.data.replace(qpos=s.data.qpos + qpos_shift))
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, (s.data.qpos, s.data.qvel, s.obs)
+
+        return (s.data.qpos, s.data.qvel), jax.lax.scan(body, s, actions)[1]
+
+    return jax.jit(jax.vmap(one)), traces
+
+
+def _rollout(name, tasks, actions=None, qpos_shift=None, seed=3):
+    """Run `tasks` (a list, padded to B with its first) through _batched(name); numpy outputs of the
+    given tasks only. actions: [len(tasks), STEPS, nu] (default zeros), qpos_shift: [len(tasks), nq]."""
+    env = envs.make(name)
+    n = len(tasks)
+    assert n <= B
+    acts = np.zeros((n, STEPS, env.action_size), np.float32) if actions is None else np.asarray(actions, np.float32)
+    shift = np.zeros((n, env.mj_model.nq), np.float32) if qpos_shift is None else np.asarray(qpos_shift, np.float32)
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], B - n, 0)])
+    tasks = tasks + [tasks[0]] * (B - n)
+    f, _ = _batched(name)
+    keys = jnp.stack([jax.random.PRNGKey(seed)] * B)
+    # numpy stacking: no weakly typed leaves (jnp.full(.., 0.5)), which would retrace.
+    out = f(keys, jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *tasks), pad(shift), pad(acts))
+    return jax.tree.map(lambda x: np.asarray(x)[:n], out)
+
+
 CASES = [("hc_disabled", envs.HalfCheetahEnv, lambda e: e.disabled_joint(2)),
          ("ant_crippled", envs.AntEnv, lambda e: e.crippled_leg(1)),
          ("hc_pier", envs.HalfCheetahPierEnv, lambda e: jax.tree.map(lambda x: x[0], e.test_tasks(100)["g"][1].params)),
@@ -77,11 +121,23 @@ def test_matches_c_engine_float64(name, cls, params_fn):
 
 
 @pytest.mark.parametrize("name,cls,params_fn", CASES)
-def test_matches_c_engine_float32(name, cls, params_fn):
+def test_matches_c_engine_float32_batched_with_every_test_task(name, cls, params_fn):
+    """float32, in a vmapped batch: the parity task against C; beside it the env's test tasks and a
+    train task step without NaN, and new task values run the same compiled program."""
     env = envs.make(name)
-    eq, ev, dtype = _parity(env, params_fn(env))
-    assert dtype == np.float32
+    params = params_fn(env)
+    tasks = [env.constant_task(params), *[t for _, t in env.test_tasks(STEPS).values()],
+             env.sample_train_task(jax.random.PRNGKey(1))]
+    acts = np.repeat(_actions(env.action_size)[None], len(tasks), 0)
+    (q0, v0), (qpos, qvel, obs) = _rollout(name, tasks, acts)
+    assert qpos.dtype == np.float32 and np.isfinite(obs).all()
+    ref = _c_engine_rollout(env, params, q0[0], v0[0], acts[0])
+    assert np.abs(ref[-1] - ref[0]).max() > 0.1  # the trajectory is not trivially at rest
+    nq = env.mj_model.nq
+    eq, ev = np.abs(qpos[0] - ref[:, :nq]).max(), np.abs(qvel[0] - ref[:, nq:]).max()
     assert eq < TOL32[name][0] and ev < TOL32[name][1], (eq, ev)
+    _rollout(name, [env.sample_train_task(jax.random.PRNGKey(k)) for k in range(B)])
+    assert len(_batched(name)[1]) == 1
 
 
 def test_observation_and_reward_match_definition(hc):
@@ -106,45 +162,28 @@ def test_ant_observation_size(ant):
     ("ant_crippled", lambda e: e.crippled_leg(2), [4, 5]),
 ])
 def test_disabled_actuator_has_no_effect(name, params_fn, idx):
+    """Changing a disabled actuator's action changes nothing over the whole rollout (bit for bit); the
+    same change on the healthy env changes the motion at the first step."""
     env = envs.make(name)
-    task = env.constant_task(params_fn(env))
-    reset = jax.jit(env.reset)
-    s = reset(jax.random.PRNGKey(1), task)
-    a = jnp.linspace(-0.9, 0.9, env.action_size)
-    b = a.at[jnp.asarray(idx)].set(-a[jnp.asarray(idx)] + 0.3)
-    step = jax.jit(env.step)
-    sa, sb = s, s
-    for _ in range(5):
-        sa, sb = step(sa, a), step(sb, b)
-    np.testing.assert_array_equal(np.asarray(sa.obs), np.asarray(sb.obs))
-    # The same change on a healthy env does change the motion.
-    h = reset(jax.random.PRNGKey(1), env.constant_task())
-    ha, hb = step(h, a), step(h, b)
-    assert np.abs(np.asarray(ha.obs) - np.asarray(hb.obs)).max() > 1e-4
+    a = np.linspace(-0.9, 0.9, env.action_size, dtype=np.float32)
+    b = a.copy()
+    b[idx] = -a[idx] + 0.3
+    crippled, healthy = env.constant_task(params_fn(env)), env.constant_task()
+    acts = np.stack([np.broadcast_to(x, (STEPS, env.action_size)) for x in (a, b, a, b)])
+    _, (_, _, obs) = _rollout(name, [crippled, crippled, healthy, healthy], acts, seed=1)
+    np.testing.assert_array_equal(obs[0], obs[1])
+    assert np.abs(obs[2, 0] - obs[3, 0]).max() > 1e-4
 
 
-def test_vmapped_tasks_differ_and_no_recompile(ant):
-    traces = []
-
-    def roll(key, task, actions):
-        traces.append(1)
-        s = ant.reset(key, task)
-        def body(s, a):
-            s = ant.step(s, a)
-            return s, s.obs
-
-        return jax.lax.scan(body, s, actions)[1]
-
-    f = jax.jit(jax.vmap(roll, in_axes=(None, 0, None)))
-    tasks = [ant.constant_task(ant.crippled_leg(k)) for k in (None, 0, 3)]
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
-    acts = jnp.asarray(_actions(8, 20))
-    out = np.asarray(f(jax.random.PRNGKey(0), batch, acts))
+def test_vmapped_tasks_differ_and_no_recompile():
+    ant = envs.make("ant_crippled")
+    acts = np.repeat(_actions(8)[None], 3, 0)
+    _, (_, _, out) = _rollout("ant_crippled", [ant.constant_task(ant.crippled_leg(k)) for k in (None, 0, 3)], acts, seed=0)
+    out = out[:, :20]
     assert np.abs(out[0] - out[1]).max() > 1e-3 and np.abs(out[1] - out[2]).max() > 1e-3
     # New task values (other legs): same compiled program.
-    batch2 = jax.tree.map(lambda *x: jnp.stack(x), *[ant.constant_task(ant.crippled_leg(k)) for k in (1, 2, 2)])
-    f(jax.random.PRNGKey(0), batch2, acts)
-    assert len(traces) == 1
+    _rollout("ant_crippled", [ant.constant_task(ant.crippled_leg(k)) for k in (1, 2, 2)], acts, seed=0)
+    assert len(_batched("ant_crippled")[1]) == 1
 
 
 def test_schedule_switches_mid_rollout(ant):
@@ -209,20 +248,12 @@ def test_slope_terrain_changes_height_profile():
     x0 = 9.0
     h_at = float(np.interp(x0, column_x(), np.asarray(params.heights)))
 
-    def rest_z(task, z0):
-        # Drop the cheetah from its usual height above the local ground at x0.
-        s = env.reset(jax.random.PRNGKey(0), task)
-        s = s.replace(data=s.data.replace(qpos=s.data.qpos.at[0].set(x0).at[1].set(z0)))
-
-        def body(s, a):
-            s = env.step(s, a)
-            return s, s.data.qpos[1]
-
-        return jax.lax.scan(body, s, jnp.zeros((80, 6)))[1][-1]
-
-    f = jax.jit(rest_z)
-    flat = float(f(env.constant_task(SlopeParams(heights=jnp.zeros_like(params.heights))), 0.0))
-    sloped = float(f(steep, h_at))
+    # Drop the cheetah from its usual height above the local ground at x0; 80 steps of zero action.
+    flat = env.constant_task(SlopeParams(heights=jnp.zeros_like(params.heights)))
+    shift = np.zeros((2, env.mj_model.nq), np.float32)
+    shift[:, 0], shift[1, 1] = x0, h_at
+    _, (qpos, _, _) = _rollout("hc_slope", [flat, steep], qpos_shift=shift, seed=0)
+    flat, sloped = float(qpos[0, 79, 1]), float(qpos[1, 79, 1])
     assert h_at > 2.0
     # Feet span about +-0.5 m along a 1:3 slope, so the rest height may differ by up to ~0.17 m.
     assert abs((sloped - flat) - h_at) < 0.25, (sloped, flat, h_at)
@@ -269,20 +300,9 @@ def test_pier_heavier_damping_sinks_slower():
     env = envs.make("hc_pier")
     assert env.mj_model.body_subtreemass[env._torso] == pytest.approx(14.0)  # no mass rescaling
     block = 10  # qpos index of block 1's slide, the block under the cheetah at x = 0
-
-    def roll(task):
-        s = env.reset(jax.random.PRNGKey(0), task)
-
-        def body(s, a):
-            s = env.step(s, a)
-            return s, s.data.qpos[block]
-
-        return jax.lax.scan(body, s, jnp.zeros((30, 6)))[1]
-
-    f = jax.jit(jax.vmap(roll))
     tasks = [env.constant_task(PierParams(damping=jnp.full((NUM_BLOCKS,), d), friction=jnp.full((NUM_BLOCKS,), 0.4)))
              for d in (0.5, 100.0)]
-    z = np.asarray(f(jax.tree.map(lambda *x: jnp.stack(x), *tasks)))
+    z = _rollout("hc_pier", tasks, seed=0)[1][0][:, :30, block]  # 30 steps of zero action
     assert z[0, -6] < -0.1  # the light-damped block has sunk under the landing cheetah
     assert z[1, -6] > z[0, -6] + 0.02  # the heavily damped one is still on its way down
 
@@ -291,12 +311,8 @@ def test_arm_stronger_force_pulls_object_lower():
     from gralb_jax.envs.arm import _down
 
     env = envs.make("arm_force")
-
-    def roll(task):
-        s = env.reset(jax.random.PRNGKey(0), task)
-        return jax.lax.scan(lambda s, a: (env.step(s, a), ()), s, jnp.zeros((40, 7)))[0].obs[-1]
-
-    z = np.asarray(jax.jit(jax.vmap(roll))(jax.tree.map(lambda *x: jnp.stack(x), *[env.constant_task(_down(g)) for g in (0.3, 2.0, 6.0)])))
+    tasks = [env.constant_task(_down(g)) for g in (0.3, 2.0, 6.0)]
+    z = _rollout("arm_force", tasks, seed=0)[1][2][:, 39, -1]  # the object's height above the goal at step 40
     assert z[0] > z[1] + 0.05 and z[1] > z[2] + 0.05, z
     m = envs.test_task(env, "m", 500)
     gs = [-float(m.at(jnp.int32(t)).force[2]) for t in (0, 49, 50, 100, 499)]
@@ -305,35 +321,17 @@ def test_arm_stronger_force_pulls_object_lower():
 
 
 def test_every_registered_task_steps_without_nan():
-    """Every env x test task resets and steps under jit and vmap; a new task value does not recompile.
-
-    (hc_disabled and ant_crippled get the same checks, and more, in the tests above.)
-    """
+    """Every registered env has a float32 parity-and-test-task test above except hc_slope: its test
+    tasks and a train task step without NaN here, and new task values do not recompile."""
     assert set(envs.REGISTRY) == {"hc_disabled", "ant_crippled", "hc_slope", "hc_pier", "arm_force"}
-    for name in ("hc_slope", "hc_pier", "arm_force"):
-        env = envs.make(name)
-        tasks = [t for _, t in env.test_tasks(60).values()]
-        tasks.append(env.sample_train_task(jax.random.PRNGKey(1)))
-        batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
-        traces = []
-
-        def roll(key, task):
-            traces.append(1)
-            s = env.reset(key, task)
-            acts = 0.5 * jnp.sin(jnp.arange(20)[:, None] * 0.3 + jnp.arange(env.action_size))
-
-            def body(s, a):
-                s = env.step(s, a)
-                return s, s.obs
-
-            return jax.lax.scan(body, s, acts)[1]
-
-        f = jax.jit(jax.vmap(roll, in_axes=(None, 0)))
-        obs = np.asarray(f(jax.random.PRNGKey(0), batch))
-        assert np.isfinite(obs).all(), name
-        other = jax.tree.map(lambda *x: jnp.stack(x), *[env.sample_train_task(jax.random.PRNGKey(k)) for k in range(len(tasks))])
-        f(jax.random.PRNGKey(0), other)
-        assert len(traces) == 1, name
+    assert {c[0] for c in CASES} == set(envs.REGISTRY) - {"hc_slope"}
+    env = envs.make("hc_slope")
+    tasks = [t for _, t in env.test_tasks(STEPS).values()] + [env.sample_train_task(jax.random.PRNGKey(1))]
+    acts = np.repeat(0.5 * np.sin(np.arange(STEPS)[:, None] * 0.3 + np.arange(6))[None], len(tasks), 0)
+    _, (_, _, obs) = _rollout("hc_slope", tasks, acts, seed=0)
+    assert np.isfinite(obs).all()
+    _rollout("hc_slope", [env.sample_train_task(jax.random.PRNGKey(k)) for k in range(B)])
+    assert len(_batched("hc_slope")[1]) == 1
 
 
 def test_physics_matmuls_run_at_full_precision_whatever_the_default(ant):
@@ -341,7 +339,7 @@ def test_physics_matmuls_run_at_full_precision_whatever_the_default(ant):
     would destabilise MJX's solver on a GPU, while the model's matmuls follow the default."""
     import re
 
-    state = ant.reset(jax.random.PRNGKey(0), ant.constant_task())
+    state = jax.eval_shape(ant.reset, jax.random.PRNGKey(0), ant.constant_task())
     with jax.default_matmul_precision("bfloat16"):
         text = jax.jit(ant.step).lower(state, jnp.zeros(ant.action_size)).as_text()
         model_text = jax.jit(lambda a, b: a @ b).lower(jnp.ones((4, 4)), jnp.ones((4, 4))).as_text()

@@ -1,5 +1,5 @@
-"""Data parallelism: 1 and 4 (forced host) devices give the same collection and training step,
-and nothing recompiles across iterations."""
+"""Data parallelism: 1 and 4 (forced host) CPU devices give the same training, a 4-device checkpoint
+restores on one device, and the weak-scaling bench shards the data and all-reduces the gradient."""
 
 import json
 import os
@@ -8,53 +8,64 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+# Algorithm 1 (train(), which compiles each program once ahead of time, so a sharding that changed
+# between iterations would fail the call) on hc_disabled; num_envs divisible by 4.
+OVERRIDES = dict(num_envs=4, batch_size=8, num_iterations=3)
+
 SCRIPT = r"""
 import json, sys, jax, numpy as np
-from gralb_jax import envs, runtime
+from gralb_jax import runtime
 from gralb_jax.configs import get_config
-from gralb_jax.meta_train import Trainer
-from gralb_jax.update_rules import make_learner
-runtime.quiet()
-ndev = int(sys.argv[1])
-assert len(jax.devices()) >= ndev
-cfg = get_config("hc_disabled", "grbal", "tiny", num_envs=4, batch_size=8, num_iterations=3)
-env = envs.make("hc_disabled")
-from gralb_jax.sharding import data_mesh
-trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size), mesh=data_mesh(jax.devices()[:ndev]))
-traces = []
-def it(s):
-    traces.append(1)
-    return trainer.iteration(s)
-f = jax.jit(it)
-state = trainer.init(jax.random.PRNGKey(0))
-out = {}
-for i in range(3):
-    state, m = f(state)
-    out[f"return_{i}"] = float(m["return"]); out[f"loss_{i}"] = float(m["train_loss_post"])
-leaf = jax.tree.leaves(state.params["theta"])[0]
-out["param_sum"] = float(np.asarray(leaf).sum())
-out["obs_sum"] = float(np.asarray(state.data.obs).sum())
-out["traces"] = len(traces)
-out["num_shards"] = len(jax.tree.leaves(state.data.obs)[0].sharding.device_set)
-print("RESULT " + json.dumps(out))
+from gralb_jax.train import train
+runtime.setup()
+assert len(jax.devices()) == 4
+state, history, _ = train(get_config("hc_disabled", "grbal", "tiny", **json.loads(sys.argv[2])), sys.argv[1], progress=False)
+print("RESULT " + json.dumps(dict(
+    returns=[h["return"] for h in history], losses=[h["train_loss_post"] for h in history],
+    params=[float(np.asarray(x).sum()) for x in jax.tree.leaves(state.params)],
+    obs_sum=float(np.asarray(state.data.obs).sum()), num_shards=len(state.data.obs.sharding.device_set))))
 """
 
 
-def _run(ndev):
-    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(ndev)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+def _xla_flags(**extra):
+    """This process's XLA flags (the test-time optimisation level) without a forced device count."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    return " ".join(flags + [f"--{k}={v}" for k, v in extra.items()])
+
+
+def test_four_devices_agree_with_one_and_their_checkpoint_restores_on_one(tmp_path):
+    """Train on 4 CPU devices (GRALB_JAX_CPU_DEVICES=4) in a child process and on this process's one
+    device: the same returns, losses, parameters and data come back (the data on 4 shards there).
+    The 4-device checkpoint then loads here, placed on this device, and evaluates."""
+    import jax
+    import numpy as np
+
+    from gralb_jax import eval as eval_lib
+    from gralb_jax.configs import get_config
+    from gralb_jax.train import train
+
+    wd = str(tmp_path / "four")
+    env = dict(os.environ, PYTHONPATH=ROOT, GRALB_JAX_CPU_DEVICES="4", JAX_PLATFORMS="cpu", XLA_FLAGS=_xla_flags())
+    r = subprocess.run([sys.executable, "-c", SCRIPT, wd, json.dumps(OVERRIDES)], capture_output=True, text=True,
+                       cwd=ROOT, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0]
-    return json.loads(line[len("RESULT "):])
+    four = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][len("RESULT "):])
+    assert four["num_shards"] == 4
 
+    assert len(jax.devices()) == 1
+    state, history, _ = train(get_config("hc_disabled", "grbal", "tiny", **OVERRIDES), str(tmp_path / "one"), progress=False)
+    one = dict(returns=[h["return"] for h in history], losses=[h["train_loss_post"] for h in history],
+               params=[float(np.asarray(x).sum()) for x in jax.tree.leaves(state.params)],
+               obs_sum=float(np.asarray(state.data.obs).sum()))
+    for k, v in one.items():
+        np.testing.assert_allclose(v, four[k], rtol=1e-4, atol=1e-4, err_msg=k)
 
-def test_one_and_four_devices_agree():
-    one, four = _run(1), _run(4)
-    assert one["traces"] == 1 and four["traces"] == 1
-    for k in one:
-        if k in ("traces", "num_shards"):
-            continue
-        assert abs(one[k] - four[k]) <= 1e-4 * max(1.0, abs(one[k])), (k, one[k], four[k])
+    cfg, env_, learner, restored = eval_lib.load(wd)
+    leaves = jax.tree.leaves(restored.params)
+    assert all(len(x.sharding.device_set) == 1 for x in leaves)
+    np.testing.assert_allclose([float(np.asarray(x).sum()) for x in leaves], four["params"], rtol=1e-6)
+    res = eval_lib.evaluate(cfg, env_, learner, restored.params, restored.norm, ["a"], 1, jax.random.PRNGKey(0))
+    assert np.isfinite(res["a"]["return_mean"])
 
 
 def test_weak_scaling_bench_shards_and_all_reduces(tmp_path):
@@ -62,7 +73,7 @@ def test_weak_scaling_bench_shards_and_all_reduces(tmp_path):
     program holds the gradient all-reduce (the 1-device one none), and the compiled programs take
     the state of a further iteration."""
     out = tmp_path / "scaling.json"
-    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=_xla_flags(xla_force_host_platform_device_count=4), JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-m", "benchmarks.scaling", "--envs", "hc_disabled", "--preset", "tiny",
                         "--devices", "1,4", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, env=env,
                        timeout=600)
@@ -75,30 +86,3 @@ def test_weak_scaling_bench_shards_and_all_reduces(tmp_path):
     assert one["collectives_meta_train"] == {} and four["collectives_meta_train"].get("all-reduce", 0) >= 1
     for key in ("iteration_s", "iteration2_s", "efficiency_iteration", "speedup_collect"):
         assert key in four and four[key] > 0, key
-
-
-def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
-    """Train on 4 CPU devices (GRALB_JAX_CPU_DEVICES=4), then load and evaluate the checkpoint in this
-    1-device process: the same parameters come back, placed on this process's device."""
-    wd = str(tmp_path / "four")
-    env = dict(os.environ, PYTHONPATH=ROOT, GRALB_JAX_CPU_DEVICES="4", JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
-    code = ("import sys, json, jax, numpy as np; from gralb_jax.configs import get_config; from gralb_jax.train import train; "
-            "assert len(jax.devices()) == 4; "
-            "cfg = get_config('hc_disabled', 'grbal', 'tiny', num_envs=4, batch_size=8); "
-            "s, _, _ = train(cfg, sys.argv[1], progress=False); "
-            "print('RESULT ' + json.dumps([float(np.asarray(x).sum()) for x in jax.tree.leaves(s.params)]))")
-    r = subprocess.run([sys.executable, "-c", code, wd], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    sums = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][len("RESULT "):])
-    import jax
-    import numpy as np
-
-    from gralb_jax import eval as eval_lib
-
-    cfg, env_, learner, state = eval_lib.load(wd)
-    leaves = jax.tree.leaves(state.params)
-    assert len(jax.devices()) == 1 and all(len(x.sharding.device_set) == 1 for x in leaves)
-    np.testing.assert_allclose([float(np.asarray(x).sum()) for x in leaves], sums, rtol=1e-6)
-    res = eval_lib.evaluate(cfg, env_, learner, state.params, state.norm, ["a"], 1, jax.random.PRNGKey(0))
-    assert np.isfinite(res["a"]["return_mean"])

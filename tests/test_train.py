@@ -137,15 +137,29 @@ def _one_line_error(r, pattern):
     assert len(lines) == 1 and pattern in lines[0], r.stderr[-2000:]
 
 
-def test_bad_inputs_give_one_line_errors(trained, tmp_path):
+def _main(module, argv, capsys):
+    """Run an entry point's main as `python -m module` does (runtime.run_cli), in this process."""
+    import importlib
+    import types
+
+    from gralb_jax.runtime import run_cli
+
+    with pytest.raises(SystemExit) as e:
+        run_cli(lambda: importlib.import_module(module).main(argv))
+    return types.SimpleNamespace(returncode=e.value.code, stderr=capsys.readouterr().err)
+
+
+def test_bad_inputs_give_one_line_errors(trained, tmp_path, capsys):
     _, workdir, _, _ = trained
+    # One through a real process (what a user runs); the rest in this process, through the same run_cli.
     _one_line_error(_cli("gralb_jax.train", "--env", "hc_disabld", "--preset", "tiny"), "unknown env 'hc_disabld'")
-    _one_line_error(_cli("gralb_jax.train", "--algo", "grball", "--preset", "tiny"), "unknown algorithm 'grball'")
-    _one_line_error(_cli("gralb_jax.train", "--preset", "tiny", "lerning_rate=1"), "unknown config field 'lerning_rate'")
-    _one_line_error(_cli("gralb_jax.train", "--preset", "tiny", "epochs=many"), "expects int")
-    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(tmp_path / "nope")), "does not exist")
-    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
-    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", workdir, "hidden_sizes=8"), "eval cannot override")
+    train_, eval_ = (lambda *a: _main("gralb_jax.train", list(a), capsys)), (lambda *a: _main("gralb_jax.eval", list(a), capsys))
+    _one_line_error(train_("--algo", "grball", "--preset", "tiny"), "unknown algorithm 'grball'")
+    _one_line_error(train_("--preset", "tiny", "lerning_rate=1"), "unknown config field 'lerning_rate'")
+    _one_line_error(train_("--preset", "tiny", "epochs=many"), "expects int")
+    _one_line_error(eval_("--checkpoint", str(tmp_path / "nope")), "does not exist")
+    _one_line_error(eval_("--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
+    _one_line_error(eval_("--checkpoint", workdir, "hidden_sizes=8"), "eval cannot override")
     # A corrupt checkpoint: garbage over the saved metadata and state files.
     bad = tmp_path / "corrupt"
     import shutil
@@ -156,7 +170,7 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path):
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"\x00garbage\xff" * 3)
-    _one_line_error(_cli("gralb_jax.eval", "--checkpoint", str(bad)), "corrupt checkpoint")
+    _one_line_error(eval_("--checkpoint", str(bad)), "corrupt checkpoint")
 
 
 def test_every_env_algo_preset_has_a_valid_config():
