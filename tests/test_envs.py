@@ -58,7 +58,7 @@ B = 6  # tasks per batched rollout: the most any test below needs (parity + 3 te
 
 @functools.lru_cache(maxsize=None)
 def _batched(name):
-    """(jit(vmap(reset + STEPS steps)), trace log) for env `name`: one compiled program per env serves
+    """(jit(vmap(reset + STEPS steps)), trace log, env) for env `name`: one compiled program per env serves
     every float32 rollout test below. Per element: key, task, a qpos shift applied after reset, actions
     [STEPS, nu]; returns the reset (qpos, qvel) and the per-step (qpos, qvel, obs)."""
     env = envs.make(name)
@@ -75,20 +75,19 @@ def _batched(name):
 
         return (s.data.qpos, s.data.qvel), jax.lax.scan(body, s, actions)[1]
 
-    return jax.jit(jax.vmap(one)), traces
+    return jax.jit(jax.vmap(one)), traces, env
 
 
 def _rollout(name, tasks, actions=None, qpos_shift=None, seed=3):
     """Run `tasks` (a list, padded to B with its first) through _batched(name); numpy outputs of the
     given tasks only. actions: [len(tasks), STEPS, nu] (default zeros), qpos_shift: [len(tasks), nq]."""
-    env = envs.make(name)
+    f, _, env = _batched(name)
     n = len(tasks)
     assert n <= B
     acts = np.zeros((n, STEPS, env.action_size), np.float32) if actions is None else np.asarray(actions, np.float32)
     shift = np.zeros((n, env.mj_model.nq), np.float32) if qpos_shift is None else np.asarray(qpos_shift, np.float32)
     pad = lambda x: np.concatenate([x, np.repeat(x[:1], B - n, 0)])
     tasks = tasks + [tasks[0]] * (B - n)
-    f, _ = _batched(name)
     keys = jnp.stack([jax.random.PRNGKey(seed)] * B)
     # numpy stacking: no weakly typed leaves (jnp.full(.., 0.5)), which would retrace.
     out = f(keys, jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *tasks), pad(shift), pad(acts))

@@ -13,18 +13,27 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OVERRIDES = dict(num_envs=4, batch_size=8, num_iterations=3)
 
 SCRIPT = r"""
-import json, sys, jax, numpy as np
+import json, sys, jax
 from gralb_jax import runtime
 from gralb_jax.configs import get_config
 from gralb_jax.train import train
+sys.path.insert(0, sys.argv[3])
+from test_sharding import _summary
 runtime.setup()
 assert len(jax.devices()) == 4
 state, history, _ = train(get_config("hc_disabled", "grbal", "tiny", **json.loads(sys.argv[2])), sys.argv[1], progress=False)
-print("RESULT " + json.dumps(dict(
-    returns=[h["return"] for h in history], losses=[h["train_loss_post"] for h in history],
-    params=[float(np.asarray(x).sum()) for x in jax.tree.leaves(state.params)],
-    obs_sum=float(np.asarray(state.data.obs).sum()), num_shards=len(state.data.obs.sharding.device_set))))
+print("RESULT " + json.dumps(dict(_summary(state, history), num_shards=len(state.data.obs.sharding.device_set))))
 """
+
+
+def _summary(state, history):
+    """What the 1- and 4-device runs must agree on: per-iteration return and loss, parameter and data sums."""
+    import jax
+    import numpy as np
+
+    return dict(returns=[h["return"] for h in history], losses=[h["train_loss_post"] for h in history],
+                params=[float(np.asarray(x).sum()) for x in jax.tree.leaves(state.params)],
+                obs_sum=float(np.asarray(state.data.obs).sum()))
 
 
 def _xla_flags(**extra):
@@ -46,18 +55,15 @@ def test_four_devices_agree_with_one_and_their_checkpoint_restores_on_one(tmp_pa
 
     wd = str(tmp_path / "four")
     env = dict(os.environ, PYTHONPATH=ROOT, GRALB_JAX_CPU_DEVICES="4", JAX_PLATFORMS="cpu", XLA_FLAGS=_xla_flags())
-    r = subprocess.run([sys.executable, "-c", SCRIPT, wd, json.dumps(OVERRIDES)], capture_output=True, text=True,
-                       cwd=ROOT, env=env, timeout=600)
+    args = [sys.executable, "-c", SCRIPT, wd, json.dumps(OVERRIDES), os.path.dirname(os.path.abspath(__file__))]
+    r = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     four = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][len("RESULT "):])
     assert four["num_shards"] == 4
 
     assert len(jax.devices()) == 1
     state, history, _ = train(get_config("hc_disabled", "grbal", "tiny", **OVERRIDES), str(tmp_path / "one"), progress=False)
-    one = dict(returns=[h["return"] for h in history], losses=[h["train_loss_post"] for h in history],
-               params=[float(np.asarray(x).sum()) for x in jax.tree.leaves(state.params)],
-               obs_sum=float(np.asarray(state.data.obs).sum()))
-    for k, v in one.items():
+    for k, v in _summary(state, history).items():
         np.testing.assert_allclose(v, four[k], rtol=1e-4, atol=1e-4, err_msg=k)
 
     cfg, env_, learner, restored = eval_lib.load(wd)
