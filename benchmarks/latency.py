@@ -104,6 +104,8 @@ def main(argv=None):
         row = measure(args.env, args.samples, args.horizon, args.batch, args.dtype, args.unroll, args.scan_steps, hidden)
         row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
         print(json.dumps(row))
+        if args.out:
+            write_json(args.out, row)
         return row
     rows = []
     child = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--sweep"]

@@ -21,3 +21,13 @@ def test_bench_tiny_runs_every_part(tmp_path):
                 assert np.isfinite(r[key]) and r[key] > 0, (r["bench"], key, r[key])
     phys = next(r for r in result["rows"] if r["bench"] == "physics")
     assert "ratio_ours_over_brax" in phys or "brax" in phys  # brax's env measured, or why not
+
+
+def test_latency_tool_writes_its_row(tmp_path):
+    from benchmarks import latency
+
+    out = tmp_path / "latency.json"
+    row = latency.main(["--samples", "8", "--horizon", "3", "--hidden", "8", "--scan-steps", "2", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(row))
+    for key in ("per_call_ms", "in_scan_ms", "per_call_h1_ms", "in_scan_h1_ms"):
+        assert np.isfinite(row[key]) and row[key] > 0, (key, row[key])
