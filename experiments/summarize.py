@@ -28,12 +28,13 @@ def training(d):
         if not rows:
             continue
         out += [f"### training {name}", "",
-                "| iteration | return | collect s | meta-train s | err pre / post (collection) | data |",
-                "| --- | --- | --- | --- | --- | --- |"]
+                "| iteration | return | collect s | meta-train s | err pre / post (collection, mean) | median | data |",
+                "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in rows:
             out.append(f"| {r['iteration']} | {_fmt(r.get('return'))} | {_fmt(r.get('collect_s'))} | "
                        f"{_fmt(r.get('train_s'))} | {_fmt(r.get('collect_err_pre'), 4)} / "
-                       f"{_fmt(r.get('collect_err_post'), 4)} | {int(r.get('data_size', 0))} |")
+                       f"{_fmt(r.get('collect_err_post'), 4)} | {_fmt(r.get('collect_err_pre_median'), 4)} / "
+                       f"{_fmt(r.get('collect_err_post_median'), 4)} | {int(r.get('data_size', 0))} |")
         run = sum(r.get("iteration_s", 0.0) for r in rows)
         comp = sum(r.get(k, 0.0) for r in rows for k in r if k.startswith("compile_"))
         out += ["", f"{len(rows)} iterations: run {run:.1f} s (collection {sum(r.get('collect_s', 0) for r in rows):.1f}"

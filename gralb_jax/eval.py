@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from gralb_jax import envs, online
 from gralb_jax.configs import apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
+from gralb_jax.meta_train import masked_mean_median
 
 # Fields that change only the test-time procedure (planner, adaptation window and step), not the model.
 EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_temperature_scale", "mppi_noise_std", "mppi_iterations", "planner_unroll",
@@ -53,13 +54,15 @@ def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episo
     for i, letter in enumerate(letters):
         sl = slice(i * episodes, (i + 1) * episodes)
         ret = roll.reward[sl].sum(axis=-1)
-        valid = roll.err_valid[sl]
-        n = max(float(valid.sum()), 1.0)
+        pre, pre_median = masked_mean_median(roll.err_pre[sl], roll.err_valid[sl])
+        post, post_median = masked_mean_median(roll.err_post[sl], roll.err_valid[sl])
         out[letter] = {
             "return_mean": float(ret.mean()),
             "return_std": float(ret.std()),
-            "err_pre": float((roll.err_pre[sl] * valid).sum() / n),
-            "err_post": float((roll.err_post[sl] * valid).sum() / n),
+            "err_pre": float(pre),
+            "err_post": float(post),
+            "err_pre_median": float(pre_median),
+            "err_post_median": float(post_median),
             "episodes": episodes,
             "episode_length": T,
             "description": env.test_tasks(T)[letter][0],

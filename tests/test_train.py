@@ -52,7 +52,8 @@ def test_iteration_compiles_once(hc):
 def test_training_metrics_and_files(trained):
     cfg, workdir, state, history = trained
     assert [h["iteration"] for h in history] == list(range(cfg.num_iterations))
-    for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "iteration_s", "collect_err_post"):
+    for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "iteration_s", "collect_err_post",
+                "collect_err_pre_median", "collect_err_post_median"):
         assert np.isfinite(history[-1][key])
     assert "compile_s" in history[0]
     lines = open(os.path.join(workdir, "metrics.jsonl")).read().splitlines()
@@ -218,3 +219,17 @@ def test_per_part_returns_on_a_checkpoint(trained):
     assert list(res) == [f"joint {j}" for j in range(6)]
     rets = np.array([v["return_mean"] for v in res.values()])
     assert np.all(np.isfinite(rets)) and len(set(np.round(rets, 6))) > 1
+
+
+def test_masked_error_stats_against_numpy():
+    """Collection / evaluation error statistics skip masked entries; one outlier moves the mean, not the median."""
+    from gralb_jax.meta_train import masked_mean_median
+
+    e = np.array([[1.0, 2.0, 1e9, 7.0], [3.0, 4.0, 5.0, -1.0]], np.float32)
+    w = np.array([[1, 1, 1, 0], [0, 1, 1, 0]], np.float32)
+    mean, median = masked_mean_median(e, w)
+    kept = e[w > 0]  # 1, 2, 1e9, 4, 5
+    np.testing.assert_allclose(float(mean), kept.mean(), rtol=1e-6)
+    assert float(median) == 4.0
+    mean0, median0 = masked_mean_median(e, np.zeros_like(w))
+    assert float(mean0) == 0.0 and np.isnan(float(median0))
