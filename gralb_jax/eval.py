@@ -17,7 +17,6 @@ import jax.numpy as jnp
 from gralb_jax import envs, online
 from gralb_jax.configs import apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import masked_mean_median
 
 # Fields that change only the test-time procedure (planner, adaptation window and step), not the model.
 EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_temperature_scale", "mppi_noise_std", "mppi_iterations", "planner_unroll",
@@ -54,8 +53,8 @@ def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episo
     for i, letter in enumerate(letters):
         sl = slice(i * episodes, (i + 1) * episodes)
         ret = roll.reward[sl].sum(axis=-1)
-        pre, pre_median = masked_mean_median(roll.err_pre[sl], roll.err_valid[sl])
-        post, post_median = masked_mean_median(roll.err_post[sl], roll.err_valid[sl])
+        pre, pre_median = online.masked_mean_median(roll.err_pre[sl], roll.err_valid[sl])
+        post, post_median = online.masked_mean_median(roll.err_post[sl], roll.err_valid[sl])
         out[letter] = {
             "return_mean": float(ret.mean()),
             "return_std": float(ret.std()),

@@ -26,12 +26,6 @@ except ImportError:  # pragma: no cover
     from jax._src.core import Tracer as _Tracer
 
 
-def masked_mean_median(e, w):
-    """Mean and median of the entries of e [N, T] where the 0/1 mask w [N, T] is set; (0, nan) if none is."""
-    mean = jnp.sum(jnp.where(w > 0, e, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
-    return mean, jnp.nanmedian(jnp.where(w > 0, e, jnp.nan))
-
-
 @struct.dataclass
 class TrainState:
     params: dict
@@ -114,8 +108,8 @@ class Trainer:
         # Metrics of the paths kept in the dataset; a non-finite path is counted, not averaged.
         kept = ds_lib.finite_paths(roll.obs, roll.act, roll.next_obs)
         w = jnp.where(kept[:, None], roll.err_valid, 0.0)
-        pre_mean, pre_median = masked_mean_median(roll.err_pre, w)
-        post_mean, post_median = masked_mean_median(roll.err_post, w)
+        pre_mean, pre_median = online.masked_mean_median(roll.err_pre, w)
+        post_mean, post_median = online.masked_mean_median(roll.err_post, w)
         metrics = {
             "return": jnp.sum(jnp.where(kept, jnp.sum(roll.reward, axis=-1), 0.0)) / jnp.maximum(jnp.sum(kept), 1),
             "collect_err_pre": pre_mean,

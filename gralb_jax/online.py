@@ -63,6 +63,12 @@ class Rollout:
     err_valid: jax.Array  # 1 where a full M + K history existed
 
 
+def masked_mean_median(e, w):
+    """Mean and median of the errors e [N, T] (a Rollout's err_pre / err_post) where the 0/1 mask w
+    [N, T] is set; (0, nan) if none is. A NaN under the mask makes the mean NaN; the median skips it."""
+    mean = jnp.sum(jnp.where(w > 0, e, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
+    return mean, jnp.nanmedian(jnp.where(w > 0, e, jnp.nan))
+
 def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
     """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
 
