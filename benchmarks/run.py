@@ -86,7 +86,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         if torch_peer:
             from benchmarks.torch_peer import bench_torch_mppi
 
-            peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b)
+            peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b, dtype=dtype)
             row.update(peer)
             best = min([v for k, v in peer.items() if k in ("torch_eager_ms", "torch_compiled_ms")], default=None)
             if best is not None:
@@ -380,10 +380,12 @@ def main(argv=None):
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
+        # PyTorch at the same dtype, once per dtype (its first variant).
+        firsts = {dt: i for i, (dt, _) in reversed(list(enumerate(variants)))}
         for i, (dt, un) in enumerate(variants):
             for env_name, (n, h) in z["planner"].items():
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), torch_peer=i == 0)
+                              unroll=h if un == "full" else int(un), torch_peer=firsts[dt] == i)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)

@@ -7,8 +7,11 @@ import statistics
 import time
 
 
-def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch, repeats=20):
-    """Median ms per control step for eager and compiled PyTorch MPPI; {} rows with reasons if unavailable."""
+def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch, repeats=20, dtype="float32"):
+    """Median ms per control step for eager and compiled PyTorch MPPI; {} rows with reasons if unavailable.
+
+    dtype "bfloat16" runs the MLP's weights and matmuls in bf16 (states, returns and the MPPI average
+    stay float32), as our planner's `model_dtype=bfloat16` does."""
     try:
         import torch
     except ImportError:
@@ -19,7 +22,8 @@ def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch,
     layers = []
     for a, b in zip(sizes[:-1], sizes[1:], strict=True):
         layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
-    net = torch.nn.Sequential(*layers[:-1]).to(dev)
+    mdt = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
+    net = torch.nn.Sequential(*layers[:-1]).to(dev, mdt)
 
     def plan(obs, mean):
         # obs [B, O], mean [B, H, A]
@@ -29,7 +33,7 @@ def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch,
         ret = torch.zeros(batch, num_samples, device=dev)
         for t in range(horizon):
             a = acts[:, :, t]
-            nxt = x + net(torch.cat([x, a], -1))
+            nxt = x + net(torch.cat([x, a], -1).to(mdt)).float()
             ret = ret + (nxt[..., -3] - x[..., -3]) / 0.01 - 0.05 * (a * a).sum(-1)
             x = nxt
         w = torch.softmax(ret - ret.max(-1, keepdim=True).values, -1)
@@ -53,7 +57,7 @@ def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch,
                 runs.append(time.perf_counter() - t)
         return 1e3 * statistics.median(runs)
 
-    out = {"torch_version": torch.__version__, "torch_device": dev, "torch_eager_ms": timeit(plan)}
+    out = {"torch_version": torch.__version__, "torch_device": dev, "torch_dtype": dtype, "torch_eager_ms": timeit(plan)}
     try:
         t0 = time.perf_counter()
         compiled = torch.compile(plan, mode="reduce-overhead")

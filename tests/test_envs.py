@@ -135,6 +135,17 @@ def test_matches_c_engine_float32_batched_with_every_test_task(name, cls, params
     nq = env.mj_model.nq
     eq, ev = np.abs(qpos[0] - ref[:, :nq]).max(), np.abs(qvel[0] - ref[:, nq:]).max()
     assert eq < TOL32[name][0] and ev < TOL32[name][1], (eq, ev)
+    # The post-step observation pass (kinematics, subtree centres of mass) against C's mj_kinematics
+    # and mj_comPos at the same final state.
+    m = env._build_mj_model()
+    env.apply_task_to_mj_model(m, params)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos[0, -1], qvel[0, -1]
+    env.apply_task_to_mj_data(d, params)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    from mujoco import mjx
+    np.testing.assert_allclose(obs[0, -1], np.asarray(env.observation(mjx.put_data(m, d))), rtol=1e-5, atol=1e-5)
     _rollout(name, [env.sample_train_task(jax.random.PRNGKey(k)) for k in range(B)])
     assert len(_batched(name)[1]) == 1
 
