@@ -3,8 +3,10 @@
 Our env observes the state after each physics step, so every step runs kinematics and subtree
 centres of mass again (brax's env observes once per n_frames = 5 physics steps). This times, in
 one run, our env stepping with brax's solver options under three observation passes:
-  com_pos:  `mjx.kinematics` + `mjx.com_pos` (the pass before session 9),
-  subtree:  `mjx.kinematics` + subtree centres of mass as one product (`MJXEnv._kinematics`, now),
+  com_pos:  `mjx.kinematics` + `mjx.com_pos` (`MJXEnv._kinematics`, what the env runs),
+  subtree:  `mjx.kinematics` + only the subtree centres of mass, as a multiply-sum with the static
+            subtree-membership matrix (a candidate: skips com_pos's cinert / cdof, which the next
+            `mjx.step` recomputes anyway),
   none:     no post-step pass (observations read pre-step poses; a lower bound, not an option),
 and brax's own MJX env, all in physics steps/s; prints each as a ratio to brax.
 
@@ -17,12 +19,44 @@ import argparse
 import copy
 import json
 import os
+import statistics
+import time
 
 import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
-from benchmarks.run import BRAX_NAMES, _with_solver_of, median_run_s, write_json
+from benchmarks.run import BRAX_NAMES, _with_solver_of, write_json
+
+
+def subtree_matrix(m: mujoco.MjModel) -> np.ndarray:
+    """[nbody, nbody] float32: S[b, c] = 1 where body c is in the subtree rooted at body b."""
+    S = np.zeros((m.nbody, m.nbody), np.float32)
+    for c in range(m.nbody):
+        b = c
+        while True:
+            S[b, c] = 1.0
+            if b == 0:
+                break
+            b = int(m.body_parentid[b])
+    return S
+
+
+def subtree_pass(mj_model: mujoco.MjModel):
+    """Kinematics + subtree centres of mass only (equal to com_pos's `subtree_com` within rounding)."""
+    S = subtree_matrix(mj_model)
+
+    def kin(m, d):
+        d = mjx.kinematics(m, d)
+        s = jnp.asarray(S, d.xipos.dtype)
+        total = jnp.sum(s * m.body_mass, axis=1)
+        weighted = jnp.sum(s[:, :, None] * (m.body_mass[:, None] * d.xipos)[None], axis=1)
+        com = weighted / jnp.maximum(total, mujoco.mjMINVAL)[:, None]
+        return d.replace(subtree_com=jnp.where((total < mujoco.mjMINVAL)[:, None], d.xipos, com))
+
+    return kin
 
 
 def main(argv=None):
@@ -42,10 +76,7 @@ def main(argv=None):
     n_frames = getattr(benv, "_n_frames", 1)
     env = _with_solver_of(envs.make(args.env), benv.sys.opt)
 
-    def com_pos(m, d):
-        return mjx.com_pos(m, mjx.kinematics(m, d))
-
-    variants = {"com_pos": com_pos, "subtree": env._kinematics, "none": lambda m, d: d}
+    variants = {"com_pos": env._kinematics, "subtree": subtree_pass(env.mj_model), "none": lambda m, d: d}
 
     def ours(kin):
         e = copy.copy(env)
@@ -73,8 +104,16 @@ def main(argv=None):
     progs = {n: (jax.jit(ours(k)).lower(keys, acts).compile(), 1) for n, k in variants.items()}
     progs["brax"] = (jax.jit(theirs).lower(keys, acts).compile(), n_frames)
     a, b = np.asarray(progs["com_pos"][0](keys, acts)), np.asarray(progs["subtree"][0](keys, acts))
-    sps = {n: args.batch * args.steps * nf / median_run_s(c, keys, acts, repeats=args.repeats)
-           for n, (c, nf) in progs.items()}
+    # Repeats interleaved across the four programs, so a drift in the machine's speed hits them alike.
+    runs = {n: [] for n in progs}
+    for c, _ in progs.values():
+        jax.block_until_ready(c(keys, acts))
+    for _ in range(args.repeats):
+        for n, (c, _) in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(keys, acts))
+            runs[n].append(time.perf_counter() - t)
+    sps = {n: args.batch * args.steps * nf / statistics.median(runs[n]) for n, (_, nf) in progs.items()}
     dev = jax.devices()[0]
     row = {"bench": "obs_pass", "env": args.env, "device": dev.device_kind, "batch": args.batch, "steps": args.steps,
            "physics_steps_per_s": sps, "ratio_over_brax": {n: v / sps["brax"] for n, v in sps.items() if n != "brax"},

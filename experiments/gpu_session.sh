@@ -11,11 +11,12 @@
 #      checkpoint, returns on PRECISION_TASKS; the physics bench's compilation (PHYSICS_ENVS)
 #   3. timed, alone, once 2 is done: physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX
 #      vs C MuJoCo
-#   4. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
+#   4. OBS_PASS=B: timed, alone: the post-step observation passes vs brax's ant at batch B (benchmarks/obs_pass.py)
+#   5. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
 #      dtype in LATENCY_DTYPES (default float32 bfloat16)
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...|none] [ALGOS="grbal mb"] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] \
+#   [ENVS=...|none] [ALGOS="grbal mb"] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -79,6 +80,12 @@ if [ -n "${PHYS_PID:-}" ]; then
   wait "$PHYS_PID"; echo "-- physics"; quiet < "$OUTDIR/physics.log" | tail -32
 fi
 rm -f "$BARRIER"
+if [ -n "${OBS_PASS:-}" ]; then
+  T=$(cap 240)
+  echo "== $(( $(date +%s) - START )) s: observation passes vs brax, ant, batch $OBS_PASS (timeout $T s)"
+  timeout "$T" python3 -m benchmarks.obs_pass --env ant_crippled --batch "$OBS_PASS" --steps 20 \
+    --out "$OUTDIR/obs_pass_ant_b$OBS_PASS.json" 2>&1 | quiet | tail -3
+fi
 if [ -n "${LATENCY:-}" ]; then
   for DT in ${LATENCY_DTYPES:-float32 bfloat16}; do
     T=$(cap 200); [ "$T" -le 20 ] && break

@@ -115,7 +115,6 @@ class MJXEnv:
         self.reset_noise_mask_v = np.ones(self.mj_model.nv, np.float32)
         self._ctrl_lo = jnp.asarray(lo, self.model.actuator_ctrlrange.dtype)
         self._ctrl_hi = jnp.asarray(hi, self.model.actuator_ctrlrange.dtype)
-        self._subtree = subtree_matrix(self.mj_model)
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -218,20 +217,10 @@ class MJXEnv:
         reward = self.reward(state.obs, action, obs).astype(jnp.float32)
         return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1)
 
-    def _kinematics(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
-        """Body poses and subtree centres of mass at `data.qpos`: what observations read.
-
-        `mjx.com_pos` would also rebuild cinert and cdof, which the next `mjx.step` recomputes
-        anyway; this observation pass runs once per physics step, so it computes `subtree_com` as one
-        product with the static subtree-membership matrix instead of a reverse tree scan (equal to
-        `mjx.com_pos`'s within float rounding; tested). cinert and cdof stay those of the last step.
-        """
+    @staticmethod
+    def _kinematics(model: mjx.Model, data: mjx.Data) -> mjx.Data:
         data = mjx.kinematics(model, data)
-        mass = model.body_mass
-        S = self._subtree.astype(data.xipos.dtype)
-        total = S @ mass
-        com = (S @ (mass[:, None] * data.xipos)) / jnp.maximum(total, mujoco.mjMINVAL)[:, None]
-        return data.replace(subtree_com=jnp.where((total < mujoco.mjMINVAL)[:, None], data.xipos, com))
+        return mjx.com_pos(model, data)
 
     def _check_task(self, task: Task) -> None:
         if not isinstance(task, Task):
@@ -239,19 +228,6 @@ class MJXEnv:
         ref = jax.tree.structure(self.constant_task().params)
         if jax.tree.structure(task.params) != ref:
             raise GralbError(f"{self.name}: task parameters have the wrong structure for this env")
-
-
-def subtree_matrix(m: mujoco.MjModel) -> np.ndarray:
-    """[nbody, nbody] float32: S[b, c] = 1 where body c is in the subtree rooted at body b."""
-    S = np.zeros((m.nbody, m.nbody), np.float32)
-    for c in range(m.nbody):
-        b = c
-        while True:
-            S[b, c] = 1.0
-            if b == 0:
-                break
-            b = int(m.body_parentid[b])
-    return S
 
 
 def body_id(m: mujoco.MjModel, name: str) -> int:
