@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from benchmarks.run import BRAX_NAMES, _with_solver_of, write_json
+from benchmarks.run import BRAX_NAMES, _with_solver_of, brax_rollout_of, rollout_of, write_json
 
 
 def subtree_matrix(m: mujoco.MjModel) -> np.ndarray:
@@ -81,28 +81,12 @@ def main(argv=None):
     def ours(kin):
         e = copy.copy(env)
         e._kinematics = kin
-
-        def run(keys, acts):
-            def one(k, a_seq):
-                s = e.reset(k, e.constant_task())
-                return jax.lax.scan(lambda s, a: (e.step(s, a), ()), s, a_seq)[0].obs
-
-            return jax.vmap(one)(keys, acts)
-
-        return run
-
-    def theirs(keys, acts):
-        def one(k, a_seq):
-            s = benv.reset(k)
-            return jax.lax.scan(lambda s, a: (benv.step(s, a), ()), s, a_seq)[0].obs
-
-        with jax.default_matmul_precision(env.physics_precision):
-            return jax.vmap(one)(keys, acts)
+        return rollout_of(e)
 
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (args.batch, args.steps, env.action_size), minval=-1, maxval=1)
     progs = {n: (jax.jit(ours(k)).lower(keys, acts).compile(), 1) for n, k in variants.items()}
-    progs["brax"] = (jax.jit(theirs).lower(keys, acts).compile(), n_frames)
+    progs["brax"] = (jax.jit(brax_rollout_of(benv, env.physics_precision)).lower(keys, acts).compile(), n_frames)
     a, b = np.asarray(progs["com_pos"][0](keys, acts)), np.asarray(progs["subtree"][0](keys, acts))
     # Repeats interleaved across the four programs, so a drift in the machine's speed hits them alike.
     runs = {n: [] for n in progs}

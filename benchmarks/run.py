@@ -148,23 +148,40 @@ SIZES = {
 }
 
 
+def rollout_of(env):
+    """(keys [B], actions [B, T, A]) -> final observations [B, O]: reset under the constant task, T steps."""
+
+    def run(keys, acts):
+        def one(k, a_seq):
+            s = env.reset(k, env.constant_task())
+            return jax.lax.scan(lambda s, a: (env.step(s, a), ()), s, a_seq)[0].obs
+
+        return jax.vmap(one)(keys, acts)
+
+    return run
+
+
+def brax_rollout_of(benv, precision):
+    """The same rollout through brax's env, its matmuls at `precision` (ours run the physics at
+    MJXEnv.physics_precision: like for like)."""
+
+    def run(keys, acts):
+        def one(k, a_seq):
+            s = benv.reset(k)
+            return jax.lax.scan(lambda s, a: (benv.step(s, a), ()), s, a_seq)[0].obs
+
+        with jax.default_matmul_precision(precision):
+            return jax.vmap(one)(keys, acts)
+
+    return run
+
+
 def _physics_programs(env_name, brax_name, batches, steps):
     """[(env_name, batch, who, fn, args, n_frames)] for our env and brax's (if any), plus brax's error."""
     from gralb_jax import envs
 
     env = envs.make(env_name)
     A = env.action_size
-
-    def rollout_of(e):
-        def run(keys, acts):
-            def one(k, a_seq):
-                s = e.reset(k, e.constant_task())
-                return jax.lax.scan(lambda s, a: (e.step(s, a), ()), s, a_seq)[0].obs
-
-            return jax.vmap(one)(keys, acts)
-
-        return run
-
     ours, like, theirs, brax_error, n_frames = rollout_of(env), None, None, None, 1
     try:
         if brax_name is None:
@@ -174,15 +191,7 @@ def _physics_programs(env_name, brax_name, batches, steps):
         benv = brax_envs.get_environment(brax_name, backend="mjx")
         n_frames = getattr(benv, "_n_frames", 1)  # brax's env step runs n_frames physics steps
         like = rollout_of(_with_solver_of(env, benv.sys.opt))
-
-        def theirs(keys, acts):
-            def one(k, a_seq):
-                s = benv.reset(k)
-                return jax.lax.scan(lambda s, a: (benv.step(s, a), ()), s, a_seq)[0].obs
-
-            # Like for like: our physics runs its matmuls at full float32 (MJXEnv.physics_precision).
-            with jax.default_matmul_precision(env.physics_precision):
-                return jax.vmap(one)(keys, acts)
+        theirs = brax_rollout_of(benv, env.physics_precision)
     except Exception as e:  # brax missing or its env failing: report, don't stop
         brax_error = f"{type(e).__name__}: {e}"
     progs = []
@@ -380,12 +389,11 @@ def main(argv=None):
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        # PyTorch at the same dtype, once per dtype (its first variant).
-        firsts = {dt: i for i, (dt, _) in reversed(list(enumerate(variants)))}
         for i, (dt, un) in enumerate(variants):
+            first_of_dtype = dt not in [v[0] for v in variants[:i]]  # PyTorch once per dtype
             for env_name, (n, h) in z["planner"].items():
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), torch_peer=firsts[dt] == i)
+                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)

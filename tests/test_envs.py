@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from gralb_jax import envs
 from gralb_jax.errors import GralbError
@@ -144,7 +145,6 @@ def test_matches_c_engine_float32_batched_with_every_test_task(name, cls, params
     env.apply_task_to_mj_data(d, params)
     mujoco.mj_kinematics(m, d)
     mujoco.mj_comPos(m, d)
-    from mujoco import mjx
     np.testing.assert_allclose(obs[0, -1], np.asarray(env.observation(mjx.put_data(m, d))), rtol=1e-5, atol=1e-5)
     _rollout(name, [env.sample_train_task(jax.random.PRNGKey(k)) for k in range(B)])
     assert len(_batched(name)[1]) == 1
