@@ -182,7 +182,7 @@ def _physics_programs(env_name, brax_name, batches, steps):
 
     env = envs.make(env_name)
     A = env.action_size
-    ours, like, theirs, brax_error, n_frames = rollout_of(env), None, None, None, 1
+    ours, like, like_frames, theirs, brax_error, n_frames = rollout_of(env), None, None, None, None, 1
     try:
         if brax_name is None:
             raise LookupError("brax has no version of this env")
@@ -191,6 +191,7 @@ def _physics_programs(env_name, brax_name, batches, steps):
         benv = brax_envs.get_environment(brax_name, backend="mjx")
         n_frames = getattr(benv, "_n_frames", 1)  # brax's env step runs n_frames physics steps
         like = rollout_of(_with_solver_of(env, benv.sys.opt))
+        like_frames = rollout_of(_with_solver_of(env, benv.sys.opt, frame_skip=n_frames))
         theirs = brax_rollout_of(benv, env.physics_precision)
     except Exception as e:  # brax missing or its env failing: report, don't stop
         brax_error = f"{type(e).__name__}: {e}"
@@ -202,13 +203,16 @@ def _physics_programs(env_name, brax_name, batches, steps):
         if theirs is not None:
             progs.append((env_name, b, "brax", theirs, (keys, acts), n_frames))
             progs.append((env_name, b, "like", like, (keys, acts), 1))
+            if n_frames > 1:
+                progs.append((env_name, b, "like_frames", like_frames, (keys, acts), n_frames))
     return env, progs, brax_error
 
 
-def _with_solver_of(env, opt):
+def _with_solver_of(env, opt, frame_skip=1):
     """A copy of `env` whose physics uses brax's solver options `opt` (timestep, integrator, solver,
-    iterations, line search, disable flags): the like-for-like engine comparison. Only for timing:
-    the env's reward keeps its own dt."""
+    iterations, line search, disable flags) and `frame_skip` physics steps per env step (brax's
+    n_frames: one observation per that many physics steps, as brax's env): the like-for-like engine
+    comparison. Only for timing: the env's reward keeps its own dt."""
     import copy
 
     from mujoco import mjx
@@ -218,7 +222,7 @@ def _with_solver_of(env, opt):
               "tolerance", "ls_tolerance", "impratio"):
         setattr(m.opt, f, type(getattr(m.opt, f))(np.asarray(getattr(opt, f))))
     e = copy.copy(env)
-    e.mj_model, e.model, e._data0 = m, mjx.put_model(m), mjx.make_data(m)
+    e.mj_model, e.model, e._data0, e.frame_skip = m, mjx.put_model(m), mjx.make_data(m), frame_skip
     return e
 
 
@@ -259,10 +263,15 @@ def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
             if (n, b, "brax") in results:
                 bsps, bcs, nf = results[(n, b, "brax")]
                 lsps = results[(n, b, "like")][0]
-                # like_brax: our env stepping with brax's solver options, the same-settings comparison.
+                # like_brax: our env stepping with brax's solver options, the same-settings comparison,
+                # observing after every physics step (frame_skip 1) and, as brax's env, after every
+                # n_frames (like_brax_frames).
                 row.update(brax_physics_steps_per_s=bsps, brax_n_frames=nf, brax_compile_s=bcs,
                            ratio_ours_over_brax=sps / bsps, like_brax_steps_per_s=lsps,
                            ratio_like_for_like=lsps / bsps)
+                if (n, b, "like_frames") in results:
+                    fsps = results[(n, b, "like_frames")][0]
+                    row.update(like_brax_frames_steps_per_s=fsps, ratio_like_for_like_frames=fsps / bsps)
             else:
                 row["brax"] = brax_error
             rows.append(row)

@@ -67,14 +67,15 @@ def physics(d):
     for f in sorted(glob.glob(os.path.join(d, "physics*.json"))):
         res = json.load(open(f))
         out += [f"### physics ({res.get('device')}, {os.path.basename(f)})", "",
-                "| env | batch | ours steps/s | brax steps/s | ours / brax | ours with brax's solver / brax | C mj_step | C rollout |",
-                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+                "| env | batch | ours steps/s | brax steps/s | ours / brax | ours with brax's solver / brax | same, brax's n_frames / brax | C mj_step | C rollout |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         c = {(r["env"], r["bench"]): r.get("steps_per_s") for r in res["rows"] if r["bench"].startswith("physics_c")}
         for r in res["rows"]:
             if r["bench"] != "physics":
                 continue
             out.append(f"| {r['env']} | {r['batch']} | {r['steps_per_s']:.3g} | {_fmt(r.get('brax_physics_steps_per_s'))} | "
                        f"{_fmt(r.get('ratio_ours_over_brax'))} | {_fmt(r.get('ratio_like_for_like'))} | "
+                       f"{_fmt(r.get('ratio_like_for_like_frames'))} | "
                        f"{_fmt(c.get((r['env'], 'physics_c_mujoco')), 0)} | {_fmt(c.get((r['env'], 'physics_c_mujoco_rollout')), 0)} |")
         out.append("")
     return out

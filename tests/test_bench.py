@@ -21,6 +21,9 @@ def test_bench_tiny_runs_every_part(tmp_path):
                 assert np.isfinite(r[key]) and r[key] > 0, (r["bench"], key, r[key])
     phys = next(r for r in result["rows"] if r["bench"] == "physics")
     assert "ratio_ours_over_brax" in phys or "brax" in phys  # brax's env measured, or why not
+    if "ratio_ours_over_brax" in phys:  # like for like at frame_skip 1 and at brax's n_frames
+        r = phys["ratio_like_for_like_frames"]
+        assert phys["brax_n_frames"] > 1 and np.isfinite(r) and r > 0
 
 
 def test_latency_tool_writes_its_row(tmp_path):

@@ -46,9 +46,9 @@ class AntEnv(base.MJXEnv):
     name = "ant"
     task_model_fields = ("geom_size", "geom_pos")
 
-    def __init__(self, iterations: int = 4, ls_iterations: int = 10):
+    def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):
         self._solver = (iterations, ls_iterations)
-        super().__init__()
+        super().__init__(frame_skip)
         self._torso = base.body_id(self.mj_model, "torso")
         # Geometry of [healthy, leg 0, leg 1, leg 2, leg 3]: [5, ngeom, 3].
         variants = [self.mj_model] + [self._build_mj_model(crippled_leg=k) for k in range(4)]
@@ -57,7 +57,7 @@ class AntEnv(base.MJXEnv):
 
     def _build_mj_model(self, crippled_leg: int | None = None):
         spec = mujoco.MjSpec.from_file(base.brax_asset("ant.xml"))
-        base.set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_RK4, *self._solver)
+        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_RK4, *self._solver)
         if crippled_leg is not None:
             thigh, ankle, foot = (spec.geom(n) for n in LEG_GEOMS[crippled_leg])
             for g in (thigh, ankle):

@@ -44,9 +44,9 @@ class ArmEnv(base.MJXEnv):
     num_segments = 16  # (m) switches every 50 steps: up to 800 steps per episode
     task_data_fields = ("xfrc_applied",)
 
-    def __init__(self, iterations: int = 4, ls_iterations: int = 10):
+    def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):
         self._solver = (iterations, ls_iterations)
-        super().__init__()
+        super().__init__(frame_skip)
         m = self.mj_model
         self._object = base.body_id(m, "object")
         self._goal_qpos = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]
@@ -57,7 +57,7 @@ class ArmEnv(base.MJXEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("pusher.xml"))
-        base.set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
         spec.delete(spec.body("object"))
         spec.delete(spec.body("goal"))
         tips = spec.body("tips_arm")

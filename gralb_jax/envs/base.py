@@ -7,7 +7,7 @@ mid-episode. Every leaf is an array with a fixed leading `[num_segments]` axis, 
 replaced mid-rollout: `state.replace(task=new_task)`.
 
 Conventions from the reference implementation (shared/reference_notes.md): one physics step per
-env step, actions in [-1, 1]^d mapped linearly to the actuator control range and clipped, reset
+env step (`frame_skip` > 1 splits the env step into that many shorter physics steps), actions in [-1, 1]^d mapped linearly to the actuator control range and clipped, reset
 noise qpos + 0.01 N(0,1) and qvel + 0.1 N(0,1), episodes never terminate early.
 """
 
@@ -102,7 +102,11 @@ class MJXEnv:
     # JAX_DEFAULT_MATMUL_PRECISION=highest); the learned model keeps its own precision.
     physics_precision: str = "highest"
 
-    def __init__(self):
+    def __init__(self, frame_skip: int = 1):
+        if not isinstance(frame_skip, (int, np.integer)) or isinstance(frame_skip, bool) or frame_skip < 1:
+            raise GralbError(f"{self.name}: frame_skip must be an integer >= 1, got {frame_skip!r}")
+        # Physics steps per env step; the env step keeps its duration (see `_set_solver`).
+        self.frame_skip = int(frame_skip)
         self.mj_model: mujoco.MjModel = self._build_mj_model()
         lo, hi = self.mj_model.actuator_ctrlrange.T
         if not np.allclose(lo, -hi):
@@ -127,7 +131,8 @@ class MJXEnv:
 
     @property
     def dt(self) -> float:
-        return float(self.mj_model.opt.timestep)
+        """Duration of one env step: the physics timestep times `frame_skip`."""
+        return float(self.mj_model.opt.timestep) * self.frame_skip
 
     # ---- to be provided by subclasses --------------------------------------------------------
     def _build_mj_model(self) -> mujoco.MjModel:
@@ -200,7 +205,8 @@ class MJXEnv:
         return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
-        """One physics step under the task segment active at `state.step`; action [action_size]."""
+        """One env step (`frame_skip` physics steps) under the task segment active at `state.step`;
+        action [action_size]."""
         if action.shape[-1:] != (self.action_size,):
             raise GralbError(
                 f"{self.name}: action must have shape [{self.action_size}], got {tuple(action.shape)}"
@@ -210,7 +216,10 @@ class MJXEnv:
         ctrl = self.action_to_ctrl(action.astype(self._ctrl_lo.dtype), params)
         data = self._apply_task_data(state.data.replace(ctrl=ctrl), params)
         with jax.default_matmul_precision(self.physics_precision):
-            data = mjx.step(model, data)
+            if self.frame_skip == 1:
+                data = mjx.step(model, data)
+            else:  # the control and the task are held over the env step's physics steps
+                data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip)[0]
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
             data = self._kinematics(model, data)
         obs = self.observation(data)
@@ -255,7 +264,8 @@ def brax_asset(filename: str) -> str:
 
 
 def set_solver(spec: mujoco.MjSpec, timestep: float, integrator, iterations: int, ls_iterations: int):
-    """Solver settings chosen deliberately (see README, 'Physics settings')."""
+    """Solver settings chosen deliberately (see README, 'Physics settings'); `timestep` is the physics
+    step (an env's step divided by its frame_skip)."""
     spec.option.timestep = timestep
     spec.option.integrator = integrator
     spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON

@@ -34,14 +34,14 @@ def _reward(obs, action, next_obs, dt, ctrl_cost):
 class HalfCheetahEnv(base.MJXEnv):
     name = "half_cheetah"
 
-    def __init__(self, iterations: int = 4, ls_iterations: int = 10):
+    def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):
         self._solver = (iterations, ls_iterations)
-        super().__init__()
+        super().__init__(frame_skip)
         self._torso = base.body_id(self.mj_model, "torso")
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("half_cheetah.xml"))
-        base.set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
         return spec.compile()
 
     def default_params(self):

@@ -41,7 +41,7 @@ class HalfCheetahPierEnv(HalfCheetahEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("half_cheetah.xml"))
-        base.set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
         # settotalmass=14 would rescale the blocks into the total too (the reference's bug): give the
         # cheetah's bodies the masses and inertias they have in the plain 14 kg model instead.
         plain = spec.compile()
@@ -69,8 +69,8 @@ class HalfCheetahPierEnv(HalfCheetahEnv):
         m = spec.compile()
         return m
 
-    def __init__(self, iterations: int = 4, ls_iterations: int = 10):
-        super().__init__(iterations, ls_iterations)
+    def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):
+        super().__init__(iterations, ls_iterations, frame_skip)
         m = self.mj_model
         self._slide_dofs = np.array([m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"block{i}_slide")]
                                      for i in range(NUM_BLOCKS)])
