@@ -8,6 +8,8 @@ one run, our env stepping with brax's solver options under three observation pas
             subtree-membership matrix (a candidate: skips com_pos's cinert / cdof, which the next
             `mjx.step` recomputes anyway),
   none:     no post-step pass (observations read pre-step poses; a lower bound, not an option),
+  frames:   the env's pass, with `frame_skip` = brax's n_frames (one observation per n_frames
+            physics steps, as brax's env),
 and brax's own MJX env, all in physics steps/s; prints each as a ratio to brax.
 
   python -m benchmarks.obs_pass --env ant_crippled --batch 8192 --steps 100 [--out FILE]
@@ -86,9 +88,11 @@ def main(argv=None):
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (args.batch, args.steps, env.action_size), minval=-1, maxval=1)
     progs = {n: (jax.jit(ours(k)).lower(keys, acts).compile(), 1) for n, k in variants.items()}
+    progs["frames"] = (jax.jit(rollout_of(_with_solver_of(envs.make(args.env), benv.sys.opt, frame_skip=n_frames)))
+                       .lower(keys, acts).compile(), n_frames)
     progs["brax"] = (jax.jit(brax_rollout_of(benv, env.physics_precision)).lower(keys, acts).compile(), n_frames)
     a, b = np.asarray(progs["com_pos"][0](keys, acts)), np.asarray(progs["subtree"][0](keys, acts))
-    # Repeats interleaved across the four programs, so a drift in the machine's speed hits them alike.
+    # Repeats interleaved across the programs, so a drift in the machine's speed hits them alike.
     runs = {n: [] for n in progs}
     for c, _ in progs.values():
         jax.block_until_ready(c(keys, acts))

@@ -170,6 +170,26 @@ def test_frame_skip_matches_c_engine_substeps():
             envs.HalfCheetahEnv(frame_skip=bad)
 
 
+@pytest.mark.parametrize("leg", [None, 2])
+def test_ant_fused_bodies_keep_the_physics(leg):
+    """The ant is compiled with its jointless leg bodies fused into the torso (fewer bodies per
+    step); in C MuJoCo its trajectory equals the unfused model's."""
+    ant = envs.make("ant_crippled")
+    models = [ant._build_mj_model(leg, fusestatic=f) for f in (False, True)]
+    assert (models[0].nbody, models[1].nbody) == (14, 10) and models[1].nbody == ant.mj_model.nbody
+    trajs = []
+    for m in models:
+        d = mujoco.MjData(m)
+        out = []
+        for a in _actions(m.nu, 300):
+            d.ctrl[:] = a
+            mujoco.mj_step(m, d)
+            out.append(np.concatenate([d.qpos, d.qvel]))
+        trajs.append(np.array(out))
+    assert np.abs(trajs[0][-1] - trajs[0][0]).max() > 1.0
+    np.testing.assert_allclose(trajs[1], trajs[0], atol=1e-7)
+
+
 def test_observation_and_reward_match_definition(hc):
     s = jax.jit(hc.reset)(jax.random.PRNGKey(0), hc.constant_task())
     a = jnp.full((6,), 0.5)

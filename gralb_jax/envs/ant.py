@@ -11,7 +11,8 @@ of its thigh and ankle capsules, each shortened towards its joint, with the foot
 only colliding geom) moved to the new tip and halved too. The geometry comes from MuJoCo's own
 compiler: each crippled variant is compiled once from an edited `MjSpec` and its `geom_size` /
 `geom_pos` rows become task data, so per-env crippling is a batched model field, not a recompile.
-Body masses stay those of the healthy ant (MJX does not recompute derived mass constants).
+Body masses stay those of the healthy ant (MJX does not recompute derived mass constants). The
+jointless leg bodies are fused into the torso at compile time (`fusestatic`): the same physics.
 """
 
 from __future__ import annotations
@@ -55,9 +56,12 @@ class AntEnv(base.MJXEnv):
         self._leg_geom_size = jnp.asarray(np.stack([m.geom_size for m in variants]), self.model.geom_size.dtype)
         self._leg_geom_pos = jnp.asarray(np.stack([m.geom_pos for m in variants]), self.model.geom_pos.dtype)
 
-    def _build_mj_model(self, crippled_leg: int | None = None):
+    def _build_mj_model(self, crippled_leg: int | None = None, fusestatic: bool = True):
         spec = mujoco.MjSpec.from_file(base.brax_asset("ant.xml"))
         base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_RK4, *self._solver)
+        # The four jointless leg bodies become part of the torso (14 bodies -> 10, as brax's loader
+        # fuses them): the same rigid bodies, with less kinematics, inertia and com work per step.
+        spec.compiler.fusestatic = fusestatic
         if crippled_leg is not None:
             thigh, ankle, foot = (spec.geom(n) for n in LEG_GEOMS[crippled_leg])
             for g in (thigh, ankle):
