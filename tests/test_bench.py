@@ -42,6 +42,6 @@ def test_obs_pass_tool_compares_passes_with_brax(tmp_path):
     out = tmp_path / "obs.json"
     row = obs_pass.main(["--env", "hc_disabled", "--batch", "2", "--steps", "2", "--repeats", "1", "--out", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(row))
-    assert set(row["ratio_over_brax"]) == {"com_pos", "subtree", "none"}
+    assert set(row["ratio_over_brax"]) == {"com_pos", "subtree", "none", "frames"}
     assert all(np.isfinite(v) and v > 0 for v in row["physics_steps_per_s"].values())
     assert row["max_obs_diff_subtree_vs_com_pos"] < 1e-5  # the cheaper pass observes the same state
