@@ -1,4 +1,4 @@
-"""Cost of the post-step observation pass, in the like-for-like physics comparison with brax.
+"""Where the like-for-like physics gap with brax goes: the post-step observation pass, and the model.
 
 Our env observes the state after each physics step, so every step runs kinematics and subtree
 centres of mass again (brax's env observes once per n_frames = 5 physics steps). This times, in
@@ -10,6 +10,7 @@ one run, our env stepping with brax's solver options under three observation pas
   none:     no post-step pass (observations read pre-step poses; a lower bound, not an option),
   frames:   the env's pass, with `frame_skip` = brax's n_frames (one observation per n_frames
             physics steps, as brax's env),
+  unfused:  (ant only) the env's pass on the ant compiled without `fusestatic` (14 bodies, not 10),
 and brax's own MJX env, all in physics steps/s; prints each as a ratio to brax.
 
   python -m benchmarks.obs_pass --env ant_crippled --batch 8192 --steps 100 [--out FILE]
@@ -61,6 +62,16 @@ def subtree_pass(mj_model: mujoco.MjModel):
     return kin
 
 
+def _unfused_ant():
+    from gralb_jax.envs.ant import AntEnv
+
+    class UnfusedAnt(AntEnv):
+        def _build_mj_model(self, crippled_leg=None, fusestatic=False):
+            return super()._build_mj_model(crippled_leg, fusestatic=False)
+
+    return UnfusedAnt()
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant_crippled", choices=sorted(BRAX_NAMES))
@@ -90,6 +101,8 @@ def main(argv=None):
     progs = {n: (jax.jit(ours(k)).lower(keys, acts).compile(), 1) for n, k in variants.items()}
     progs["frames"] = (jax.jit(rollout_of(_with_solver_of(envs.make(args.env), benv.sys.opt, frame_skip=n_frames)))
                        .lower(keys, acts).compile(), n_frames)
+    if args.env == "ant_crippled":
+        progs["unfused"] = (jax.jit(rollout_of(_with_solver_of(_unfused_ant(), benv.sys.opt))).lower(keys, acts).compile(), 1)
     progs["brax"] = (jax.jit(brax_rollout_of(benv, env.physics_precision)).lower(keys, acts).compile(), n_frames)
     a, b = np.asarray(progs["com_pos"][0](keys, acts)), np.asarray(progs["subtree"][0](keys, acts))
     # Repeats interleaved across the programs, so a drift in the machine's speed hits them alike.
