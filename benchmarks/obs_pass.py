@@ -24,6 +24,7 @@ import json
 import os
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -98,12 +99,16 @@ def main(argv=None):
 
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (args.batch, args.steps, env.action_size), minval=-1, maxval=1)
-    progs = {n: (jax.jit(ours(k)).lower(keys, acts).compile(), 1) for n, k in variants.items()}
-    progs["frames"] = (jax.jit(rollout_of(_with_solver_of(envs.make(args.env), benv.sys.opt, frame_skip=n_frames)))
-                       .lower(keys, acts).compile(), n_frames)
+    fns = {n: (ours(k), 1) for n, k in variants.items()}
+    fns["frames"] = (rollout_of(_with_solver_of(envs.make(args.env), benv.sys.opt, frame_skip=n_frames)), n_frames)
     if args.env == "ant_crippled":
-        progs["unfused"] = (jax.jit(rollout_of(_with_solver_of(_unfused_ant(), benv.sys.opt))).lower(keys, acts).compile(), 1)
-    progs["brax"] = (jax.jit(brax_rollout_of(benv, env.physics_precision)).lower(keys, acts).compile(), n_frames)
+        fns["unfused"] = (rollout_of(_with_solver_of(_unfused_ant(), benv.sys.opt)), 1)
+    fns["brax"] = (brax_rollout_of(benv, env.physics_precision), n_frames)
+    # Traced here, compiled in parallel threads (XLA compiles off the GIL).
+    lowered = {n: jax.jit(f).lower(keys, acts) for n, (f, _) in fns.items()}
+    with ThreadPoolExecutor(max_workers=max(1, min(len(lowered), (os.cpu_count() or 2) // 2))) as ex:
+        compiled = dict(zip(lowered, ex.map(lambda lo: lo.compile(), lowered.values()), strict=True))
+    progs = {n: (compiled[n], fns[n][1]) for n in fns}
     a, b = np.asarray(progs["com_pos"][0](keys, acts)), np.asarray(progs["subtree"][0](keys, acts))
     # Repeats interleaved across the programs, so a drift in the machine's speed hits them alike.
     runs = {n: [] for n in progs}
