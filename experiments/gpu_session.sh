@@ -11,7 +11,7 @@
 #      checkpoint, returns on PRECISION_TASKS; the physics bench's compilation (PHYSICS_ENVS)
 #   3. timed, alone, once 2 is done: physics throughput at batch 1 / 1024 / 8192, ours vs brax MJX
 #      vs C MuJoCo
-#   4. OBS_PASS=B: timed, alone: the post-step observation passes vs brax's ant at batch B (benchmarks/obs_pass.py)
+#   4. OBS_PASS=B: timed, alone: our ant's observation passes, frame_skip and unfused model vs brax's ant at batch B (benchmarks/obs_pass.py)
 #   5. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
 #      dtype in LATENCY_DTYPES (default float32 bfloat16)
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
@@ -82,7 +82,7 @@ fi
 rm -f "$BARRIER"
 if [ -n "${OBS_PASS:-}" ]; then
   T=$(cap 240)
-  echo "== $(( $(date +%s) - START )) s: observation passes vs brax, ant, batch $OBS_PASS (timeout $T s)"
+  echo "== $(( $(date +%s) - START )) s: obs_pass (passes, frames, unfused) vs brax, ant, batch $OBS_PASS (timeout $T s)"
   timeout "$T" python3 -m benchmarks.obs_pass --env ant_crippled --batch "$OBS_PASS" --steps 20 \
     --out "$OUTDIR/obs_pass_ant_b$OBS_PASS.json" 2>&1 | quiet | tail -3
 fi

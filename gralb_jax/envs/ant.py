@@ -58,7 +58,7 @@ class AntEnv(base.MJXEnv):
 
     def _build_mj_model(self, crippled_leg: int | None = None, fusestatic: bool = True):
         spec = mujoco.MjSpec.from_file(base.brax_asset("ant.xml"))
-        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_RK4, *self._solver)
+        self._set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_RK4)
         # The four jointless leg bodies become part of the torso (14 bodies -> 10, as brax's loader
         # fuses them): the same rigid bodies, with less kinematics, inertia and com work per step.
         spec.compiler.fusestatic = fusestatic

@@ -57,7 +57,7 @@ class ArmEnv(base.MJXEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("pusher.xml"))
-        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        self._set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER)
         spec.delete(spec.body("object"))
         spec.delete(spec.body("goal"))
         tips = spec.body("tips_arm")

@@ -7,8 +7,9 @@ mid-episode. Every leaf is an array with a fixed leading `[num_segments]` axis, 
 replaced mid-rollout: `state.replace(task=new_task)`.
 
 Conventions from the reference implementation (shared/reference_notes.md): one physics step per
-env step (`frame_skip` > 1 splits the env step into that many shorter physics steps), actions in [-1, 1]^d mapped linearly to the actuator control range and clipped, reset
-noise qpos + 0.01 N(0,1) and qvel + 0.1 N(0,1), episodes never terminate early.
+env step (`frame_skip` > 1 splits the env step into that many shorter physics steps), actions in
+[-1, 1]^d mapped linearly to the actuator control range and clipped, reset noise qpos + 0.01 N(0,1)
+and qvel + 0.1 N(0,1), episodes never terminate early.
 """
 
 from __future__ import annotations
@@ -105,7 +106,7 @@ class MJXEnv:
     def __init__(self, frame_skip: int = 1):
         if not isinstance(frame_skip, (int, np.integer)) or isinstance(frame_skip, bool) or frame_skip < 1:
             raise GralbError(f"{self.name}: frame_skip must be an integer >= 1, got {frame_skip!r}")
-        # Physics steps per env step; the env step keeps its duration (see `_set_solver`).
+        # Physics steps per env step; the env step keeps its duration (`_set_solver`).
         self.frame_skip = int(frame_skip)
         self.mj_model: mujoco.MjModel = self._build_mj_model()
         lo, hi = self.mj_model.actuator_ctrlrange.T
@@ -231,6 +232,17 @@ class MJXEnv:
         data = mjx.kinematics(model, data)
         return mjx.com_pos(model, data)
 
+    def _set_solver(self, spec: mujoco.MjSpec, env_dt: float, integrator) -> None:
+        """Solver settings chosen deliberately (see README, 'Physics settings'): Newton with the
+        subclass's `_solver` = (iterations, ls_iterations), and a physics timestep of the env step
+        `env_dt` divided by `frame_skip`, so the env step keeps its duration."""
+        iterations, ls_iterations = self._solver
+        spec.option.timestep = env_dt / self.frame_skip
+        spec.option.integrator = integrator
+        spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+        spec.option.iterations = iterations
+        spec.option.ls_iterations = ls_iterations
+
     def _check_task(self, task: Task) -> None:
         if not isinstance(task, Task):
             raise GralbError(f"{self.name}: expected a Task, got {type(task).__name__}")
@@ -261,13 +273,3 @@ def brax_asset(filename: str) -> str:
     if not path.exists():
         raise GralbError(f"brax asset {filename} not found at {path}; is brax installed?")
     return str(path)
-
-
-def set_solver(spec: mujoco.MjSpec, timestep: float, integrator, iterations: int, ls_iterations: int):
-    """Solver settings chosen deliberately (see README, 'Physics settings'); `timestep` is the physics
-    step (an env's step divided by its frame_skip)."""
-    spec.option.timestep = timestep
-    spec.option.integrator = integrator
-    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
-    spec.option.iterations = iterations
-    spec.option.ls_iterations = ls_iterations

@@ -41,7 +41,7 @@ class HalfCheetahEnv(base.MJXEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("half_cheetah.xml"))
-        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        self._set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER)
         return spec.compile()
 
     def default_params(self):

@@ -41,7 +41,7 @@ class HalfCheetahPierEnv(HalfCheetahEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("half_cheetah.xml"))
-        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        self._set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER)
         # settotalmass=14 would rescale the blocks into the total too (the reference's bug): give the
         # cheetah's bodies the masses and inertias they have in the plain 14 kg model instead.
         plain = spec.compile()

@@ -54,7 +54,7 @@ class HalfCheetahSlopeEnv(HalfCheetahEnv):
 
     def _build_mj_model(self):
         spec = mujoco.MjSpec.from_file(base.brax_asset("half_cheetah.xml"))
-        base.set_solver(spec, DT / self.frame_skip, mujoco.mjtIntegrator.mjINT_EULER, *self._solver)
+        self._set_solver(spec, DT, mujoco.mjtIntegrator.mjINT_EULER)
         hf = spec.add_hfield()
         hf.name = "terrain"
         half = 0.5 * (X_MAX - X_MIN)
