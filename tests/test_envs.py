@@ -36,9 +36,14 @@ def _c_engine_rollout(env, params, qpos, qvel, actions):
     env.apply_task_to_mj_data(d, params)
     mask = np.asarray(env._ctrl_mask(params))
     lo, hi = m.actuator_ctrlrange.T
+    return _c_steps(m, d, (lo + (np.clip(actions, -1, 1) + 1) * 0.5 * (hi - lo)) * mask)
+
+
+def _c_steps(m, d, ctrls):
+    """[T, nq + nv]: qpos, qvel after each C mj_step of (m, d) under ctrls [T, nu]."""
     out = []
-    for a in actions:
-        d.ctrl[:] = (lo + (np.clip(a, -1, 1) + 1) * 0.5 * (hi - lo)) * mask
+    for c in ctrls:
+        d.ctrl[:] = c
         mujoco.mj_step(m, d)
         out.append(np.concatenate([d.qpos, d.qvel]))
     return np.array(out)
@@ -177,15 +182,7 @@ def test_ant_fused_bodies_keep_the_physics(leg):
     ant = envs.make("ant_crippled")
     models = [ant._build_mj_model(leg, fusestatic=f) for f in (False, True)]
     assert (models[0].nbody, models[1].nbody) == (14, 10) and models[1].nbody == ant.mj_model.nbody
-    trajs = []
-    for m in models:
-        d = mujoco.MjData(m)
-        out = []
-        for a in _actions(m.nu, 300):
-            d.ctrl[:] = a
-            mujoco.mj_step(m, d)
-            out.append(np.concatenate([d.qpos, d.qvel]))
-        trajs.append(np.array(out))
+    trajs = [_c_steps(m, mujoco.MjData(m), _actions(m.nu, 300)) for m in models]
     assert np.abs(trajs[0][-1] - trajs[0][0]).max() > 1.0
     np.testing.assert_allclose(trajs[1], trajs[0], atol=1e-7)
 
