@@ -45,10 +45,15 @@ def training(d):
 def evaluation(d):
     out, by_env = [], {}
     for f in sorted(glob.glob(os.path.join(d, "*_eval.json"))):
-        env, algo = os.path.basename(f)[: -len("_eval.json")].rsplit("_", 1)
-        by_env.setdefault(env, {})[algo] = json.load(open(f))["results"]
+        res = json.load(open(f))
+        stem = os.path.basename(f)[: -len("_eval.json")]
+        env = res.get("config", {}).get("env") or stem.rsplit("_", 1)[0]
+        # the column is the file's name past the env ("grbal", "mbde", "grbal_fixedpsi", ...)
+        label = stem[len(env) + 1:] if stem.startswith(env + "_") else stem
+        by_env.setdefault(env, {})[label] = res["results"]
+    known = ("grbal", "rebal", "mb", "mbde")
     for env, algos in by_env.items():
-        names = [a for a in ("grbal", "rebal", "mb", "mbde") if a in algos]
+        names = [a for a in known if a in algos] + sorted(a for a in algos if a not in known)
         out += [f"### evaluation {env}", "", "| task | " + " | ".join(f"{a} return | {a} err pre / post" for a in names) + " |",
                 "| --- |" + " --- | --- |" * len(names)]
         for t in [k for k in algos[names[0]] if not k.startswith("_")]:

@@ -45,3 +45,27 @@ def test_obs_pass_tool_compares_passes_with_brax(tmp_path):
     assert set(row["ratio_over_brax"]) == {"com_pos", "subtree", "none", "frames"}
     assert all(np.isfinite(v) and v > 0 for v in row["physics_steps_per_s"].values())
     assert row["max_obs_diff_subtree_vs_com_pos"] < 1e-5  # the cheaper pass observes the same state
+
+
+def test_summarize_names_columns_by_file_and_env(tmp_path):
+    """experiments/summarize.py: eval files group by their config's env, columns by the name past it."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "summarize.py"
+    spec = importlib.util.spec_from_file_location("summarize", path)
+    summarize = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(summarize)
+    cell = lambda r, e0, e1: {"return_mean": r, "return_std": 1.0, "err_pre": e0, "err_post": e1}
+    files = {"ant_crippled_mbde": ("ant_crippled", {"h": cell(2.0, 0.5, 0.4), "_seconds": 3.0}),
+             "ant_crippled_grbal": ("ant_crippled", {"h": cell(9.0, 0.3, 0.2), "_seconds": 3.0}),
+             "hc_disabled_grbal_fixedpsi": ("hc_disabled", {"b": cell(4.0, 0.2, 0.1)})}
+    for stem, (env, results) in files.items():
+        (tmp_path / f"{stem}_eval.json").write_text(json.dumps({"config": {"env": env}, "results": results}))
+    out = summarize.evaluation(str(tmp_path))
+    i = out.index("### evaluation ant_crippled")
+    assert out[i + 2] == "| task | grbal return | grbal err pre / post | mbde return | mbde err pre / post |"
+    assert out[i + 4] == "| h | 9.0 +- 1.0 | 0.3000 / 0.2000 | 2.0 +- 1.0 | 0.5000 / 0.4000 |"
+    j = out.index("### evaluation hc_disabled")
+    assert out[j + 2].startswith("| task | grbal_fixedpsi return |")
+    assert out[j + 4] == "| b | 4.0 +- 1.0 | 0.2000 / 0.1000 |"
