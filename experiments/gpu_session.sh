@@ -17,10 +17,13 @@
 # At the end, $OUT/00_results.tgz holds every file (the device returns at most 8 files per call).
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...|none] [ALGOS="grbal mb"] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
+#   [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
+# SEED=N trains with seed=N and tags that run's folders and files _sN (TAG=... names them instead);
+# TRAIN_ARGS adds config overrides to training.
+TAG=${TAG-${SEED:+_s$SEED}}; read -r -a EXTRA <<< "${TRAIN_ARGS:-}"; [ -n "${SEED:-}" ] && EXTRA+=("seed=$SEED")
 OUTDIR=${OUT:-runs/gpu}; mkdir -p "$OUTDIR"
 export PYTHONUNBUFFERED=1 GRALB_JAX_CACHE=/tmp/jax_cache XLA_PYTHON_CLIENT_PREALLOCATE=false
 START=$(date +%s)
@@ -39,13 +42,13 @@ ENVS=${ENVS:-hc_disabled ant_crippled}
 TRAIN_ENVS=$ENVS; [ "${TRAIN:-1}" = 0 ] && TRAIN_ENVS=""  # TRAIN=0: evaluate checkpoints left by an earlier call
 for ENVNAME in $TRAIN_ENVS; do
   for ALGO in ${ALGOS:-grbal mb}; do
-    WD=runs/gpu/${ENVNAME}_${ALGO}; rm -rf "$WD"
+    WD=runs/gpu/${ENVNAME}_${ALGO}${TAG}; rm -rf "$WD"
     T=$(cap "${TRAIN_TIMEOUT:-$(( ${TIME_BUDGET:-160} + 120 ))}"); [ "$T" -le 5 ] && break 2
     echo "== $(( $(date +%s) - START )) s: train $ENVNAME $ALGO ${PRESET:-paper} (timeout $T s)"
     if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(num_iterations=$ITERS); fi
     timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset "${PRESET:-paper}" --workdir "$WD" \
-      --no-progress --no-eval split_timing=true "${LENGTH[@]}" 2>&1 | quiet | tail -6
-    cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}_metrics.jsonl" 2>/dev/null
+      --no-progress --no-eval split_timing=true "${LENGTH[@]}" ${EXTRA[@]+"${EXTRA[@]}"} 2>&1 | quiet | tail -6
+    cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}${TAG}_metrics.jsonl" 2>/dev/null
   done
 done
 echo "== $(( $(date +%s) - START )) s: untimed jobs"
@@ -53,15 +56,15 @@ BARRIER=$(mktemp -u /tmp/gralb_barrier.XXXX); PIDS=()
 for ENVNAME in $ENVS; do
   for SPEC in grbal:grbal mb:mb mb:mbde; do
     SRC=${SPEC%%:*}; AS=${SPEC##*:}
-    [ -d runs/gpu/${ENVNAME}_${SRC}/checkpoints ] || continue
-    timeout "$(cap 240)" python3 -m gralb_jax.eval --checkpoint runs/gpu/${ENVNAME}_${SRC} --algo $AS \
-      ${EPISODES:+--episodes $EPISODES} --out "$OUTDIR/${ENVNAME}_${AS}_eval.json" > "$OUTDIR/${ENVNAME}_${AS}_eval.log" 2>&1 &
+    [ -d runs/gpu/${ENVNAME}_${SRC}${TAG}/checkpoints ] || continue
+    timeout "$(cap 240)" python3 -m gralb_jax.eval --checkpoint runs/gpu/${ENVNAME}_${SRC}${TAG} --algo $AS \
+      ${EPISODES:+--episodes $EPISODES} --out "$OUTDIR/${ENVNAME}_${AS}${TAG}_eval.json" > "$OUTDIR/${ENVNAME}_${AS}${TAG}_eval.log" 2>&1 &
     PIDS+=($!)
   done
-  if [ -n "${PRECISION:-}" ] && [ -d runs/gpu/${ENVNAME}_grbal/checkpoints ]; then
-    timeout "$(cap 300)" python3 -m benchmarks.precision --checkpoint runs/gpu/${ENVNAME}_grbal --tasks "${PRECISION_TASKS:-b}" \
-      --variants "${PRECISION_VARIANTS:-highest,default,bf16,bf16pass,tf32}" --out "$OUTDIR/${ENVNAME}_precision.json" \
-      > "$OUTDIR/${ENVNAME}_precision.log" 2>&1 &
+  if [ -n "${PRECISION:-}" ] && [ -d runs/gpu/${ENVNAME}_grbal${TAG}/checkpoints ]; then
+    timeout "$(cap 300)" python3 -m benchmarks.precision --checkpoint runs/gpu/${ENVNAME}_grbal${TAG} --tasks "${PRECISION_TASKS:-b}" \
+      --variants "${PRECISION_VARIANTS:-highest,default,bf16,bf16pass,tf32}" --out "$OUTDIR/${ENVNAME}${TAG}_precision.json" \
+      > "$OUTDIR/${ENVNAME}${TAG}_precision.log" 2>&1 &
     PIDS+=($!)
   fi
 done
