@@ -14,7 +14,7 @@
 #   4. OBS_PASS=B: timed, alone: our ant's observation passes, frame_skip and unfused model vs brax's ant at batch B (benchmarks/obs_pass.py)
 #   5. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
 #      dtype in LATENCY_DTYPES (default float32 bfloat16)
-# At the end, $OUT/00_results.tgz holds every file (the device returns at most 8 files per call).
+# At the end, $OUT/00_results.tgz (with OUT set) holds every file (the device returns at most 8 files per call).
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
 #   [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
@@ -102,5 +102,6 @@ for l in sys.stdin:
   done
 fi
 # The device returns at most 8 files per call, the first by name: one archive of everything, named to sort first.
-tar czf /tmp/00_results.tgz -C "$OUTDIR" . && mv /tmp/00_results.tgz "$OUTDIR/"
+# Only into the device's $OUT: the default folder, runs/gpu, also holds the runs' checkpoints.
+[ -n "${OUT:-}" ] && tar czf /tmp/00_results.tgz -C "$OUTDIR" . && mv /tmp/00_results.tgz "$OUTDIR/"
 echo "total $(( $(date +%s) - START )) s"
