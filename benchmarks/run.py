@@ -35,6 +35,21 @@ def median_run_s(compiled, *args, repeats=5):
     return statistics.median(runs)
 
 
+def interleaved_run_s(programs, rounds=5):
+    """Per-round seconds of several compiled programs timed in turn, round after round (after one
+    warm-up call each), so drift of the device's clocks over the rounds hits them all alike:
+    programs [(compiled, args)] -> [[seconds of round r] per program]."""
+    for c, args in programs:
+        jax.block_until_ready(c(*args))
+    runs = [[] for _ in programs]
+    for _ in range(rounds):
+        for i, (c, args) in enumerate(programs):
+            t = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            runs[i].append(time.perf_counter() - t)
+    return runs
+
+
 def timed(fn, *args, repeats=5):
     """(compile_s, median run seconds) of a jitted fn."""
     t0 = time.perf_counter()
@@ -52,7 +67,7 @@ def matmul_rate(n: int, dtype=jnp.float32) -> float:
 
 
 def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
-                  unroll=1):
+                  unroll=1, chunks=1):
     from gralb_jax import envs, planners
     from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
@@ -63,7 +78,8 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
     learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll,
+                                 sample_chunks=chunks)
     macs = count_macs(hidden, O, A)
 
     def plan_batch(keys, obs, means):
@@ -80,7 +96,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         c, s = timed(plan_batch, keys, obs, means)
         flops = 2.0 * macs * num_samples * horizon * b
         row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
-               "model_dtype": dtype, "unroll": unroll,
+               "model_dtype": dtype, "unroll": unroll, "sample_chunks": chunks,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
         if torch_peer:
@@ -226,6 +242,20 @@ def _with_solver_of(env, opt, frame_skip=1):
     return e
 
 
+PHYSICS_ROUNDS = 7
+
+
+def _round_ratio(base_s, ours_s):
+    """Median over rounds of base/ours seconds per physics step (> 1: ours faster)."""
+    return float(np.median(np.asarray(base_s) / np.asarray(ours_s)))
+
+
+def _round_ratio_range(base_s, ours_s):
+    """[min, max] over rounds of base/ours seconds per physics step."""
+    r = np.asarray(base_s) / np.asarray(ours_s)
+    return [float(r.min()), float(r.max())]
+
+
 def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
     """Physics steps/s of each env in `names`: ours vs brax's own MJX env (same robot, its own solver
     settings) vs C MuJoCo. Every program is compiled first, in parallel threads (XLA compiles off the
@@ -250,28 +280,33 @@ def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
             time.sleep(0.5)
     results = {}
     for n in names:
-        for p, (c, cs) in zip(jobs, compiled, strict=True):
-            if p[0] != n:
-                continue
-            results[p[:3]] = (p[1] * steps * p[5] / median_run_s(c, *p[4], repeats=3), cs, p[5])
+        for b in batches:
+            # Ours and brax's programs of one (env, batch) alternate round by round; the ratios below
+            # are medians of per-round ratios, with their spread over the rounds.
+            group = [(p, cc) for p, cc in zip(jobs, compiled, strict=True) if p[0] == n and p[1] == b]
+            runs = interleaved_run_s([(c, p[4]) for p, (c, _) in group], rounds=PHYSICS_ROUNDS)
+            for (p, (_, cs)), r in zip(group, runs, strict=True):
+                results[p[:3]] = (p[1] * steps * p[5] / statistics.median(r), cs, p[5], np.asarray(r) / (p[1] * steps * p[5]))
         env, _, brax_error = built[n]
         for b in batches:
-            sps, cs, _ = results[(n, b, "ours")]
+            sps, cs = results[(n, b, "ours")][:2]
             # compile_s is wall time inside the parallel pool: an upper bound on a lone compile.
             row = {"bench": "physics", "env": n, "batch": b, "steps_per_s": sps, "compile_s": cs,
                    "matmul_precision": env.physics_precision}
             if (n, b, "brax") in results:
-                bsps, bcs, nf = results[(n, b, "brax")]
-                lsps = results[(n, b, "like")][0]
+                bsps, bcs, nf, bper = results[(n, b, "brax")]
+                lsps, lper = results[(n, b, "like")][0], results[(n, b, "like")][3]
                 # like_brax: our env stepping with brax's solver options, the same-settings comparison,
                 # observing after every physics step (frame_skip 1) and, as brax's env, after every
                 # n_frames (like_brax_frames).
                 row.update(brax_physics_steps_per_s=bsps, brax_n_frames=nf, brax_compile_s=bcs,
                            ratio_ours_over_brax=sps / bsps, like_brax_steps_per_s=lsps,
-                           ratio_like_for_like=lsps / bsps)
+                           ratio_like_for_like=_round_ratio(bper, lper), rounds=PHYSICS_ROUNDS,
+                           ratio_like_for_like_range=_round_ratio_range(bper, lper))
                 if (n, b, "like_frames") in results:
-                    fsps = results[(n, b, "like_frames")][0]
-                    row.update(like_brax_frames_steps_per_s=fsps, ratio_like_for_like_frames=fsps / bsps)
+                    fsps, fper = results[(n, b, "like_frames")][0], results[(n, b, "like_frames")][3]
+                    row.update(like_brax_frames_steps_per_s=fsps, ratio_like_for_like_frames=_round_ratio(bper, fper),
+                               ratio_like_for_like_frames_range=_round_ratio_range(bper, fper))
             else:
                 row["brax"] = brax_error
             rows.append(row)
@@ -371,7 +406,8 @@ def main(argv=None):
     p.add_argument("--physics-after", default=None, metavar="FILE",
                    help="compile the physics programs, then wait for FILE to exist before timing them")
     p.add_argument("--planner-variants", default=None,
-                   help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
+                   help="planner rows as dtype:unroll[:chunks] (unroll 'full' = the horizon; chunks: the "
+                        "planner's sample_chunks, default 1), comma-separated; default "
                         "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
     args = p.parse_args(argv)
     runtime.setup()
@@ -389,8 +425,10 @@ def main(argv=None):
     z = SIZES[size]
     default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full" if on_gpu else "")
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
-    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
-        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
+    if any(len(v) not in (2, 3) or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit())
+           or not all(x.isdigit() and int(x) > 0 for x in v[2:]) for v in variants):
+        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll[:chunks], e.g. "
+                         "float32:1,bfloat16:full:4")
     rates = {}
     for dt in dict.fromkeys(v[0] for v in variants):
         rates[dt] = matmul_rate(8192 if on_gpu else z["matmul"], jnp.dtype(dt))
@@ -398,11 +436,15 @@ def main(argv=None):
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        for i, (dt, un) in enumerate(variants):
+        for i, (dt, un, *ch) in enumerate(variants):
             first_of_dtype = dt not in [v[0] for v in variants[:i]]  # PyTorch once per dtype
             for env_name, (n, h) in z["planner"].items():
+                chunks = int(ch[0]) if ch else 1
+                if n % chunks:
+                    print(f"planner {env_name}: {n} samples do not split into {chunks} chunks; row skipped")
+                    continue
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype)
+                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype, chunks=chunks)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)

@@ -2,7 +2,9 @@
 # Every GPU run in one device call, under a global deadline; each step's timeout is cut to the time
 # left and every result is copied to $OUT as it lands. Timed work runs alone; untimed work (evaluation
 # returns, the precision study, physics compilation) shares the machine.
-#   0. BENCH=S: `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
+#   0. PROFILE=1: kernel-time profiles of the MPPI step (benchmarks/profile.py; PROFILE_ARGS to pass options), with
+#      the optimised HLO of each program under hlo/
+#      BENCH=S (BENCH_VARIANTS=dtype:unroll[:chunks],... for the planner rows): `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
 #   1. timed, one at a time, per env in ENVS (default both): paper presets of GrBAL and MB, collection
 #      and meta-training timed apart (split_timing): ITERS iterations, or with TIME_BUDGET=S the
 #      preset's iterations until S seconds of training
@@ -17,7 +19,7 @@
 # At the end, $OUT/00_results.tgz (with OUT set) holds every file (the device returns at most 8 files per call).
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
+#   [PROFILE=1] [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -32,10 +34,16 @@ cap() { local l; l=$(left); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }
 quiet() { grep -v -i "warp\|settotalmass\|compile()"; }
 python3 -c "import jax, mujoco, flax, optax; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+if [ -n "${PROFILE:-}" ]; then
+  echo "== profile planner (timeout $(cap 200) s)"
+  read -r -a PARGS <<< "${PROFILE_ARGS:-}"
+  timeout "$(cap 200)" python3 -m benchmarks.profile --out "$OUTDIR/profile.json" --hlo-dir "$OUTDIR/hlo" \
+    ${PARGS[@]+"${PARGS[@]}"} 2>&1 | quiet | tail -60
+fi
 if [ -n "${BENCH:-}" ]; then
   echo "== bench planner,meta,iteration (timeout $(cap "$BENCH") s)"
   timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size "${SIZE:-paper}" --only "${BENCH_PARTS:-planner,meta,iteration}" \
-    --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -30
+    ${BENCH_VARIANTS:+--planner-variants "$BENCH_VARIANTS"} --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -40
 fi
 ENVS=${ENVS:-hc_disabled ant_crippled}
 [ "$ENVS" = none ] && ENVS=""

@@ -69,3 +69,26 @@ def test_summarize_names_columns_by_file_and_env(tmp_path):
     j = out.index("### evaluation hc_disabled")
     assert out[j + 2].startswith("| task | grbal_fixedpsi return |")
     assert out[j + 4] == "| b | 4.0 +- 1.0 | 0.2000 / 0.1000 |"
+
+
+def test_profile_tool_sums_kernel_time(tmp_path):
+    from benchmarks import profile
+
+    out, hlo = tmp_path / "profile.json", tmp_path / "hlo"
+    rows = profile.main(["--samples", "8", "--horizon", "3", "--hidden", "8", "--batches", "1", "--dtypes", "float32",
+                         "--calls", "2", "--out", str(out), "--hlo-dir", str(hlo)])
+    assert json.loads(out.read_text()) == {"profiles": json.loads(json.dumps(rows))}
+    (r,) = rows
+    assert r["busy_us_per_call"] > 0 and r["kernels_per_call"] > 0 and r["top"] and r["host"]
+    assert abs(sum(k["share"] for k in r["top"]) - 1) < 1e-6 or len(r["top"]) == 12  # shares of the busy time
+    assert "HloModule" in (hlo / "hc_disabled_b1_float32_u1.hlo.txt").read_text()
+
+
+def test_profile_kernel_table_by_hand():
+    from benchmarks.profile import kernel_table
+
+    ev = [("sm90_xmma_gemm", 30.0, "/device:GPU:0", "Stream #1"), ("loop_add_fusion", 10.0, "/device:GPU:0", "Stream #1"),
+          ("sm90_xmma_gemm", 50.0, "/device:GPU:0", "Stream #1")]
+    t = kernel_table(ev, calls=2)
+    assert t["busy_us_per_call"] == 45.0 and t["matmul_us_per_call"] == 40.0 and t["kernels_per_call"] == 1.5
+    assert t["top"][0] == {"name": "sm90_xmma_gemm", "us_per_call": 40.0, "count_per_call": 1.0, "share": 80 / 90}

@@ -1,0 +1,175 @@
+"""Where a planner control step's device time goes: kernels by name from a JAX profiler trace.
+
+    python -m benchmarks.profile [--env hc_disabled] [--samples 2500] [--horizon 15]
+                                 [--batches 1,32] [--dtypes float32,bfloat16] [--unroll 1]
+                                 [--chunks 1] [--calls 10] [--out FILE] [--hlo-dir DIR]
+
+For each (batch, dtype): the jitted MPPI step of `make bench` is warmed up, then `--calls` calls
+run under `jax.profiler.trace`. The trace's device events (GPU kernels and memcpys; on the CPU,
+the XLA ops of the compute threads) are summed by name, so the table shows per call: wall time,
+busy device time (the sum of kernel durations; wall minus busy is launch and idle gaps), the
+number of kernels, and the top kernels with their share of the busy time. `--hlo-dir` also writes
+each program's optimised HLO, to read the fusions XLA chose, and the host's runtime events per call
+(where dispatch time goes) are listed too. On the CPU, events nest (a while loop's time includes
+its body's ops). Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import tempfile
+import time
+
+from benchmarks.run import write_json
+
+
+def _trace_events(trace_dir):
+    """[(name, duration_us, process, thread)] of every complete event of the newest trace in trace_dir."""
+    paths = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "*.trace.json.gz")),
+                   key=os.path.getmtime)
+    if not paths:
+        raise RuntimeError(f"no trace written under {trace_dir}")
+    with gzip.open(paths[-1]) as f:
+        events = json.load(f)["traceEvents"]
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    return [(e["name"], float(e.get("dur", 0.0)), procs.get(e["pid"], ""), threads.get((e["pid"], e["tid"]), ""))
+            for e in events if e.get("ph") == "X"]
+
+
+def _device_events(events):
+    """The device's events: GPU kernels and copies, or on the CPU the compute threads' XLA ops."""
+    gpu = any("/device:GPU" in proc for _, _, proc, _ in events)
+    out = []
+    for e in events:
+        name, _, proc, thread = e
+        if gpu:
+            # GPU: kernels and copies on the device's stream lines ("XLA Ops" lines repeat them by HLO op).
+            keep = "/device:GPU" in proc and "stream" in thread.lower() and "xla op" not in thread.lower()
+        else:
+            # CPU: the compute threads' ops, without the executor's wrapper events around them.
+            keep = ("python" not in thread.lower() and "pjrt" in thread.lower()
+                    and not name.startswith(("ThunkExecutor", "end:")))
+        if keep:
+            out.append(e)
+    return out
+
+
+def host_table(events, calls, top=15):
+    """The host's events (runtime calls: execute, graph updates and launches, waits), summed by name
+    in us per call. Events nest, so the sums overlap; read them as where the host waits or works."""
+    by = collections.defaultdict(float)
+    for name, dur, proc, _ in events:
+        if "/host:" in proc:
+            by[name] += dur
+    return [{"name": n[:120], "us_per_call": d / calls} for n, d in sorted(by.items(), key=lambda kv: -kv[1])[:top]]
+
+
+MATMUL_MARKS = ("gemm", "cutlass", "xmma", "cublas", "matmul", "dot", "sm90_", "sm80_", "wgmma")
+
+
+def kernel_table(events, calls, top=12):
+    """Per-call busy time, kernel count, matmul-kernel time and the top kernels (us per call, share of
+    busy time). A kernel counts as a matmul when its name has one of MATMUL_MARKS."""
+    by = collections.defaultdict(lambda: [0.0, 0])
+    for name, dur, *_ in events:
+        by[name][0] += dur
+        by[name][1] += 1
+    busy = sum(v[0] for v in by.values())
+    rows = sorted(by.items(), key=lambda kv: -kv[1][0])[:top]
+    mm = sum(v[0] for n, v in by.items() if any(m in n.lower() for m in MATMUL_MARKS))
+    return {"busy_us_per_call": busy / calls, "kernels_per_call": sum(v[1] for v in by.values()) / calls,
+            "matmul_us_per_call": mm / calls,
+            "top": [{"name": n[:120], "us_per_call": d / calls, "count_per_call": c / calls,
+                     "share": d / busy if busy else 0.0} for n, (d, c) in rows]}
+
+
+def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None,
+                    chunks=1):
+    import jax
+    import jax.numpy as jnp
+
+    from gralb_jax import envs, planners
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.update_rules import make_grbal
+
+    env = envs.make(env_name)
+    O, A = env.observation_size, env.action_size
+    learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
+    params = learner.init(jax.random.PRNGKey(0))
+    norm = Normalizer.identity(O, A)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=horizon, unroll=unroll,
+                                 sample_chunks=chunks)
+
+    @jax.jit
+    def plan_batch(keys, obs, means):
+        model = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
+        return jax.vmap(lambda k, o, m: planners.plan(k, cfg, model, env.reward, o, (), m)[:2])(keys, obs, means)
+
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (batch, O))
+    means = jnp.zeros((batch, horizon, A))
+    compiled = plan_batch.lower(keys, obs, means).compile()
+    tag = f"{env_name}_b{batch}_{dtype}_u{unroll}" + (f"_c{chunks}" if chunks > 1 else "")
+    if hlo_dir:
+        os.makedirs(hlo_dir, exist_ok=True)
+        with open(os.path.join(hlo_dir, f"{tag}.hlo.txt"), "w") as f:
+            f.write(compiled.as_text())
+    for _ in range(3):
+        jax.block_until_ready(compiled(keys, obs, means))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            t = time.perf_counter()
+            for _ in range(calls):
+                jax.block_until_ready(compiled(keys, obs, means))
+            wall = (time.perf_counter() - t) / calls
+        events = _trace_events(d)
+    return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "sample_chunks": chunks, "samples": samples,
+            "horizon": horizon, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+            "wall_ms_per_call_traced": 1e3 * wall, **kernel_table(_device_events(events), calls),
+            "host": host_table(events, calls)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.profile")
+    p.add_argument("--env", default="hc_disabled")
+    p.add_argument("--samples", type=int, default=2500)
+    p.add_argument("--horizon", type=int, default=15)
+    p.add_argument("--batches", default="1,32")
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--unroll", type=int, default=1)
+    p.add_argument("--chunks", type=int, default=1, help="the planner's sample_chunks")
+    p.add_argument("--calls", type=int, default=10)
+    p.add_argument("--hidden", default="512,512,512")
+    p.add_argument("--out", default=None)
+    p.add_argument("--hlo-dir", default=None)
+    args = p.parse_args(argv)
+    from gralb_jax import runtime
+
+    runtime.setup()
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    rows = []
+    for dt in args.dtypes.split(","):
+        for b in (int(x) for x in args.batches.split(",")):
+            r = profile_planner(args.env, args.samples, args.horizon, b, dt, args.unroll, args.calls, hidden,
+                                args.hlo_dir, args.chunks)
+            rows.append(r)
+            print(f"== {r['program']}: wall {r['wall_ms_per_call_traced']:.3f} ms/call (traced), busy "
+                  f"{r['busy_us_per_call'] / 1e3:.3f} ms (matmul kernels {r['matmul_us_per_call'] / 1e3:.3f} ms), "
+                  f"{r['kernels_per_call']:.0f} kernels", flush=True)
+            for k in r["top"]:
+                print(f"   {k['us_per_call']:9.1f} us  x{k['count_per_call']:5.0f}  {100 * k['share']:5.1f}%  {k['name']}")
+            print("   host:", "; ".join(f"{h['name'][:60]} {h['us_per_call']:.0f} us" for h in r["host"][:10]))
+            if args.out:
+                write_json(args.out, {"profiles": rows})
+    return rows
+
+
+if __name__ == "__main__":
+    main()
