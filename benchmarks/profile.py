@@ -2,7 +2,7 @@
 
     python -m benchmarks.profile [--env hc_disabled] [--samples 2500] [--horizon 15]
                                  [--batches 1,32] [--dtypes float32,bfloat16] [--unroll 1]
-                                 [--chunks 1] [--calls 10] [--out FILE] [--hlo-dir DIR]
+                                 [--calls 10] [--out FILE] [--hlo-dir DIR]
 
 For each (batch, dtype): the jitted MPPI step of `make bench` is warmed up, then `--calls` calls
 run under `jax.profiler.trace`. The trace's device events (GPU kernels and memcpys; on the CPU,
@@ -90,8 +90,7 @@ def kernel_table(events, calls, top=12):
                      "share": d / busy if busy else 0.0} for n, (d, c) in rows]}
 
 
-def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None,
-                    chunks=1):
+def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None):
     import jax
     import jax.numpy as jnp
 
@@ -104,8 +103,7 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
     learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=horizon, unroll=unroll,
-                                 sample_chunks=chunks)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=horizon, unroll=unroll)
 
     @jax.jit
     def plan_batch(keys, obs, means):
@@ -116,7 +114,7 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
     obs = jax.random.normal(jax.random.PRNGKey(2), (batch, O))
     means = jnp.zeros((batch, horizon, A))
     compiled = plan_batch.lower(keys, obs, means).compile()
-    tag = f"{env_name}_b{batch}_{dtype}_u{unroll}" + (f"_c{chunks}" if chunks > 1 else "")
+    tag = f"{env_name}_b{batch}_{dtype}_u{unroll}"
     if hlo_dir:
         os.makedirs(hlo_dir, exist_ok=True)
         with open(os.path.join(hlo_dir, f"{tag}.hlo.txt"), "w") as f:
@@ -130,7 +128,7 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
                 jax.block_until_ready(compiled(keys, obs, means))
             wall = (time.perf_counter() - t) / calls
         events = _trace_events(d)
-    return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "sample_chunks": chunks, "samples": samples,
+    return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "samples": samples,
             "horizon": horizon, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
             "wall_ms_per_call_traced": 1e3 * wall, **kernel_table(_device_events(events), calls),
             "host": host_table(events, calls)}
@@ -144,7 +142,6 @@ def main(argv=None):
     p.add_argument("--batches", default="1,32")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--unroll", type=int, default=1)
-    p.add_argument("--chunks", type=int, default=1, help="the planner's sample_chunks")
     p.add_argument("--calls", type=int, default=10)
     p.add_argument("--hidden", default="512,512,512")
     p.add_argument("--out", default=None)
@@ -158,7 +155,7 @@ def main(argv=None):
     for dt in args.dtypes.split(","):
         for b in (int(x) for x in args.batches.split(",")):
             r = profile_planner(args.env, args.samples, args.horizon, b, dt, args.unroll, args.calls, hidden,
-                                args.hlo_dir, args.chunks)
+                                args.hlo_dir)
             rows.append(r)
             print(f"== {r['program']}: wall {r['wall_ms_per_call_traced']:.3f} ms/call (traced), busy "
                   f"{r['busy_us_per_call'] / 1e3:.3f} ms (matmul kernels {r['matmul_us_per_call'] / 1e3:.3f} ms), "

@@ -67,7 +67,7 @@ def matmul_rate(n: int, dtype=jnp.float32) -> float:
 
 
 def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
-                  unroll=1, chunks=1):
+                  unroll=1):
     from gralb_jax import envs, planners
     from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
@@ -78,8 +78,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
     learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll,
-                                 sample_chunks=chunks)
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll)
     macs = count_macs(hidden, O, A)
 
     def plan_batch(keys, obs, means):
@@ -96,7 +95,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
         c, s = timed(plan_batch, keys, obs, means)
         flops = 2.0 * macs * num_samples * horizon * b
         row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
-               "model_dtype": dtype, "unroll": unroll, "sample_chunks": chunks,
+               "model_dtype": dtype, "unroll": unroll,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
         if torch_peer:
@@ -406,10 +405,20 @@ def main(argv=None):
     p.add_argument("--physics-after", default=None, metavar="FILE",
                    help="compile the physics programs, then wait for FILE to exist before timing them")
     p.add_argument("--planner-variants", default=None,
-                   help="planner rows as dtype:unroll[:chunks] (unroll 'full' = the horizon; chunks: the "
-                        "planner's sample_chunks, default 1), comma-separated; default "
+                   help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
                         "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
+    p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="config overrides for the Algorithm 1 iteration row, e.g. planner_unroll=15")
     args = p.parse_args(argv)
+    from gralb_jax.configs import get_config, parse_overrides
+    from gralb_jax.errors import GralbError
+
+    try:
+        iteration_overrides = parse_overrides(args.iteration_overrides)
+        preset, overrides = SIZES[args.size or "paper"]["iteration"]
+        get_config("hc_disabled", "grbal", preset, **{**overrides, **iteration_overrides})  # bad fields fail now
+    except GralbError as e:
+        raise SystemExit(f"--iteration-overrides: {e}") from None
     runtime.setup()
     dev = jax.devices()[0]
     on_gpu = dev.platform == "gpu"
@@ -425,32 +434,29 @@ def main(argv=None):
     z = SIZES[size]
     default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full" if on_gpu else "")
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
-    if any(len(v) not in (2, 3) or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit())
-           or not all(x.isdigit() and int(x) > 0 for x in v[2:]) for v in variants):
-        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll[:chunks], e.g. "
-                         "float32:1,bfloat16:full:4")
+    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
+        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
     rates = {}
     for dt in dict.fromkeys(v[0] for v in variants):
-        rates[dt] = matmul_rate(8192 if on_gpu else z["matmul"], jnp.dtype(dt))
-        rows.append({"bench": "matmul_floor", "dtype": dt, "tflops": rates[dt] / 1e12})
+        # The best of a few square sizes, so one size's poor kernel choice or clocks cannot lower the floor.
+        by_n = {n: matmul_rate(n, jnp.dtype(dt)) for n in ((4096, 8192, 16384) if on_gpu else (z["matmul"],))}
+        rates[dt] = max(by_n.values())
+        rows.append({"bench": "matmul_floor", "dtype": dt, "tflops": rates[dt] / 1e12,
+                     "tflops_by_size": {str(n): r / 1e12 for n, r in by_n.items()}})
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        for i, (dt, un, *ch) in enumerate(variants):
+        for i, (dt, un) in enumerate(variants):
             first_of_dtype = dt not in [v[0] for v in variants[:i]]  # PyTorch once per dtype
             for env_name, (n, h) in z["planner"].items():
-                chunks = int(ch[0]) if ch else 1
-                if n % chunks:
-                    print(f"planner {env_name}: {n} samples do not split into {chunks} chunks; row skipped")
-                    continue
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype, chunks=chunks)
+                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)
     if "iteration" in parts:
         preset, overrides = z["iteration"]
-        bench_iteration("hc_disabled", preset, rows, **overrides)
+        bench_iteration("hc_disabled", preset, rows, **{**overrides, **iteration_overrides})
     if "physics" in parts:
         names = [n for n in args.physics_envs.split(",") if n]
         bench_physics(names, z["physics_batches"], z["physics_steps"], rows, after_file=args.physics_after,

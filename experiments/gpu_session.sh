@@ -4,7 +4,8 @@
 # returns, the precision study, physics compilation) shares the machine.
 #   0. PROFILE=1: kernel-time profiles of the MPPI step (benchmarks/profile.py; PROFILE_ARGS to pass options), with
 #      the optimised HLO of each program under hlo/
-#      BENCH=S (BENCH_VARIANTS=dtype:unroll[:chunks],... for the planner rows): `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
+#      BENCH=S (BENCH_VARIANTS=dtype:unroll,... for the planner rows; BENCH_ITER_ARGS="field=value ..." for the
+#      iteration row): `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
 #   1. timed, one at a time, per env in ENVS (default both): paper presets of GrBAL and MB, collection
 #      and meta-training timed apart (split_timing): ITERS iterations, or with TIME_BUDGET=S the
 #      preset's iterations until S seconds of training
@@ -43,7 +44,7 @@ fi
 if [ -n "${BENCH:-}" ]; then
   echo "== bench planner,meta,iteration (timeout $(cap "$BENCH") s)"
   timeout "$(cap "$BENCH")" python3 -m benchmarks.run --size "${SIZE:-paper}" --only "${BENCH_PARTS:-planner,meta,iteration}" \
-    ${BENCH_VARIANTS:+--planner-variants "$BENCH_VARIANTS"} --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -40
+    ${BENCH_VARIANTS:+--planner-variants "$BENCH_VARIANTS"} ${BENCH_ITER_ARGS:+--iteration-overrides $BENCH_ITER_ARGS} --out "$OUTDIR/bench_paper.json" 2>&1 | quiet | tail -40
 fi
 ENVS=${ENVS:-hc_disabled ant_crippled}
 [ "$ENVS" = none ] && ENVS=""

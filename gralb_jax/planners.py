@@ -29,7 +29,6 @@ class PlannerConfig:
     noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
     num_iterations: int = 1  # MPPI refinement iterations per control step
     unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
-    sample_chunks: int = 1  # roll the candidates out in this many sequential chunks (see rollout_returns)
 
     def __post_init__(self):
         if self.kind not in PLANNERS:
@@ -38,18 +37,10 @@ class PlannerConfig:
             raise GralbError(f"unknown temperature scale {self.temperature_scale!r}; choose from {list(TEMPERATURE_SCALES)}")
         if not self.temperature > 0:
             raise GralbError(f"MPPI temperature must be positive, got {self.temperature}")
-        if self.sample_chunks < 1 or self.num_samples % self.sample_chunks:
-            raise GralbError(f"sample_chunks must be >= 1 and divide num_samples ({self.num_samples}), "
-                             f"got {self.sample_chunks}")
 
 
-def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1, chunks: int = 1):
-    """Sum of predicted rewards of each action sequence; actions [N, H, A] -> returns [N].
-
-    chunks > 1 rolls the candidates out in that many sequential groups of N / chunks (a `lax.map`):
-    the same returns, with each layer's activations a chunk's size, small enough to stay in the
-    GPU's L2 cache at large batches (a speed knob, see benchmarks/NOTES.md).
-    """
+def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
+    """Sum of predicted rewards of each action sequence; actions [N, H, A] -> returns [N]."""
 
     def one(seq):
         def body(c, a):
@@ -60,10 +51,7 @@ def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1, 
         _, rewards = jax.lax.scan(body, (obs0, carry0), seq, unroll=unroll)
         return jnp.sum(rewards)
 
-    if chunks == 1:
-        return jax.vmap(one)(actions)
-    n = actions.shape[0]
-    return jax.lax.map(jax.vmap(one), actions.reshape(chunks, n // chunks, *actions.shape[1:])).reshape(n)
+    return jax.vmap(one)(actions)
 
 
 def _finite_or_worst(ret):
@@ -107,8 +95,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
     H, A = mean.shape
     if cfg.kind == "rs":
         acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
-        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll,
-                                                            cfg.sample_chunks))
+        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
         best = jnp.argmax(ret)
         return jnp.where(any_ok, acts[best, 0], 0.0), mean, ret[best]
 
@@ -116,8 +103,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
         eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
-        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll,
-                                                            cfg.sample_chunks))
+        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
         w, top = mppi_weights(ret, any_ok, cfg.temperature, cfg.temperature_scale)
         new = jnp.einsum("n,nha->ha", w, acts)
         # No finite candidate: keep the warm-start mean rather than average NaNs.

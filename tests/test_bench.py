@@ -92,3 +92,10 @@ def test_profile_kernel_table_by_hand():
     t = kernel_table(ev, calls=2)
     assert t["busy_us_per_call"] == 45.0 and t["matmul_us_per_call"] == 40.0 and t["kernels_per_call"] == 1.5
     assert t["top"][0] == {"name": "sm90_xmma_gemm", "us_per_call": 40.0, "count_per_call": 1.0, "share": 80 / 90}
+
+
+def test_bench_rejects_a_bad_iteration_override_before_running():
+    import pytest
+
+    with pytest.raises(SystemExit, match="unknown config field 'bogus'"):
+        run.main(["--size", "tiny", "--only", "iteration", "--iteration-overrides", "bogus=3"])

@@ -40,12 +40,11 @@ def lq_optimum(x0, horizon):
     return u.reshape(horizon, m)
 
 
-@pytest.mark.parametrize("unroll,chunks", [(1, 1), (4, 1), (H, 1), (1, 2), (H, 3)])
-def test_rollout_returns_equals_python_loop(unroll, chunks):
-    acts = jax.random.uniform(jax.random.PRNGKey(0), (6, H, 1), minval=-1, maxval=1)
-    got = planners.rollout_returns(lq_step, lq_reward, X0, (), acts, unroll=unroll, chunks=chunks)
-    assert got.shape == (6,)
-    for i in range(6):
+@pytest.mark.parametrize("unroll", [1, 4, H])
+def test_rollout_returns_equals_python_loop(unroll):
+    acts = jax.random.uniform(jax.random.PRNGKey(0), (5, H, 1), minval=-1, maxval=1)
+    got = planners.rollout_returns(lq_step, lq_reward, X0, (), acts, unroll=unroll)
+    for i in range(5):
         x, total = X0, 0.0
         for t in range(H):
             xn, _ = lq_step((), x, acts[i, t])
@@ -97,13 +96,6 @@ def test_planner_config_rejects_bad_temperature():
         planners.PlannerConfig(temperature_scale="relative")
     with pytest.raises(GralbError, match="positive"):
         planners.PlannerConfig(temperature=0.0)
-
-
-def test_planner_config_rejects_chunks_that_do_not_divide_the_samples():
-    with pytest.raises(GralbError, match="sample_chunks"):
-        planners.PlannerConfig(num_samples=10, sample_chunks=3)
-    with pytest.raises(GralbError, match="sample_chunks"):
-        planners.PlannerConfig(num_samples=10, sample_chunks=0)
 
 
 def test_mppi_warm_start_shifts():
