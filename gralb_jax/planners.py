@@ -43,13 +43,15 @@ def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
     """Sum of predicted rewards of each action sequence; actions [N, H, A] -> returns [N]."""
 
     def one(seq):
+        # The return is summed in the carry, not stacked per step and reduced after: one fewer kernel
+        # (a dynamic-update-slice) per horizon step on the GPU (benchmarks/NOTES.md, session 15).
         def body(c, a):
-            obs, carry = c
+            obs, carry, ret = c
             nxt, carry = step_fn(carry, obs, a)
-            return (nxt, carry), reward_fn(obs, a, nxt)
+            return (nxt, carry, ret + reward_fn(obs, a, nxt)), None
 
-        _, rewards = jax.lax.scan(body, (obs0, carry0), seq, unroll=unroll)
-        return jnp.sum(rewards)
+        ret0 = jnp.zeros(jax.eval_shape(reward_fn, obs0, seq[0], obs0).shape, jnp.float32)
+        return jax.lax.scan(body, (obs0, carry0, ret0), seq, unroll=unroll)[0][2]
 
     return jax.vmap(one)(actions)
 
