@@ -92,28 +92,12 @@ def kernel_table(events, calls, top=12):
 
 def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None):
     import jax
-    import jax.numpy as jnp
 
-    from gralb_jax import envs, planners
-    from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.update_rules import make_grbal
+    from benchmarks.run import planner_program
 
-    env = envs.make(env_name)
-    O, A = env.observation_size, env.action_size
-    learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
-    params = learner.init(jax.random.PRNGKey(0))
-    norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=horizon, unroll=unroll)
-
-    @jax.jit
-    def plan_batch(keys, obs, means):
-        model = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
-        return jax.vmap(lambda k, o, m: planners.plan(k, cfg, model, env.reward, o, (), m)[:2])(keys, obs, means)
-
-    keys = jax.random.split(jax.random.PRNGKey(1), batch)
-    obs = jax.random.normal(jax.random.PRNGKey(2), (batch, O))
-    means = jnp.zeros((batch, horizon, A))
-    compiled = plan_batch.lower(keys, obs, means).compile()
+    plan_batch, _, example_args = planner_program(env_name, samples, horizon, hidden, dtype, unroll)
+    keys, obs, means = example_args(batch)
+    compiled = jax.jit(plan_batch).lower(keys, obs, means).compile()
     tag = f"{env_name}_b{batch}_{dtype}_u{unroll}"
     if hlo_dir:
         os.makedirs(hlo_dir, exist_ok=True)

@@ -66,10 +66,11 @@ def matmul_rate(n: int, dtype=jnp.float32) -> float:
     return 2 * n**3 / s
 
 
-def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
-                  unroll=1):
+def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unroll=1):
+    """The benchmarked MPPI step at paper shapes: a fresh GrBAL MLP (identity normaliser) under
+    `dtype`, planning for a batch of envs. Returns (plan_batch, env, example_args(batch)), where
+    plan_batch(keys [B, 2], obs [B, O], means [B, H, A]) -> (actions [B, A], next means [B, H, A])."""
     from gralb_jax import envs, planners
-    from gralb_jax.models.dynamics import count_macs
     from gralb_jax.models.normalizer import Normalizer
     from gralb_jax.update_rules import make_grbal
 
@@ -79,7 +80,6 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
     cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll)
-    macs = count_macs(hidden, O, A)
 
     def plan_batch(keys, obs, means):
         def one(k, o, m):
@@ -88,11 +88,23 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
 
         return jax.vmap(one)(keys, obs, means)
 
+    def example_args(batch):
+        return (jax.random.split(jax.random.PRNGKey(1), batch), jax.random.normal(jax.random.PRNGKey(2), (batch, O)),
+                jnp.zeros((batch, horizon, A)))
+
+    return plan_batch, env, example_args
+
+
+def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
+                  unroll=1):
+    from gralb_jax.models.dynamics import count_macs
+
+    plan_batch, env, example_args = planner_program(env_name, num_samples, horizon, hidden, dtype, unroll)
+    O, A = env.observation_size, env.action_size
+    macs = count_macs(hidden, O, A)
+
     for b in batches:
-        keys = jax.random.split(jax.random.PRNGKey(1), b)
-        obs = jax.random.normal(jax.random.PRNGKey(2), (b, O))
-        means = jnp.zeros((b, horizon, A))
-        c, s = timed(plan_batch, keys, obs, means)
+        c, s = timed(plan_batch, *example_args(b))
         flops = 2.0 * macs * num_samples * horizon * b
         row = {"bench": "mppi_plan", "env": env_name, "batch": b, "num_samples": num_samples, "horizon": horizon,
                "model_dtype": dtype, "unroll": unroll,
@@ -245,14 +257,9 @@ PHYSICS_ROUNDS = 7
 
 
 def _round_ratio(base_s, ours_s):
-    """Median over rounds of base/ours seconds per physics step (> 1: ours faster)."""
-    return float(np.median(np.asarray(base_s) / np.asarray(ours_s)))
-
-
-def _round_ratio_range(base_s, ours_s):
-    """[min, max] over rounds of base/ours seconds per physics step."""
+    """(median, [min, max]) over rounds of base/ours seconds per physics step (> 1: ours faster)."""
     r = np.asarray(base_s) / np.asarray(ours_s)
-    return [float(r.min()), float(r.max())]
+    return float(np.median(r)), [float(r.min()), float(r.max())]
 
 
 def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
@@ -285,27 +292,28 @@ def bench_physics(names, batches, steps, rows, after_file=None, out_fn=None):
             group = [(p, cc) for p, cc in zip(jobs, compiled, strict=True) if p[0] == n and p[1] == b]
             runs = interleaved_run_s([(c, p[4]) for p, (c, _) in group], rounds=PHYSICS_ROUNDS)
             for (p, (_, cs)), r in zip(group, runs, strict=True):
-                results[p[:3]] = (p[1] * steps * p[5] / statistics.median(r), cs, p[5], np.asarray(r) / (p[1] * steps * p[5]))
+                results[p[:3]] = (np.asarray(r) / (p[1] * steps * p[5]), cs, p[5])  # seconds per physics step
         env, _, brax_error = built[n]
+        sps_of = lambda key: 1.0 / float(np.median(results[key][0]))
         for b in batches:
-            sps, cs = results[(n, b, "ours")][:2]
+            sps, cs = sps_of((n, b, "ours")), results[(n, b, "ours")][1]
             # compile_s is wall time inside the parallel pool: an upper bound on a lone compile.
             row = {"bench": "physics", "env": n, "batch": b, "steps_per_s": sps, "compile_s": cs,
                    "matmul_precision": env.physics_precision}
             if (n, b, "brax") in results:
-                bsps, bcs, nf, bper = results[(n, b, "brax")]
-                lsps, lper = results[(n, b, "like")][0], results[(n, b, "like")][3]
+                bper, bcs, nf = results[(n, b, "brax")]
+                bsps, lsps = sps_of((n, b, "brax")), sps_of((n, b, "like"))
+                ratio, spread = _round_ratio(bper, results[(n, b, "like")][0])
                 # like_brax: our env stepping with brax's solver options, the same-settings comparison,
                 # observing after every physics step (frame_skip 1) and, as brax's env, after every
                 # n_frames (like_brax_frames).
                 row.update(brax_physics_steps_per_s=bsps, brax_n_frames=nf, brax_compile_s=bcs,
                            ratio_ours_over_brax=sps / bsps, like_brax_steps_per_s=lsps,
-                           ratio_like_for_like=_round_ratio(bper, lper), rounds=PHYSICS_ROUNDS,
-                           ratio_like_for_like_range=_round_ratio_range(bper, lper))
+                           ratio_like_for_like=ratio, ratio_like_for_like_range=spread, rounds=PHYSICS_ROUNDS)
                 if (n, b, "like_frames") in results:
-                    fsps, fper = results[(n, b, "like_frames")][0], results[(n, b, "like_frames")][3]
-                    row.update(like_brax_frames_steps_per_s=fsps, ratio_like_for_like_frames=_round_ratio(bper, fper),
-                               ratio_like_for_like_frames_range=_round_ratio_range(bper, fper))
+                    ratio, spread = _round_ratio(bper, results[(n, b, "like_frames")][0])
+                    row.update(like_brax_frames_steps_per_s=sps_of((n, b, "like_frames")),
+                               ratio_like_for_like_frames=ratio, ratio_like_for_like_frames_range=spread)
             else:
                 row["brax"] = brax_error
             rows.append(row)

@@ -4,6 +4,7 @@ reported, never asserted)."""
 import json
 
 import numpy as np
+import pytest
 
 from benchmarks import run
 
@@ -95,7 +96,5 @@ def test_profile_kernel_table_by_hand():
 
 
 def test_bench_rejects_a_bad_iteration_override_before_running():
-    import pytest
-
     with pytest.raises(SystemExit, match="unknown config field 'bogus'"):
         run.main(["--size", "tiny", "--only", "iteration", "--iteration-overrides", "bogus=3"])
