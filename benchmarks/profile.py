@@ -10,8 +10,10 @@ the XLA ops of the compute threads) are summed by name, so the table shows per c
 busy device time (the sum of kernel durations; wall minus busy is launch and idle gaps), the
 number of kernels, and the top kernels with their share of the busy time. `--hlo-dir` also writes
 each program's optimised HLO, to read the fusions XLA chose, and the host's runtime events per call
-(where dispatch time goes) are listed too. On the CPU, events nest (a while loop's time includes
-its body's ops). Nothing is asserted.
+(where dispatch time goes) are listed too, and a timeline per call: the delay from the host's
+execute to the first kernel, the kernels' span, and the idle time inside it, by the kernel each
+wait ends at. On the CPU, events nest (a while loop's time includes its body's ops). Nothing is
+asserted.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from benchmarks.run import write_json
 
 
 def _trace_events(trace_dir):
-    """[(name, duration_us, process, thread)] of every complete event of the newest trace in trace_dir."""
+    """[(name, duration_us, process, thread, start_us)] of every complete event of the newest trace in trace_dir."""
     paths = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "*.trace.json.gz")),
                    key=os.path.getmtime)
     if not paths:
@@ -39,16 +41,16 @@ def _trace_events(trace_dir):
     procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
     threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
                if e.get("ph") == "M" and e.get("name") == "thread_name"}
-    return [(e["name"], float(e.get("dur", 0.0)), procs.get(e["pid"], ""), threads.get((e["pid"], e["tid"]), ""))
-            for e in events if e.get("ph") == "X"]
+    return [(e["name"], float(e.get("dur", 0.0)), procs.get(e["pid"], ""), threads.get((e["pid"], e["tid"]), ""),
+             float(e.get("ts", 0.0))) for e in events if e.get("ph") == "X"]
 
 
 def _device_events(events):
     """The device's events: GPU kernels and copies, or on the CPU the compute threads' XLA ops."""
-    gpu = any("/device:GPU" in proc for _, _, proc, _ in events)
+    gpu = any("/device:GPU" in e[2] for e in events)
     out = []
     for e in events:
-        name, _, proc, thread = e
+        name, _, proc, thread = e[:4]
         if gpu:
             # GPU: kernels and copies on the device's stream lines ("XLA Ops" lines repeat them by HLO op).
             keep = "/device:GPU" in proc and "stream" in thread.lower() and "xla op" not in thread.lower()
@@ -61,11 +63,11 @@ def _device_events(events):
     return out
 
 
-def host_table(events, calls, top=15):
+def host_table(events, calls, top=25):
     """The host's events (runtime calls: execute, graph updates and launches, waits), summed by name
     in us per call. Events nest, so the sums overlap; read them as where the host waits or works."""
     by = collections.defaultdict(float)
-    for name, dur, proc, _ in events:
+    for name, dur, proc, *_ in events:
         if "/host:" in proc:
             by[name] += dur
     return [{"name": n[:120], "us_per_call": d / calls} for n, d in sorted(by.items(), key=lambda kv: -kv[1])[:top]]
@@ -88,6 +90,54 @@ def kernel_table(events, calls, top=12):
             "matmul_us_per_call": mm / calls,
             "top": [{"name": n[:120], "us_per_call": d / calls, "count_per_call": c / calls,
                      "share": d / busy if busy else 0.0} for n, (d, c) in rows]}
+
+
+CALL_MARK = "ExecuteHelper"  # the host's PJRT event that starts each call of the executable
+
+
+def timeline_table(device_events, host_events, calls, top=8):
+    """Where a call's wall time goes between kernels, from event start times (us per call, medians
+    over calls): `lead_us` from the host's execute event to the first kernel, `span_us` from the first
+    kernel's start to the last one's end, `idle_us` the time inside the span with no kernel running,
+    and `gaps`: the idle time summed by the kernel that ends it (what the device waited to start),
+    with the count per call. Calls are split at the host's execute events (CALL_MARK); without them
+    (`lead_us` None) at the device's largest gaps."""
+    import numpy as np
+
+    dev = sorted((e[4], e[4] + e[1], e[0]) for e in device_events)
+    if not dev:
+        return {"lead_us": None, "span_us": 0.0, "idle_us": 0.0, "gaps": []}
+    starts = sorted(e[4] for e in host_events if CALL_MARK in e[0])
+    if len(starts) == calls:
+        bounds = starts[1:]
+    else:
+        starts = None
+        between = sorted(range(1, len(dev)), key=lambda i: dev[i][0] - dev[i - 1][1])[::-1][:calls - 1]
+        bounds = sorted(dev[i][0] for i in between)
+    groups = [[] for _ in range(len(bounds) + 1)]
+    for ev in dev:
+        groups[int(np.searchsorted(bounds, ev[0], side="right"))].append(ev)
+    spans, idles, leads = [], [], []
+    by = collections.defaultdict(lambda: [0.0, 0])
+    for i, g in enumerate(groups):
+        if not g:
+            continue
+        end, idle = g[0][1], 0.0
+        for s, e, name in g[1:]:
+            if s > end:  # nothing running between `end` and this kernel's start
+                idle += s - end
+                by[name][0] += s - end
+                by[name][1] += 1
+            end = max(end, e)
+        spans.append(end - g[0][0])
+        idles.append(idle)
+        if starts:
+            leads.append(g[0][0] - starts[i])
+    n = max(1, len(spans))
+    return {"lead_us": float(np.median(leads)) if leads else None, "span_us": float(np.median(spans)),
+            "idle_us": float(np.median(idles)),
+            "gaps": [{"before": name[:120], "us_per_call": d / n, "count_per_call": c / n}
+                     for name, (d, c) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]]}
 
 
 def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None):
@@ -114,7 +164,8 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
         events = _trace_events(d)
     return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "samples": samples,
             "horizon": horizon, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
-            "wall_ms_per_call_traced": 1e3 * wall, **kernel_table(_device_events(events), calls),
+            "wall_ms_per_call_traced": 1e3 * wall, **kernel_table(dev := _device_events(events), calls),
+            "timeline": timeline_table(dev, [e for e in events if "/host:" in e[2]], calls),
             "host": host_table(events, calls)}
 
 
@@ -146,6 +197,11 @@ def main(argv=None):
                   f"{r['kernels_per_call']:.0f} kernels", flush=True)
             for k in r["top"]:
                 print(f"   {k['us_per_call']:9.1f} us  x{k['count_per_call']:5.0f}  {100 * k['share']:5.1f}%  {k['name']}")
+            tl = r["timeline"]
+            lead = "n/a" if tl["lead_us"] is None else f"{tl['lead_us']:.0f} us"
+            print(f"   timeline: lead {lead}, kernel span {tl['span_us']:.0f} us, idle in span {tl['idle_us']:.0f} us;"
+                  " idle before: " + "; ".join(f"{g['before'][:50]} {g['us_per_call']:.0f} us x{g['count_per_call']:.0f}"
+                                               for g in tl["gaps"][:6]))
             print("   host:", "; ".join(f"{h['name'][:60]} {h['us_per_call']:.0f} us" for h in r["host"][:10]))
             if args.out:
                 write_json(args.out, {"profiles": rows})

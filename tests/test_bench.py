@@ -95,6 +95,23 @@ def test_profile_kernel_table_by_hand():
     assert t["top"][0] == {"name": "sm90_xmma_gemm", "us_per_call": 40.0, "count_per_call": 1.0, "share": 80 / 90}
 
 
+def test_profile_timeline_by_hand():
+    """Two calls: execute events at 0 and 100 us; call 1 has kernels [10, 20] and [25, 40] (lead 10,
+    span 30, idle 5 before k2); call 2 has [110, 130] and [130, 140] (lead 10, span 30, idle 0)."""
+    from benchmarks.profile import timeline_table
+
+    gpu, host = "/device:GPU:0", "/host:CPU"
+    dev = [("k1", 10.0, gpu, "Stream #1", 10.0), ("k2", 15.0, gpu, "Stream #1", 25.0),
+           ("k1", 20.0, gpu, "Stream #1", 110.0), ("k2", 10.0, gpu, "Stream #1", 130.0)]
+    hst = [("CommonPjRtLoadedExecutable::ExecuteHelperOnSingleDevice", 5.0, host, "main", t) for t in (0.0, 100.0)]
+    t = timeline_table(dev, hst, calls=2)
+    assert (t["lead_us"], t["span_us"], t["idle_us"]) == (10.0, 30.0, 2.5)
+    assert t["gaps"] == [{"before": "k2", "us_per_call": 2.5, "count_per_call": 0.5}]
+    # Without the host's execute events the calls are split at the device's largest gap.
+    t = timeline_table(dev, [], calls=2)
+    assert t["lead_us"] is None and t["span_us"] == 30.0 and t["gaps"][0]["us_per_call"] == 2.5
+
+
 def test_bench_rejects_a_bad_iteration_override_before_running():
     with pytest.raises(SystemExit, match="unknown config field 'bogus'"):
         run.main(["--size", "tiny", "--only", "iteration", "--iteration-overrides", "bogus=3"])

@@ -220,7 +220,10 @@ class MJXEnv:
             if self.frame_skip == 1:
                 data = mjx.step(model, data)
             else:  # the control and the task are held over the env step's physics steps
-                data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip)[0]
+                # Unrolled: a GPU while loop makes the host wait once per trip (benchmarks/NOTES.md,
+                # session 16), and frame_skip is a handful of steps.
+                data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip,
+                                    unroll=True)[0]
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
             data = self._kinematics(model, data)
         obs = self.observation(data)
