@@ -7,7 +7,9 @@
 Per call: one jitted `plan` call from Python (what `make bench` reports; includes dispatch).
 In scan: `--scan-steps` control steps inside one `lax.scan` (warm start shifted, the observation
 advanced by the model), divided by the step count: what Algorithm 2 pays per step, without the
-per-call dispatch. Also the same rollout at horizon 1 (the fixed cost of a step outside the
+per-call dispatch. Control loop: as a robot drives it, the observation from numpy, the action back
+to numpy and the warm-start mean carried on the device, with and without donating the mean's
+buffer to the output. Also the same rollout at horizon 1 (the fixed cost of a step outside the
 horizon loop) and the per-horizon-step slope between them. Nothing is asserted.
 """
 
@@ -18,6 +20,9 @@ import json
 import os
 import subprocess
 import sys
+import time
+
+import numpy as np
 
 from benchmarks.run import write_json
 
@@ -68,6 +73,23 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
     def time_of(fn, args):
         return timed(fn, *args, repeats=7)[1]
 
+    def control_loop_s(fn, keys, obs, means, donate, repeats=50):
+        """Median seconds of one robot-style control step: the observation comes from the host
+        (numpy), the action goes back to it, the warm-start mean stays on the device and is fed back,
+        donated (its buffer reused by the output) or not."""
+        step = jax.jit(fn, donate_argnums=(2,) if donate else ())
+        obs_np, m = np.asarray(obs), jnp.array(means)
+        for _ in range(5):
+            act, m = step(keys, obs_np, m)
+            np.asarray(act)
+        runs = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            act, m = step(keys, obs_np, m)
+            np.asarray(act)
+            runs.append(time.perf_counter() - t)
+        return float(np.median(runs))
+
     out = {}
     for h in (horizon, 1):
         keys = jax.random.split(jax.random.PRNGKey(1), batch)
@@ -75,11 +97,14 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
         means = jnp.zeros((batch, h, A))
         per_call, in_scan = planner(h)
         out[h] = (time_of(per_call, (keys, obs, means)), time_of(in_scan, (keys, obs, means)) / scan_steps)
+        if h == horizon:
+            loop = {d: control_loop_s(per_call, keys, obs, means, d) for d in (False, True)}
     (call_h, scan_h), (call_1, scan_1) = out[horizon], out[1]
     return {"env": env_name, "samples": samples, "horizon": horizon, "batch": batch, "dtype": dtype,
             "unroll": unroll, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
             "per_call_ms": 1e3 * call_h, "in_scan_ms": 1e3 * scan_h, "per_call_h1_ms": 1e3 * call_1,
-            "in_scan_h1_ms": 1e3 * scan_1,
+            "in_scan_h1_ms": 1e3 * scan_1, "control_loop_ms": 1e3 * loop[False],
+            "control_loop_donated_ms": 1e3 * loop[True],
             "per_horizon_step_us": 1e6 * (scan_h - scan_1) / max(horizon - 1, 1)}
 
 

@@ -33,7 +33,7 @@ def test_latency_tool_writes_its_row(tmp_path):
     out = tmp_path / "latency.json"
     row = latency.main(["--samples", "8", "--horizon", "3", "--hidden", "8", "--scan-steps", "2", "--out", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(row))
-    for key in ("per_call_ms", "in_scan_ms", "per_call_h1_ms", "in_scan_h1_ms"):
+    for key in ("per_call_ms", "in_scan_ms", "per_call_h1_ms", "in_scan_h1_ms", "control_loop_ms", "control_loop_donated_ms"):
         assert np.isfinite(row[key]) and row[key] > 0, (key, row[key])
 
 
