@@ -96,7 +96,9 @@ def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unr
 
 
 def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, torch_peer=True, dtype="float32",
-                  unroll=1):
+                  unroll=1, peers=None):
+    """MPPI rows per batch; with `torch_peer`, the PyTorch planner of the same dtype is timed once per
+    (env, batch, dtype) and kept in `peers`, so every unroll variant of this process gets its ratio."""
     from gralb_jax.models.dynamics import count_macs
 
     plan_batch, env, example_args = planner_program(env_name, num_samples, horizon, hidden, dtype, unroll)
@@ -110,10 +112,14 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
                "model_dtype": dtype, "unroll": unroll,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
+        peers = {} if peers is None else peers
         if torch_peer:
             from benchmarks.torch_peer import bench_torch_mppi
 
-            peer = bench_torch_mppi(O, A, hidden, num_samples, horizon, b, dtype=dtype)
+            key = (env_name, b, dtype)
+            if key not in peers:
+                peers[key] = bench_torch_mppi(O, A, hidden, num_samples, horizon, b, dtype=dtype)
+            peer = peers[key]
             row.update(peer)
             best = min([v for k, v in peer.items() if k in ("torch_eager_ms", "torch_compiled_ms")], default=None)
             if best is not None:
@@ -415,6 +421,8 @@ def main(argv=None):
     p.add_argument("--planner-variants", default=None,
                    help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
                         "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
+    p.add_argument("--planner-envs", default=None,
+                   help="comma-separated envs of the planner rows (default: hc_disabled,ant_crippled at their test settings)")
     p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="config overrides for the Algorithm 1 iteration row, e.g. planner_unroll=15")
     args = p.parse_args(argv)
@@ -444,6 +452,12 @@ def main(argv=None):
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
     if any(len(v) != 2 or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
         raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
+    planner_envs = z["planner"]
+    if args.planner_envs:
+        unknown = sorted(set(args.planner_envs.split(",")) - set(planner_envs))
+        if unknown:
+            raise SystemExit(f"--planner-envs: no planner settings for {unknown}; choose from {sorted(planner_envs)}")
+        planner_envs = {e: planner_envs[e] for e in args.planner_envs.split(",")}
     rates = {}
     for dt in dict.fromkeys(v[0] for v in variants):
         # The best of a few square sizes, so one size's poor kernel choice or clocks cannot lower the floor.
@@ -454,11 +468,11 @@ def main(argv=None):
     parts = set(args.only.split(","))
     hidden = z["hidden"]
     if "planner" in parts:
-        for i, (dt, un) in enumerate(variants):
-            first_of_dtype = dt not in [v[0] for v in variants[:i]]  # PyTorch once per dtype
-            for env_name, (n, h) in z["planner"].items():
+        peers = {}  # PyTorch timed once per (env, batch, dtype), its figures on every variant's row
+        for dt, un in variants:
+            for env_name, (n, h) in planner_envs.items():
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), torch_peer=first_of_dtype)
+                              unroll=h if un == "full" else int(un), peers=peers)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)
