@@ -2,7 +2,7 @@
 
     python -m benchmarks.profile [--env hc_disabled] [--samples 2500] [--horizon 15]
                                  [--batches 1,32] [--dtypes float32,bfloat16] [--unroll 1]
-                                 [--calls 10] [--out FILE] [--hlo-dir DIR]
+                                 [--calls 10] [--scan-steps 0] [--out FILE] [--hlo-dir DIR]
 
 For each (batch, dtype): the jitted MPPI step of `make bench` is warmed up, then `--calls` calls
 run under `jax.profiler.trace`. The trace's device events (GPU kernels and memcpys; on the CPU,
@@ -140,15 +140,26 @@ def timeline_table(device_events, host_events, calls, top=8):
                      for name, (d, c) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]]}
 
 
-def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None):
+def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hidden=(512, 512, 512), hlo_dir=None,
+                    scan_steps=0):
+    """One program's profile: the MPPI step of `make bench`, or with `scan_steps` > 0 that many control
+    steps inside one `lax.scan` (the warm start carried, as Algorithm 2 runs them), one call each."""
     import jax
 
     from benchmarks.run import planner_program
 
     plan_batch, _, example_args = planner_program(env_name, samples, horizon, hidden, dtype, unroll)
     keys, obs, means = example_args(batch)
-    compiled = jax.jit(plan_batch).lower(keys, obs, means).compile()
-    tag = f"{env_name}_b{batch}_{dtype}_u{unroll}"
+    program = plan_batch
+    if scan_steps:
+        def program(keys, obs, means):
+            def step(m, k):
+                return plan_batch(jax.random.split(k, batch), obs, m)[1], None
+
+            return jax.lax.scan(step, means, jax.random.split(keys[0], scan_steps))[0]
+
+    compiled = jax.jit(program).lower(keys, obs, means).compile()
+    tag = f"{env_name}_b{batch}_{dtype}_u{unroll}" + (f"_scan{scan_steps}" if scan_steps else "")
     if hlo_dir:
         os.makedirs(hlo_dir, exist_ok=True)
         with open(os.path.join(hlo_dir, f"{tag}.hlo.txt"), "w") as f:
@@ -162,7 +173,8 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
                 jax.block_until_ready(compiled(keys, obs, means))
             wall = (time.perf_counter() - t) / calls
         events = _trace_events(d)
-    return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "samples": samples,
+    return {"program": tag, "env": env_name, "batch": batch, "dtype": dtype, "unroll": unroll, "scan_steps": scan_steps,
+            "samples": samples,
             "horizon": horizon, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
             "wall_ms_per_call_traced": 1e3 * wall, **kernel_table(dev := _device_events(events), calls),
             "timeline": timeline_table(dev, [e for e in events if "/host:" in e[2]], calls),
@@ -181,6 +193,8 @@ def main(argv=None):
     p.add_argument("--hidden", default="512,512,512")
     p.add_argument("--out", default=None)
     p.add_argument("--hlo-dir", default=None)
+    p.add_argument("--scan-steps", type=int, default=0,
+                   help="profile that many control steps inside one lax.scan per call instead of one step")
     args = p.parse_args(argv)
     from gralb_jax import runtime
 
@@ -190,7 +204,7 @@ def main(argv=None):
     for dt in args.dtypes.split(","):
         for b in (int(x) for x in args.batches.split(",")):
             r = profile_planner(args.env, args.samples, args.horizon, b, dt, args.unroll, args.calls, hidden,
-                                args.hlo_dir)
+                                args.hlo_dir, args.scan_steps)
             rows.append(r)
             print(f"== {r['program']}: wall {r['wall_ms_per_call_traced']:.3f} ms/call (traced), busy "
                   f"{r['busy_us_per_call'] / 1e3:.3f} ms (matmul kernels {r['matmul_us_per_call'] / 1e3:.3f} ms), "

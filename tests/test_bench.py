@@ -83,6 +83,11 @@ def test_profile_tool_sums_kernel_time(tmp_path):
     assert r["busy_us_per_call"] > 0 and r["kernels_per_call"] > 0 and r["top"] and r["host"]
     assert abs(sum(k["share"] for k in r["top"]) - 1) < 1e-6 or len(r["top"]) == 12  # shares of the busy time
     assert "HloModule" in (hlo / "hc_disabled_b1_float32_u1.hlo.txt").read_text()
+    assert r["timeline"]["span_us"] > 0 and r["scan_steps"] == 0
+    # Control steps inside one scan: the program named for it, with its kernels traced.
+    (s,) = profile.main(["--samples", "8", "--horizon", "3", "--hidden", "8", "--batches", "1", "--dtypes", "float32",
+                         "--calls", "2", "--scan-steps", "2"])
+    assert s["program"] == "hc_disabled_b1_float32_u1_scan2" and s["kernels_per_call"] > 0
 
 
 def test_profile_kernel_table_by_hand():
