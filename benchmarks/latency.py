@@ -75,19 +75,22 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
 
     def control_loop_s(fn, keys, obs, means, donate, repeats=50):
         """Median seconds of one robot-style control step: the observation comes from the host
-        (numpy), the action goes back to it, the warm-start mean stays on the device and is fed back,
-        donated (its buffer reused by the output) or not."""
+        (numpy), the action goes back to it, the warm-start mean stays on the device and is fed back.
+        Plain: as a loop is first written, the previous step's device arrays alive during the call.
+        Donated: the mean's buffer is donated to the output and the device action dropped once read,
+        so every call sees the same buffer addresses (a GPU command buffer is re-recorded when they
+        change)."""
         step = jax.jit(fn, donate_argnums=(2,) if donate else ())
         obs_np, m = np.asarray(obs), jnp.array(means)
-        for _ in range(5):
-            act, m = step(keys, obs_np, m)
-            np.asarray(act)
         runs = []
-        for _ in range(repeats):
+        for i in range(5 + repeats):
             t = time.perf_counter()
             act, m = step(keys, obs_np, m)
             np.asarray(act)
-            runs.append(time.perf_counter() - t)
+            if donate:
+                del act
+            if i >= 5:
+                runs.append(time.perf_counter() - t)
         return float(np.median(runs))
 
     out = {}
