@@ -64,7 +64,10 @@ class ModelPolicy:
         mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
         path = jnp.zeros((mr.LOCAL_POINTS, 2), jnp.float32)
         t0 = time.perf_counter()
-        self._step = jax.jit(step).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path, mean, self.key).compile()
+        # The warm-start mean is donated: its output reuses the input's buffer, so the addresses a GPU
+        # command buffer was recorded with stay valid from tick to tick (benchmarks/NOTES.md, session 16).
+        self._step = jax.jit(step, donate_argnums=(5,)).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path,
+                                                              mean, self.key).compile()
         self.compile_s = time.perf_counter() - t0
         self.reset(np.zeros(mr.OBS_SIZE, np.float32))
 
