@@ -117,7 +117,7 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--horizon", type=int, default=15)
     p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--dtype", choices=("float32", "bfloat16", "float16"), default="float32")
     p.add_argument("--unroll", type=int, default=1)
     p.add_argument("--scan-steps", type=int, default=32)
     p.add_argument("--hidden", default="512,512,512")

@@ -9,6 +9,7 @@ Variants (name = matmul precision / model compute dtype):
   default    JAX's default (GPU: TF32 for float32 matmuls)
   bf16pass   jax_default_matmul_precision=bfloat16 (GPU: one bf16 pass; the CPU ignores it)
   bf16       model_dtype=bfloat16: inputs, weights and activations rounded to bf16 (any device)
+  fp16       model_dtype=float16: the same in fp16 (10-bit mantissa, as TF32's inputs; any device)
 For each: the K-step error before and after adaptation (the meta-objective, normalised MSE) on
 the same windows of the checkpoint's own dataset; the largest and mean deviation of predicted
 normalised deltas from `highest` on those inputs; and, with --tasks, returns of Algorithm 2 on
@@ -30,7 +31,8 @@ import numpy as np
 from benchmarks.run import write_json
 
 VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float32"),
-            "default": ("default", "float32"), "bf16pass": ("bfloat16", "float32"), "bf16": ("default", "bfloat16")}
+            "default": ("default", "float32"), "bf16pass": ("bfloat16", "float32"), "bf16": ("default", "bfloat16"),
+            "fp16": ("default", "float16")}
 
 
 def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, seed: int = 0, out_path=None) -> dict:
@@ -105,7 +107,7 @@ def main(argv=None):
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.precision", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--variants", default="highest,tf32,default,bf16pass,bf16")
+    p.add_argument("--variants", default="highest,tf32,default,bf16pass,bf16,fp16")
     p.add_argument("--windows", type=int, default=2048)
     p.add_argument("--tasks", default="", help="test task letters to run Algorithm 2 on (default: none)")
     p.add_argument("--episodes", type=int, default=1)

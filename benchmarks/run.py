@@ -420,7 +420,7 @@ def main(argv=None):
                    help="compile the physics programs, then wait for FILE to exist before timing them")
     p.add_argument("--planner-variants", default=None,
                    help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
-                        "float32:1,float32:full,bfloat16:1,bfloat16:full on GPU, float32:1,float32:full on CPU")
+                        "float32:1,float32:full,bfloat16:1,bfloat16:full,float16:full on GPU, float32:1,float32:full on CPU")
     p.add_argument("--planner-envs", default=None,
                    help="comma-separated envs of the planner rows (default: hc_disabled,ant_crippled at their test settings)")
     p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -448,9 +448,9 @@ def main(argv=None):
     name = f"{dev.device_kind.replace(' ', '_')}_{size}.json"
     out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
     z = SIZES[size]
-    default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full" if on_gpu else "")
+    default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full,float16:full" if on_gpu else "")
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
-    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
+    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16", "float16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
         raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
     planner_envs = z["planner"]
     if args.planner_envs:

@@ -10,8 +10,8 @@ import time
 def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch, repeats=20, dtype="float32"):
     """Median ms per control step for eager and compiled PyTorch MPPI; {} rows with reasons if unavailable.
 
-    dtype "bfloat16" runs the MLP's weights and matmuls in bf16 (states, returns and the MPPI average
-    stay float32), as our planner's `model_dtype=bfloat16` does."""
+    dtype "bfloat16" ("float16") runs the MLP's weights and matmuls in bf16 (fp16); states, returns and
+    the MPPI average stay float32, as our planner's `model_dtype` does."""
     try:
         import torch
     except ImportError:
@@ -22,7 +22,7 @@ def bench_torch_mppi(obs_size, action_size, hidden, num_samples, horizon, batch,
     layers = []
     for a, b in zip(sizes[:-1], sizes[1:], strict=True):
         layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
-    mdt = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
+    mdt = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
     net = torch.nn.Sequential(*layers[:-1]).to(dev, mdt)
 
     def plan(obs, mean):

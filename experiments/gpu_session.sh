@@ -72,7 +72,7 @@ for ENVNAME in $ENVS; do
   done
   if [ -n "${PRECISION:-}" ] && [ -d runs/gpu/${ENVNAME}_grbal${TAG}/checkpoints ]; then
     timeout "$(cap 300)" python3 -m benchmarks.precision --checkpoint runs/gpu/${ENVNAME}_grbal${TAG} --tasks "${PRECISION_TASKS:-b}" \
-      --variants "${PRECISION_VARIANTS:-highest,default,bf16,bf16pass,tf32}" --out "$OUTDIR/${ENVNAME}${TAG}_precision.json" \
+      --variants "${PRECISION_VARIANTS:-highest,default,bf16,bf16pass,tf32,fp16}" --out "$OUTDIR/${ENVNAME}${TAG}_precision.json" \
       > "$OUTDIR/${ENVNAME}${TAG}_precision.log" 2>&1 &
     PIDS+=($!)
   fi

@@ -23,6 +23,7 @@ ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc
          "arm_force": "arm_force", "millirobot": "millirobot"}
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 PRESETS = ("small", "paper", "tiny")
+MODEL_DTYPES = ("float32", "bfloat16", "float16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +75,9 @@ class Config:
     dataset_minutes: float = 0.0  # offline envs: minutes per terrain `make train` collects if the folder is empty
     split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
     matmul_precision: str = "default"  # jax_default_matmul_precision for float32 matmuls (GPU: TF32 by default)
-    model_dtype: str = "float32"  # compute dtype of the MLP model (bfloat16: bf16 matmuls, float32 weights)
+    # Compute dtype of the MLP model, float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16
+    # matmuls, TF32's 10-bit mantissa at bf16's speed; for evaluation and planning only, see Trainer).
+    model_dtype: str = "float32"
 
     def replace(self, **kw) -> "Config":
         return dataclasses.replace(self, **kw)
@@ -248,10 +251,10 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"unknown rnn_cell {cfg.rnn_cell!r}; choose from ['gru', 'lstm']")
     if cfg.matmul_precision not in ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32"):
         raise GralbError(f"unknown matmul_precision {cfg.matmul_precision!r}")
-    if cfg.model_dtype not in ("float32", "bfloat16"):
-        raise GralbError(f"unknown model_dtype {cfg.model_dtype!r}; choose from ['float32', 'bfloat16']")
+    if cfg.model_dtype not in MODEL_DTYPES:
+        raise GralbError(f"unknown model_dtype {cfg.model_dtype!r}; choose from {list(MODEL_DTYPES)}")
     if cfg.model_dtype != "float32" and cfg.algo == "rebal":
-        raise GralbError("model_dtype=bfloat16 is for the MLP models (grbal, mb, mbde), not rebal")
+        raise GralbError(f"model_dtype={cfg.model_dtype} is for the MLP models (grbal, mb, mbde), not rebal")
 
 
 def dumps(cfg: Config) -> str:

@@ -18,6 +18,7 @@ from flax import struct
 from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
 from gralb_jax import sharding as shd
+from gralb_jax.errors import GralbError
 from gralb_jax.models.normalizer import Normalizer
 
 try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
@@ -74,6 +75,12 @@ class Trainer:
     checkpoint_extra: dict = {}
 
     def __init__(self, cfg, env, learner, mesh=None):
+        if cfg.model_dtype == "float16":
+            # float16's exponent range is narrow and meta-training has no loss scaling: small gradients
+            # would flush to zero. bf16 keeps float32's range.
+            raise GralbError("model_dtype=float16 is for evaluation and planning, not training (no loss scaling): "
+                             "train in float32 or bfloat16, then evaluate with "
+                             "`python -m gralb_jax.eval --checkpoint DIR model_dtype=float16`")
         self.cfg, self.env, self.learner = cfg, env, learner
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("num_envs", cfg.num_envs, self.mesh)

@@ -158,6 +158,7 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path, capsys):
     _one_line_error(train_("--algo", "grball", "--preset", "tiny"), "unknown algorithm 'grball'")
     _one_line_error(train_("--preset", "tiny", "lerning_rate=1"), "unknown config field 'lerning_rate'")
     _one_line_error(train_("--preset", "tiny", "epochs=many"), "expects int")
+    _one_line_error(train_("--preset", "tiny", "model_dtype=float16"), "model_dtype=float16 is for evaluation and planning")
     _one_line_error(eval_("--checkpoint", str(tmp_path / "nope")), "does not exist")
     _one_line_error(eval_("--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
     _one_line_error(eval_("--checkpoint", workdir, "hidden_sizes=8"), "eval cannot override")
@@ -197,15 +198,18 @@ def test_every_env_algo_preset_has_a_valid_config():
 
 def test_precision_study_on_a_checkpoint(trained):
     """benchmarks.precision on a trained checkpoint: the reference deviates from itself by 0, the
-    bf16 model by a small non-zero amount, and its losses stay close to float32's."""
+    bf16 model by a small non-zero amount, and its losses stay close to float32's; the fp16 model
+    (3 more mantissa bits) deviates less than the bf16 one, and both plan finite returns."""
     from benchmarks import precision
 
     _, workdir, _, _ = trained
-    res = precision.study(workdir, ["highest", "bf16"], windows=64, tasks="a", episodes=1)
-    ref, bf = res["rows"]
+    res = precision.study(workdir, ["highest", "bf16", "fp16"], windows=64, tasks="a", episodes=1)
+    ref, bf, fp = res["rows"]
     assert ref["pred_dev_max"] == 0.0 and 0 < bf["pred_dev_mean"] < 0.05
     assert abs(bf["loss_post"] - ref["loss_post"]) < 0.05 * ref["loss_post"] + 1e-3
-    assert set(bf["returns"]) == {"a"} and np.isfinite(bf["returns"]["a"])
+    assert 0 < fp["pred_dev_mean"] < bf["pred_dev_mean"] / 2
+    for row in (bf, fp):
+        assert set(row["returns"]) == {"a"} and np.isfinite(row["returns"]["a"])
 
 
 def test_per_part_returns_on_a_checkpoint(trained):

@@ -177,12 +177,33 @@ def test_bfloat16_model_is_float32_within_bf16_rounding():
     chex.assert_tree_all_finite(adapted.theta)
 
 
+def test_float16_model_is_nearer_float32_than_bfloat16():
+    """model_dtype=float16: fp16's 10-bit mantissa (TF32's) against bf16's 7 bits puts predictions
+    several times nearer float32's; weights, outputs and the adaptation step stay float32."""
+    O2, A2 = 20, 6
+    nets = {dt: ur.make_grbal(O2, A2, (64, 64), M=4, K=4, inner_lr=0.01, dtype=dt)
+            for dt in (None, jnp.bfloat16, jnp.float16)}
+    params = nets[None].init(jax.random.PRNGKey(0))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(1))
+    obs, act = jax.random.normal(k1, (256, O2)), jax.random.uniform(k2, (256, A2), minval=-1, maxval=1)
+    norm = Normalizer.identity(O2, A2)
+    deltas = {dt: np.asarray(n.predict(params["theta"], norm, (), obs, act)[0] - obs) for dt, n in nets.items()}
+    assert nets[jnp.float16].predict(params["theta"], norm, (), obs, act)[0].dtype == jnp.float32
+    err = {dt: np.abs(deltas[dt] - deltas[None]).max() / np.abs(deltas[None]).max() for dt in (jnp.bfloat16, jnp.float16)}
+    assert 0 < err[jnp.float16] < err[jnp.bfloat16] / 3 and err[jnp.float16] < 0.01, err
+    win = Transitions(obs[:8], act[:8], obs[:8] + 0.1, jnp.ones((8,)))
+    adapted = nets[jnp.float16].adapt(params, norm, win)
+    chex.assert_trees_all_equal_dtypes(adapted.theta, params["theta"])
+    chex.assert_tree_all_finite(adapted.theta)
+
+
 def test_model_dtype_config_is_checked():
     from gralb_jax.errors import GralbError
 
     assert get_config("hc_disabled", "grbal", "tiny", model_dtype="bfloat16").model_dtype == "bfloat16"
-    with pytest.raises(GralbError, match="unknown model_dtype 'float16'"):
-        get_config("hc_disabled", "grbal", "tiny", model_dtype="float16")
+    assert get_config("hc_disabled", "grbal", "tiny", model_dtype="float16").model_dtype == "float16"
+    with pytest.raises(GralbError, match="unknown model_dtype 'float64'"):
+        get_config("hc_disabled", "grbal", "tiny", model_dtype="float64")
     with pytest.raises(GralbError, match="not rebal"):
         get_config("hc_disabled", "rebal", "tiny", model_dtype="bfloat16")
 
