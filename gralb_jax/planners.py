@@ -111,8 +111,8 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         # No finite candidate: keep the warm-start mean rather than average NaNs.
         return jnp.where(any_ok, new, mean), top
 
-    # Unrolled (num_iterations is a few): even a one-trip scan is a while loop, whose trip-count
-    # check makes the host wait on a GPU (benchmarks/NOTES.md, session 16).
+    # Unrolled (num_iterations is a few): even a one-trip scan is a while loop, and a GPU while loop
+    # has a fixed cost per trip and splits the step's command buffer (benchmarks/NOTES.md, session 16).
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations), unroll=True)
     action = mean[0]
     # Warm start for the next step: shift by one, append zeros.

@@ -220,8 +220,8 @@ class MJXEnv:
             if self.frame_skip == 1:
                 data = mjx.step(model, data)
             else:  # the control and the task are held over the env step's physics steps
-                # Unrolled: a GPU while loop makes the host wait once per trip (benchmarks/NOTES.md,
-                # session 16), and frame_skip is a handful of steps.
+                # Unrolled: each trip of a GPU while loop cost about 20 us at batch 8192, 2-4% of the
+                # ant's step (benchmarks/NOTES.md, session 16), and frame_skip is a handful of steps.
                 data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip,
                                     unroll=True)[0]
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
