@@ -104,7 +104,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
     plan_batch, env, example_args = planner_program(env_name, num_samples, horizon, hidden, dtype, unroll)
     O, A = env.observation_size, env.action_size
     macs = count_macs(hidden, O, A)
-
+    peers = {} if peers is None else peers
     for b in batches:
         c, s = timed(plan_batch, *example_args(b))
         flops = 2.0 * macs * num_samples * horizon * b
@@ -112,7 +112,6 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
                "model_dtype": dtype, "unroll": unroll,
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
-        peers = {} if peers is None else peers
         if torch_peer:
             from benchmarks.torch_peer import bench_torch_mppi
 
