@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from benchmarks.run import write_json
+from gralb_jax.configs import MODEL_DTYPES
 
 # Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
 FLAG_SETS = {
@@ -117,7 +118,7 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--horizon", type=int, default=15)
     p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--dtype", choices=("float32", "bfloat16", "float16"), default="float32")
+    p.add_argument("--dtype", choices=MODEL_DTYPES, default="float32")
     p.add_argument("--unroll", type=int, default=1)
     p.add_argument("--scan-steps", type=int, default=32)
     p.add_argument("--hidden", default="512,512,512")

@@ -27,6 +27,8 @@ import os
 import tempfile
 import time
 
+import numpy as np
+
 from benchmarks.run import write_json
 
 
@@ -102,8 +104,6 @@ def timeline_table(device_events, host_events, calls, top=8):
     and `gaps`: the idle time summed by the kernel that ends it (what the device waited to start),
     with the count per call. Calls are split at the host's execute events (CALL_MARK); without them
     (`lead_us` None) at the device's largest gaps."""
-    import numpy as np
-
     dev = sorted((e[4], e[4] + e[1], e[0]) for e in device_events)
     if not dev:
         return {"lead_us": None, "span_us": 0.0, "idle_us": 0.0, "gaps": []}

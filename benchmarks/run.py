@@ -425,7 +425,7 @@ def main(argv=None):
     p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="config overrides for the Algorithm 1 iteration row, e.g. planner_unroll=15")
     args = p.parse_args(argv)
-    from gralb_jax.configs import get_config, parse_overrides
+    from gralb_jax.configs import MODEL_DTYPES, get_config, parse_overrides
     from gralb_jax.errors import GralbError
 
     try:
@@ -449,7 +449,7 @@ def main(argv=None):
     z = SIZES[size]
     default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full,float16:full" if on_gpu else "")
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
-    if any(len(v) != 2 or v[0] not in ("float32", "bfloat16", "float16") or not (v[1] == "full" or v[1].isdigit()) for v in variants):
+    if any(len(v) != 2 or v[0] not in MODEL_DTYPES or not (v[1] == "full" or v[1].isdigit()) for v in variants):
         raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
     planner_envs = z["planner"]
     if args.planner_envs:
