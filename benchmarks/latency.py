@@ -2,7 +2,7 @@
 
     python -m benchmarks.latency [--env hc_disabled] [--samples 2500] [--horizon 15] [--batch 1]
                                  [--dtype float32] [--unroll 1] [--scan-steps 32] [--out FILE]
-    python -m benchmarks.latency --sweep [same options]   # each XLA flag set in its own process
+    python -m benchmarks.latency --sweep [--flag-sets a,b] [same options]   # each XLA flag set in its own process
 
 Per call: one jitted `plan` call from Python (what `make bench` reports; includes dispatch).
 In scan: `--scan-steps` control steps inside one `lax.scan` (warm start shifted, the observation
@@ -35,6 +35,15 @@ FLAG_SETS = {
     "graph_min_size_1": "--xla_gpu_graph_min_graph_size=1",
     "no_triton_gemm": "--xla_gpu_enable_triton_gemm=false",
     "autotune_4": "--xla_gpu_autotune_level=4",
+    # Graph-update modes (XLA's command-buffer guide): with the default ALWAYS_UPDATE, nodes whose buffer
+    # addresses changed are updated before each launch; the skip modes give those buffers fixed virtual
+    # addresses (VMM allocator), SKIP_TEMP for the temporary buffer, SKIP_PROFILED also for the inputs
+    # and outputs seen stable over the first executions.
+    "update_skip_temp": "--xla_gpu_command_buffer_update_mode=SKIP_TEMP",
+    "update_skip_profiled": "--xla_gpu_command_buffer_update_mode=SKIP_PROFILED",
+    # Library calls (cuBLAS) in a graph are stream captures cached per buffer-address combination.
+    "trace_cache_64": "--xla_cmd_buffer_trace_cache_size=64",
+    "concurrent_regions": "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS",
 }
 
 
@@ -123,8 +132,14 @@ def main(argv=None):
     p.add_argument("--scan-steps", type=int, default=32)
     p.add_argument("--hidden", default="512,512,512")
     p.add_argument("--sweep", action="store_true", help="run each XLA flag set of FLAG_SETS in its own process")
+    p.add_argument("--flag-sets", default=",".join(FLAG_SETS),
+                   help=f"with --sweep, which of FLAG_SETS to run, comma-separated: {', '.join(FLAG_SETS)}")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    flag_sets = [f for f in args.flag_sets.split(",") if f]
+    unknown = [f for f in flag_sets if f not in FLAG_SETS]
+    if unknown or not flag_sets:
+        p.error(f"unknown --flag-sets {unknown or '(none given)'}; choose from {', '.join(FLAG_SETS)}")
     hidden = tuple(int(h) for h in args.hidden.split(","))
     if not args.sweep:
         from gralb_jax import runtime
@@ -137,9 +152,11 @@ def main(argv=None):
             write_json(args.out, row)
         return row
     rows = []
-    child = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--sweep"]
-    child = [a for i, a in enumerate(child) if a != "--out" and (i == 0 or child[i - 1] != "--out")]
-    for name, flags in FLAG_SETS.items():
+    child = ["--env", args.env, "--samples", str(args.samples), "--horizon", str(args.horizon),
+             "--batch", str(args.batch), "--dtype", args.dtype, "--unroll", str(args.unroll),
+             "--scan-steps", str(args.scan_steps), "--hidden", args.hidden]
+    for name in flag_sets:
+        flags = FLAG_SETS[name]
         env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + flags).strip()}
         r = subprocess.run([sys.executable, "-m", "benchmarks.latency", *child], env=env, capture_output=True,
                            text=True, timeout=300)

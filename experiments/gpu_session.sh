@@ -16,7 +16,8 @@
 #      vs C MuJoCo
 #   4. OBS_PASS=B: timed, alone: our ant's observation passes, frame_skip and unfused model vs brax's ant at batch B (benchmarks/obs_pass.py)
 #   5. LATENCY=1: the batch-1 planner latency sweep over XLA flag sets (benchmarks/latency.py), per
-#      dtype in LATENCY_DTYPES (default float32 bfloat16)
+#      dtype in LATENCY_DTYPES (default float32 bfloat16); LATENCY_FLAG_SETS=a,b picks the sets (default all),
+#      LATENCY_ARGS passes other options (e.g. "--unroll 15")
 # At the end, $OUT/00_results.tgz (with OUT set) holds every file (the device returns at most 8 files per call).
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
@@ -103,11 +104,13 @@ if [ -n "${LATENCY:-}" ]; then
   for DT in ${LATENCY_DTYPES:-float32 bfloat16}; do
     T=$(cap 200); [ "$T" -le 20 ] && break
     echo "== $(( $(date +%s) - START )) s: batch-1 planner latency sweep $DT (timeout $T s)"
-    timeout "$T" python3 -m benchmarks.latency --sweep --dtype "$DT" --out "$OUTDIR/latency_$DT.json" 2>&1 | quiet \
+    read -r -a LARGS <<< "${LATENCY_ARGS:-}"
+    timeout "$T" python3 -m benchmarks.latency --sweep --dtype "$DT" ${LATENCY_FLAG_SETS:+--flag-sets "$LATENCY_FLAG_SETS"} \
+      ${LARGS[@]+"${LARGS[@]}"} --out "$OUTDIR/latency_$DT.json" 2>&1 | quiet \
       | python3 -c "import sys, json
 for l in sys.stdin:
     r = json.loads(l) if l.startswith('{') else None
-    print({k: r.get(k) for k in ('flag_set', 'per_call_ms', 'in_scan_ms', 'in_scan_h1_ms', 'per_horizon_step_us', 'error') if k in r} if r else l.rstrip())"
+    print({k: r.get(k) for k in ('flag_set', 'per_call_ms', 'in_scan_ms', 'control_loop_ms', 'control_loop_donated_ms', 'per_horizon_step_us', 'error') if k in r} if r else l.rstrip())"
   done
 fi
 # The device returns at most 8 files per call, the first by name: one archive of everything, named to sort first.

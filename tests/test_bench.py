@@ -37,6 +37,23 @@ def test_latency_tool_writes_its_row(tmp_path):
         assert np.isfinite(row[key]) and row[key] > 0, (key, row[key])
 
 
+def test_latency_sweep_runs_each_flag_set_apart(tmp_path):
+    """Each flag set runs in its own process; one the installed XLA rejects becomes an error row, not a
+    failed sweep. A flag-set name not in FLAG_SETS is refused before anything runs."""
+    from benchmarks import latency
+
+    with pytest.raises(SystemExit):
+        latency.main(["--sweep", "--flag-sets", "default,no_such_set"])
+    out = tmp_path / "sweep.json"
+    rows = latency.main(["--sweep", "--flag-sets", "default,update_skip_temp", "--samples", "8", "--horizon", "2",
+                         "--hidden", "8", "--scan-steps", "2", "--out", str(out)])
+    assert [r["flag_set"] for r in rows] == ["default", "update_skip_temp"]
+    assert json.loads(out.read_text()) == {"flag_sets": json.loads(json.dumps(rows))}
+    assert np.isfinite(rows[0]["per_call_ms"]) and rows[0]["horizon"] == 2 and "update_mode" not in rows[0]["xla_flags"]
+    skip = rows[1]
+    assert ("error" in skip and skip["error"]) or (np.isfinite(skip["per_call_ms"]) and "SKIP_TEMP" in skip["xla_flags"])
+
+
 def test_obs_pass_tool_compares_passes_with_brax(tmp_path):
     from benchmarks import obs_pass
 
