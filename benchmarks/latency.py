@@ -88,8 +88,8 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
         (numpy), the action goes back to it, the warm-start mean stays on the device and is fed back.
         Plain: as a loop is first written, the previous step's device arrays alive during the call.
         Donated: the mean's buffer is donated to the output and the device action dropped once read,
-        so every call sees the same buffer addresses (a GPU command buffer is re-recorded when they
-        change)."""
+        so every call sees the same buffer addresses (XLA updates a GPU command buffer's nodes when
+        the addresses they were recorded with change)."""
         step = jax.jit(fn, donate_argnums=(2,) if donate else ())
         obs_np, m = np.asarray(obs), jnp.array(means)
         runs = []
