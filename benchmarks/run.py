@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gralb_jax import runtime
+
 
 def median_run_s(compiled, *args, repeats=5):
     """Median seconds of `repeats` calls of a compiled program, after one warm-up call."""
@@ -370,9 +372,10 @@ def timed_iterations(trainer, n: int):
     """
     state = trainer.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
-    collect = jax.jit(trainer.collect).lower(state).compile()
+    opts = runtime.compiler_options(trainer.cfg)
+    collect = jax.jit(trainer.collect).lower(state).compile(compiler_options=opts)
     after = jax.eval_shape(trainer.collect, state)[0]
-    train = jax.jit(trainer.meta_train).lower(after).compile()
+    train = jax.jit(trainer.meta_train).lower(after).compile(compiler_options=opts)
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(n):
@@ -406,8 +409,6 @@ def bench_iteration(env_name, preset, rows, **overrides):
 
 
 def main(argv=None):
-    from gralb_jax import runtime
-
     p = argparse.ArgumentParser(prog="python -m benchmarks.run")
     p.add_argument("--size", choices=list(SIZES), default=None,
                    help="paper (default on GPU), small (default on CPU), tiny (checks the code runs)")

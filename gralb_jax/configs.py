@@ -74,6 +74,10 @@ class Config:
     dataset: str = ""  # offline envs: folder of the dataset (millirobot: data/millirobot)
     dataset_minutes: float = 0.0  # offline envs: minutes per terrain `make train` collects if the folder is empty
     split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
+    # GPU: compile the iteration's loops (meta-training steps, rollout steps) into the CUDA graph, as
+    # conditional nodes, so the host neither waits on each trip's loop condition nor launches each trip's
+    # body (XLA command buffers with WHILE and CONDITIONAL; see runtime.compiler_options). Ignored on CPU.
+    cuda_graph_loops: bool = False
     matmul_precision: str = "default"  # jax_default_matmul_precision for float32 matmuls (GPU: TF32 by default)
     # Compute dtype of the MLP model, float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16
     # matmuls, TF32's 10-bit mantissa at bf16's speed; for evaluation and planning only, see Trainer).

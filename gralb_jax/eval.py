@@ -14,7 +14,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from gralb_jax import envs, online
+from gralb_jax import envs, online, runtime
 from gralb_jax.configs import apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
 
@@ -39,7 +39,9 @@ def run_tasks(cfg, env, learner, params, norm, tasks: list, key, episode_length:
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
     rollout = jax.jit(online.make_batched_rollout(env, learner, planner_config(cfg, test=test_planner), cfg.M, cfg.K,
                                                   episode_length))
-    return jax.device_get(rollout(jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False)))
+    args = (jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False))
+    compiled = rollout.lower(*args).compile(compiler_options=runtime.compiler_options(cfg))
+    return jax.device_get(compiled(*args))
 
 
 def evaluate(cfg, env, learner, params, norm, letters, episodes: int, key, episode_length: int | None = None):

@@ -21,6 +21,17 @@ def setup(matmul_precision: str = "default") -> None:
     quiet()
 
 
+# XLA's command-buffer command types: the default set, plus loops and conditionals as CUDA graph
+# conditional nodes. Per-executable options take the whole list (XLA_FLAGS' "+WHILE" form is not parsed).
+LOOP_COMMAND_BUFFER = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+
+
+def compiler_options(cfg) -> dict:
+    """XLA compile options of the training and evaluation programs for `cfg` (jax.jit's compiler_options).
+    `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph; CPU ignores GPU options."""
+    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if getattr(cfg, "cuda_graph_loops", False) else {}
+
+
 def quiet() -> None:
     # MuJoCo warns on every brax asset compile; MJX logs its optional warp import.
     warnings.filterwarnings("ignore", message=".*settotalmass.*")

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from gralb_jax import checkpoint as ckpt
-from gralb_jax import envs
+from gralb_jax import envs, runtime
 from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS, Config, get_config, parse_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import Trainer, dataset_capacity
@@ -27,9 +27,9 @@ def _host(metrics) -> dict:
     return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
 
 
-def _compile(fn, state):
+def _compile(fn, state, cfg: Config):
     t0 = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=0).lower(state).compile()
+    compiled = jax.jit(fn, donate_argnums=0).lower(state).compile(compiler_options=runtime.compiler_options(cfg))
     return compiled, time.perf_counter() - t0
 
 
@@ -119,12 +119,12 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     # Offline envs have no collection to time apart.
     split = cfg.split_timing and cfg.env not in OFFLINE_ENVS
     if split:
-        collect, c1 = _compile(trainer.collect, state)
+        collect, c1 = _compile(trainer.collect, state, cfg)
         abstract = jax.eval_shape(trainer.collect, state)[0]
-        meta_train, c2 = _compile(trainer.meta_train, abstract)
+        meta_train, c2 = _compile(trainer.meta_train, abstract, cfg)
         compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
     else:
-        iteration, c = _compile(trainer.iteration, state)
+        iteration, c = _compile(trainer.iteration, state, cfg)
         compile_s = {"compile_s": c}
 
     history = []
@@ -169,7 +169,6 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
 
 
 def main(argv=None):
-    from gralb_jax import runtime
     from gralb_jax.eval import evaluate, format_table, resolve_tasks
 
     p = argparse.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])

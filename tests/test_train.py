@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gralb_jax import eval as eval_lib
-from gralb_jax import planners
+from gralb_jax import planners, runtime
 from gralb_jax.configs import get_config
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import Trainer, planner_config
@@ -47,6 +47,20 @@ def test_iteration_compiles_once(hc):
     assert len(traces) == 1
     assert sizes == [cfg.num_envs * cfg.episode_length * (i + 1) for i in range(3)]
     assert int(state.iteration) == 3
+
+
+def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
+    """`cuda_graph_loops` is a compile option only: XLA accepts it here (the CPU compiler ignores GPU
+    options) and an iteration gives the same state as without it."""
+    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=2)
+    on = cfg.replace(cuda_graph_loops=True)
+    assert runtime.compiler_options(cfg) == {}
+    assert "WHILE" in runtime.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
+    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    state = trainer.init(jax.random.PRNGKey(0))
+    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=runtime.compiler_options(c))(state)
+            for c in (cfg, on)]
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
 
 
 def test_training_metrics_and_files(trained):
