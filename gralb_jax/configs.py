@@ -78,6 +78,11 @@ class Config:
     # conditional nodes, so the host neither waits on each trip's loop condition nor launches each trip's
     # body (XLA command buffers with WHILE and CONDITIONAL; see runtime.compiler_options). Ignored on CPU.
     cuda_graph_loops: bool = False
+    # Meta-training steps per trip of the outer loop. The step count grows with the data, so the loop's
+    # length is only known on the device, and the host must read its condition back after every trip
+    # before it can launch the next one. An inner loop of train_chunk steps has a known length; the same
+    # steps run in the same order either way.
+    train_chunk: int = 1
     matmul_precision: str = "default"  # jax_default_matmul_precision for float32 matmuls (GPU: TF32 by default)
     # Compute dtype of the MLP model, float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16
     # matmuls, TF32's 10-bit mantissa at bf16's speed; for evaluation and planning only, see Trainer).
@@ -240,6 +245,10 @@ def parse_overrides(items) -> dict:
     return out
 
 
+# Fields that change how the compiled programs run, not what they compute: `--resume` may change them.
+EXECUTION_FIELDS = ("split_timing", "cuda_graph_loops", "train_chunk")
+
+
 def validate(cfg: Config) -> None:
     if cfg.episode_length < cfg.M + cfg.K + 1:
         raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
@@ -255,6 +264,8 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"unknown rnn_cell {cfg.rnn_cell!r}; choose from ['gru', 'lstm']")
     if cfg.matmul_precision not in ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32"):
         raise GralbError(f"unknown matmul_precision {cfg.matmul_precision!r}")
+    if cfg.train_chunk < 1:
+        raise GralbError(f"train_chunk must be at least 1, got {cfg.train_chunk}")
     if cfg.model_dtype not in MODEL_DTYPES:
         raise GralbError(f"unknown model_dtype {cfg.model_dtype!r}; choose from {list(MODEL_DTYPES)}")
     if cfg.model_dtype != "float32" and cfg.algo == "rebal":

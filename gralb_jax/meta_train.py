@@ -152,7 +152,12 @@ class Trainer:
             return params, opt_state, sums
 
         zero = {"loss_pre": jnp.float32(0.0), "loss_post": jnp.float32(0.0)}
-        params, opt_state, sums = jax.lax.fori_loop(0, num_steps, body, (state.params, state.opt_state, zero))
+        carry, k, done = (state.params, state.opt_state, zero), cfg.train_chunk, 0
+        if k > 1:
+            # Trips of k steps (an inner loop of static length), then the remainder one by one.
+            chunk = lambda j, c: jax.lax.fori_loop(0, k, lambda t, cc: body(j * k + t, cc), c)
+            carry, done = jax.lax.fori_loop(0, num_steps // k, chunk, carry), (num_steps // k) * k
+        params, opt_state, sums = jax.lax.fori_loop(done, num_steps, body, carry)
         n = num_steps.astype(jnp.float32)
         metrics = {
             "train_loss_pre": sums["loss_pre"] / n,

@@ -17,7 +17,7 @@ import numpy as np
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, runtime
-from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS, Config, get_config, parse_overrides
+from gralb_jax.configs import ALGOS, ENVS, EXECUTION_FIELDS, OFFLINE_ENVS, PRESETS, Config, get_config, parse_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import Trainer, dataset_capacity
 from gralb_jax.update_rules import make_learner
@@ -106,7 +106,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
             saved = Config.from_dict(meta["config"])
         except (TypeError, GralbError) as e:
             raise GralbError(f"corrupt checkpoint {workdir}: bad config ({e})") from None
-        if saved.replace(num_iterations=cfg.num_iterations) != cfg:
+        if saved.replace(num_iterations=cfg.num_iterations, **{f: getattr(cfg, f) for f in EXECUTION_FIELDS}) != cfg:
             diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
             raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
         if cfg.num_iterations < step:

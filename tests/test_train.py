@@ -63,6 +63,25 @@ def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
 
 
+def test_train_chunk_runs_the_same_steps(hc):
+    """Meta-training in trips of train_chunk steps plus a remainder gives the unchunked result."""
+    cfg = get_config("hc_disabled", "grbal", "tiny", num_iterations=2, epochs=7)
+    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    state, _ = jax.jit(trainer.collect)(trainer.init(jax.random.PRNGKey(0)))
+    results = {}
+    for k in (1, 3):
+        chunked = Trainer(cfg.replace(train_chunk=k), hc, trainer.learner)
+        results[k] = jax.jit(chunked.meta_train)(state)
+    steps = int(results[1][1]["train_steps"])
+    assert steps % 3 != 0 and steps > 3, steps  # both the chunks and the remainder run
+    assert float(results[1][1]["train_loss_pre"]) > 0  # the steps did run
+    assert int(results[3][1]["train_steps"]) == steps
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7),
+                 results[1], results[3])
+    with pytest.raises(GralbError, match="train_chunk"):
+        get_config("hc_disabled", "grbal", "tiny", train_chunk=0)
+
+
 def test_training_metrics_and_files(trained):
     cfg, workdir, state, history = trained
     assert [h["iteration"] for h in history] == list(range(cfg.num_iterations))
