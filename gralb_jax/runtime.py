@@ -1,4 +1,5 @@
-"""Process-level set-up for entry points only: compilation cache, matmul precision, warnings."""
+"""Set-up for entry points: compilation cache, matmul precision, warnings (process-level), and the XLA
+compile options of the training and evaluation programs."""
 
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ def setup(matmul_precision: str = "default") -> None:
     quiet()
 
 
-# XLA's command-buffer command types: the default set, plus loops and conditionals as CUDA graph
-# conditional nodes. Per-executable options take the whole list (XLA_FLAGS' "+WHILE" form is not parsed).
+# XLA's command-buffer command types: kernels and library calls, plus loops and conditionals as CUDA graph
+# conditional nodes (benchmarks.latency's `command_buffer_with_loops`). A per-executable option replaces
+# the whole list; XLA_FLAGS' "+WHILE" form is not parsed there.
 LOOP_COMMAND_BUFFER = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
 
