@@ -31,7 +31,7 @@ LOOP_COMMAND_BUFFER = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONA
 def compiler_options(cfg) -> dict:
     """XLA compile options of the training and evaluation programs for `cfg` (jax.jit's compiler_options).
     `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph; CPU ignores GPU options."""
-    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if getattr(cfg, "cuda_graph_loops", False) else {}
+    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if cfg.cuda_graph_loops else {}
 
 
 def quiet() -> None:
