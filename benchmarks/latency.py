@@ -26,12 +26,13 @@ import numpy as np
 
 from benchmarks.run import write_json
 from gralb_jax.configs import MODEL_DTYPES
+from gralb_jax.runtime import LOOP_COMMAND_BUFFER
 
 # Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
 FLAG_SETS = {
     "default": "",
     "no_command_buffer": "--xla_gpu_enable_command_buffer=",
-    "command_buffer_with_loops": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
+    "command_buffer_with_loops": f"--xla_gpu_enable_command_buffer={LOOP_COMMAND_BUFFER}",  # what cuda_graph_loops compiles with
     "graph_min_size_1": "--xla_gpu_graph_min_graph_size=1",
     "no_triton_gemm": "--xla_gpu_enable_triton_gemm=false",
     "autotune_4": "--xla_gpu_autotune_level=4",
