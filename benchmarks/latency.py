@@ -1,7 +1,7 @@
 """Where the batch-1 planning time goes: one MPPI control step timed two ways, under XLA flag sets.
 
     python -m benchmarks.latency [--env hc_disabled] [--samples 2500] [--horizon 15] [--batch 1]
-                                 [--dtype float32] [--unroll 1] [--scan-steps 32] [--out FILE]
+                                 [--dtype float32] [--unroll 1] [--rollout scan] [--scan-steps 32] [--out FILE]
     python -m benchmarks.latency --sweep [--flag-sets a,b] [same options]   # each XLA flag set in its own process
 
 Per call: one jitted `plan` call from Python (what `make bench` reports; includes dispatch).
@@ -52,7 +52,7 @@ FLAG_SETS = {
 }
 
 
-def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden=(512, 512, 512)):
+def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden=(512, 512, 512), rollout="scan"):
     import jax
     import jax.numpy as jnp
 
@@ -69,10 +69,12 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
     model = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
 
     def planner(h):
-        cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=h, unroll=min(unroll, h))
+        cfg = planners.PlannerConfig(kind="mppi", num_samples=samples, horizon=h, unroll=min(unroll, h), rollout=rollout)
+        fused = learner.fused_rollout(params["theta"], norm, env.reward) if rollout == "fused" else None
 
         def plan_batch(keys, obs, means):
-            return jax.vmap(lambda k, o, m: planners.plan(k, cfg, model, env.reward, o, (), m)[:2])(keys, obs, means)
+            return jax.vmap(lambda k, o, m: planners.plan(k, cfg, model, env.reward, o, (), m, rollout_fn=fused)[:2])(
+                keys, obs, means)
 
         def in_scan(keys, obs, means):
             def step(c, k):
@@ -119,7 +121,7 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
             loop = {d: control_loop_s(per_call, keys, obs, means, d) for d in (False, True)}
     (call_h, scan_h), (call_1, scan_1) = out[horizon], out[1]
     return {"env": env_name, "samples": samples, "horizon": horizon, "batch": batch, "dtype": dtype,
-            "unroll": unroll, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+            "unroll": unroll, "rollout": rollout, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
             "per_call_ms": 1e3 * call_h, "in_scan_ms": 1e3 * scan_h, "per_call_h1_ms": 1e3 * call_1,
             "in_scan_h1_ms": 1e3 * scan_1, "control_loop_ms": 1e3 * loop[False],
             "control_loop_donated_ms": 1e3 * loop[True],
@@ -135,6 +137,8 @@ def main(argv=None):
     p.add_argument("--dtype", choices=MODEL_DTYPES, default="float32")
     p.add_argument("--unroll", type=int, default=1)
     p.add_argument("--scan-steps", type=int, default=32)
+    p.add_argument("--rollout", choices=("scan", "fused"), default="scan",
+                   help="the planner's rollout: the model's scan over the horizon, or the fused Pallas kernel")
     p.add_argument("--hidden", default="512,512,512")
     p.add_argument("--sweep", action="store_true", help="run each XLA flag set of FLAG_SETS in its own process")
     p.add_argument("--flag-sets", default=",".join(FLAG_SETS),
@@ -150,7 +154,8 @@ def main(argv=None):
         from gralb_jax import runtime
 
         runtime.setup()
-        row = measure(args.env, args.samples, args.horizon, args.batch, args.dtype, args.unroll, args.scan_steps, hidden)
+        row = measure(args.env, args.samples, args.horizon, args.batch, args.dtype, args.unroll, args.scan_steps, hidden,
+                      args.rollout)
         row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
         print(json.dumps(row))
         if args.out:
@@ -159,7 +164,7 @@ def main(argv=None):
     rows = []
     child = ["--env", args.env, "--samples", str(args.samples), "--horizon", str(args.horizon),
              "--batch", str(args.batch), "--dtype", args.dtype, "--unroll", str(args.unroll),
-             "--scan-steps", str(args.scan_steps), "--hidden", args.hidden]
+             "--scan-steps", str(args.scan_steps), "--hidden", args.hidden, "--rollout", args.rollout]
     for name in flag_sets:
         flags = FLAG_SETS[name]
         env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + flags).strip()}

@@ -68,9 +68,10 @@ def matmul_rate(n: int, dtype=jnp.float32) -> float:
     return 2 * n**3 / s
 
 
-def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unroll=1):
+def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unroll=1, kernel_options=None):
     """The benchmarked MPPI step at paper shapes: a fresh GrBAL MLP (identity normaliser) under
-    `dtype`, planning for a batch of envs. Returns (plan_batch, env, example_args(batch)), where
+    `dtype`, planning for a batch of envs; unroll 'fused': the rollout is `fused_rollout`'s kernel
+    (kernel_options: its block_rows, chunk, num_warps, num_stages). Returns (plan_batch, env, example_args(batch)), where
     plan_batch(keys [B, 2], obs [B, O], means [B, H, A]) -> (actions [B, A], next means [B, H, A])."""
     from gralb_jax import envs, planners
     from gralb_jax.models.normalizer import Normalizer
@@ -81,12 +82,18 @@ def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unr
     learner = make_grbal(O, A, hidden, 16, 16, 0.01, dtype=jnp.dtype(dtype))
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(O, A)
-    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=unroll)
+    fused = unroll == "fused"
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=1 if fused else unroll)
+    rollout_fn = None
+    if fused:
+        from gralb_jax.fused_rollout import make_mlp_rollout
+
+        rollout_fn = make_mlp_rollout(params["theta"], norm, env.reward, jnp.dtype(dtype), **(kernel_options or {}))
 
     def plan_batch(keys, obs, means):
         def one(k, o, m):
             fn = lambda c, x, a: learner.predict(params["theta"], norm, c, x, a)
-            return planners.plan(k, cfg, fn, env.reward, o, (), m)[:2]
+            return planners.plan(k, cfg, fn, env.reward, o, (), m, rollout_fn=rollout_fn)[:2]
 
         return jax.vmap(one)(keys, obs, means)
 
@@ -419,7 +426,8 @@ def main(argv=None):
     p.add_argument("--physics-after", default=None, metavar="FILE",
                    help="compile the physics programs, then wait for FILE to exist before timing them")
     p.add_argument("--planner-variants", default=None,
-                   help="planner rows as dtype:unroll (unroll 'full' = the horizon), comma-separated; default "
+                   help="planner rows as dtype:unroll (unroll 'full' = the horizon, 'fused' = the Pallas rollout kernel), "
+                        "comma-separated; default "
                         "float32:1,float32:full,bfloat16:1,bfloat16:full,float16:full on GPU, float32:1,float32:full on CPU")
     p.add_argument("--planner-envs", default=None,
                    help="comma-separated envs of the planner rows (default: hc_disabled,ant_crippled at their test settings)")
@@ -450,8 +458,9 @@ def main(argv=None):
     z = SIZES[size]
     default_variants = "float32:1,float32:full" + (",bfloat16:1,bfloat16:full,float16:full" if on_gpu else "")
     variants = [v.split(":") for v in (args.planner_variants or default_variants).split(",") if v]
-    if any(len(v) != 2 or v[0] not in MODEL_DTYPES or not (v[1] == "full" or v[1].isdigit()) for v in variants):
-        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs, e.g. float32:1,bfloat16:full")
+    if any(len(v) != 2 or v[0] not in MODEL_DTYPES or not (v[1] in ("full", "fused") or v[1].isdigit()) for v in variants):
+        raise SystemExit(f"--planner-variants {args.planner_variants!r}: give dtype:unroll pairs (unroll a number, "
+                         "'full' or 'fused'), e.g. float32:1,bfloat16:full,bfloat16:fused")
     planner_envs = z["planner"]
     if args.planner_envs:
         unknown = sorted(set(args.planner_envs.split(",")) - set(planner_envs))
@@ -472,7 +481,7 @@ def main(argv=None):
         for dt, un in variants:
             for env_name, (n, h) in planner_envs.items():
                 bench_planner(env_name, n, h, z["plan_batches"], hidden, rates[dt], rows, dtype=dt,
-                              unroll=h if un == "full" else int(un), peers=peers)
+                              unroll={"full": h, "fused": "fused"}.get(un) or int(un), peers=peers)
                 write_json(out, {**result, "rows": rows})
     if "meta" in parts:
         bench_meta_step(z["meta_batch"], hidden, 32 if size != "tiny" else 4, 32 if size != "tiny" else 4, rows)

@@ -66,6 +66,7 @@ class Config:
     mppi_noise_std: float = 0.5
     mppi_iterations: int = 1
     planner_unroll: int = 1  # unroll of the planner's horizon scan (>= H: no loop; see benchmarks/NOTES.md)
+    planner_rollout: str = "scan"  # 'scan', or 'fused': the MLP's horizon as one Pallas kernel (grbal, mb, mbde)
     # evaluation at the end of training
     eval_tasks: str = ""  # comma-separated letters; empty = all test tasks of the env
     eval_episodes: int = 1
@@ -266,6 +267,10 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"unknown matmul_precision {cfg.matmul_precision!r}")
     if cfg.train_chunk < 1:
         raise GralbError(f"train_chunk must be at least 1, got {cfg.train_chunk}")
+    if cfg.planner_rollout not in ("scan", "fused"):
+        raise GralbError(f"unknown planner_rollout {cfg.planner_rollout!r}; choose from ['scan', 'fused']")
+    if cfg.planner_rollout == "fused" and cfg.algo == "rebal":
+        raise GralbError("planner_rollout=fused is for the MLP models (grbal, mb, mbde), not rebal")
     if cfg.model_dtype not in MODEL_DTYPES:
         raise GralbError(f"unknown model_dtype {cfg.model_dtype!r}; choose from {list(MODEL_DTYPES)}")
     if cfg.model_dtype != "float32" and cfg.algo == "rebal":

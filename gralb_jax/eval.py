@@ -21,6 +21,7 @@ from gralb_jax.errors import GralbError
 # Fields that change only the test-time procedure (planner, adaptation window and step) or how it is
 # compiled, not the model.
 EVAL_FIELDS = {"planner", "test_num_samples", "test_horizon", "mppi_temperature", "mppi_temperature_scale", "mppi_noise_std", "mppi_iterations", "planner_unroll",
+               "planner_rollout",
                "M", "K", "inner_lr", "eval_episodes", "eval_episode_length", "matmul_precision", "model_dtype",
                "cuda_graph_loops"}
 

@@ -63,6 +63,7 @@ def planner_config(cfg, test: bool) -> planners.PlannerConfig:
         noise_std=cfg.mppi_noise_std,
         num_iterations=cfg.mppi_iterations,
         unroll=cfg.planner_unroll,
+        rollout=cfg.planner_rollout,
     )
 
 

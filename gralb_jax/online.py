@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gralb_jax import planners
+from gralb_jax.errors import GralbError
 from gralb_jax.transitions import Transitions
 from gralb_jax.update_rules import adapt_or_keep
 
@@ -69,6 +70,16 @@ def masked_mean_median(e, w):
     mean = jnp.sum(jnp.where(w > 0, e, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
     return mean, jnp.nanmedian(jnp.where(w > 0, e, jnp.nan))
 
+def planner_rollout_fn(learner, planner_cfg: planners.PlannerConfig, theta, norm, reward_fn):
+    """The `rollout_fn` that `planners.plan` takes for planner_cfg.rollout: None for the scan rollout,
+    the fused kernel of the (adapted) MLP theta for 'fused'."""
+    if planner_cfg.rollout == "scan":
+        return None
+    if learner.fused_rollout is None:
+        raise GralbError(f"planner rollout {planner_cfg.rollout!r} needs an MLP model; {learner.name} has none")
+    return learner.fused_rollout(theta, norm, reward_fn)
+
+
 def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
     """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
 
@@ -97,7 +108,9 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
             key_plan, key_rand = jax.random.split(key_t)
 
             def do_plan(mean):
-                a, m, _ = planners.plan(key_plan, planner_cfg, step_fn, env.reward, state.obs, adapted.carry, mean)
+                fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, env.reward)
+                a, m, _ = planners.plan(key_plan, planner_cfg, step_fn, env.reward, state.obs, adapted.carry, mean,
+                                        rollout_fn=fused)
                 return a, m
 
             def do_random(mean):

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from gralb_jax.errors import GralbError
 
 PLANNERS = ("mppi", "rs")
+ROLLOUTS = ("scan", "fused")
 TEMPERATURE_SCALES = ("absolute", "std")
 
 
@@ -29,10 +30,15 @@ class PlannerConfig:
     noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
     num_iterations: int = 1  # MPPI refinement iterations per control step
     unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
+    # 'scan': the model's step in a lax.scan over the horizon; 'fused': MLP models only, the whole
+    # horizon in one Pallas kernel (gralb_jax.fused_rollout), built by the caller, who knows the model.
+    rollout: str = "scan"
 
     def __post_init__(self):
         if self.kind not in PLANNERS:
             raise GralbError(f"unknown planner {self.kind!r}; choose from {list(PLANNERS)}")
+        if self.rollout not in ROLLOUTS:
+            raise GralbError(f"unknown planner rollout {self.rollout!r}; choose from {list(ROLLOUTS)}")
         if self.temperature_scale not in TEMPERATURE_SCALES:
             raise GralbError(f"unknown temperature scale {self.temperature_scale!r}; choose from {list(TEMPERATURE_SCALES)}")
         if not self.temperature > 0:
@@ -92,12 +98,18 @@ def init_plan(cfg: PlannerConfig, action_size: int):
     return jnp.zeros((cfg.horizon, action_size), jnp.float32)
 
 
-def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
-    """One control step. mean [H, A] is the warm start; returns (action [A], next mean [H, A], best return)."""
+def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean, rollout_fn=None):
+    """One control step. mean [H, A] is the warm start; returns (action [A], next mean [H, A], best return).
+
+    rollout_fn(obs0, carry0, actions [N, H, A]) -> returns [N] replaces the scan rollout of step_fn and
+    reward_fn (e.g. `fused_rollout.make_mlp_rollout`, one kernel over the horizon).
+    """
     H, A = mean.shape
+    if rollout_fn is None:
+        rollout_fn = lambda o, c, acts: rollout_returns(step_fn, reward_fn, o, c, acts, cfg.unroll)
     if cfg.kind == "rs":
         acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
-        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
+        ret, any_ok = _finite_or_worst(rollout_fn(obs0, carry0, acts))
         best = jnp.argmax(ret)
         return jnp.where(any_ok, acts[best, 0], 0.0), mean, ret[best]
 
@@ -105,7 +117,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean):
         eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
         eps = eps.at[0].set(0.0)  # keep the current mean among the candidates
         acts = jnp.clip(mean[None] + eps, -1.0, 1.0)
-        ret, any_ok = _finite_or_worst(rollout_returns(step_fn, reward_fn, obs0, carry0, acts, cfg.unroll))
+        ret, any_ok = _finite_or_worst(rollout_fn(obs0, carry0, acts))
         w, top = mppi_weights(ret, any_ok, cfg.temperature, cfg.temperature_scale)
         new = jnp.einsum("n,nha->ha", w, acts)
         # No finite candidate: keep the warm-start mean rather than average NaNs.

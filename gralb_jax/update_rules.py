@@ -49,6 +49,18 @@ class Learner(NamedTuple):
     unadapted: Callable  # params -> Adapted with no adaptation (the pre-update model)
     meta_split: int  # M: transitions of a training window used for adaptation (0 for MB)
     train_window: int  # M + K (MB: 1)
+    # MLP learners: (theta, norm, reward_fn) -> rollout_fn for `planners.plan`, the horizon as one
+    # Pallas kernel (gralb_jax.fused_rollout); None for recurrent models.
+    fused_rollout: Callable | None = None
+
+
+def _fused_rollout(dtype):
+    def make(theta, norm, reward_fn, **kernel_options):
+        from gralb_jax.fused_rollout import make_mlp_rollout
+
+        return make_mlp_rollout(theta, norm, reward_fn, dtype, **kernel_options)
+
+    return make
 
 
 def adapt_or_keep(learner: "Learner", params, norm, tr) -> Adapted:
@@ -117,7 +129,7 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
         pre = jax.lax.stop_gradient(loss(unadapted(params), norm, future))
         return post, {"loss_pre": pre, "loss_post": post}
 
-    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
+    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K, _fused_rollout(dtype))
 
 
 def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:
@@ -146,7 +158,7 @@ def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_
         return value, {"loss_pre": value, "loss_post": value}
 
     name = "mbde" if dynamic_eval else "mb"
-    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 0, 1)
+    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 0, 1, _fused_rollout(dtype))
 
 
 def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from gralb_jax import online, planners
 from gralb_jax.configs import get_config
@@ -103,3 +104,32 @@ def test_batched_rollout_compiles_once(hc):
     assert len(traces) == 1
     assert out.reward.shape == (2, T)
     assert np.isfinite(np.asarray(out.err_post)).all()
+
+
+def test_fused_planner_rollout_drives_the_batch_as_the_scan_one(hc):
+    """Algorithm 2 over two envs, each planning with its own adapted GrBAL weights, with the planner's
+    rollout as the Pallas kernel (interpreted here) and as the scan: the same actions and errors."""
+    cfg, learner, params, norm = _setup(hc)
+    cfg = cfg.replace(mppi_temperature_scale="absolute", mppi_temperature=1.0)
+    tasks = jax.tree.map(lambda *x: jnp.stack(x), *[hc.constant_task(hc.disabled_joint(j)) for j in (1, 4)])
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    outs = {}
+    for rollout in ("scan", "fused"):
+        pcfg = planner_config(cfg.replace(planner_rollout=rollout), test=False)
+        assert pcfg.rollout == rollout
+        run = jax.jit(online.make_batched_rollout(hc, learner, pcfg, cfg.M, cfg.K, 8))
+        outs[rollout] = run(keys, params, norm, tasks, jnp.bool_(False))
+    np.testing.assert_allclose(np.asarray(outs["fused"].act), np.asarray(outs["scan"].act), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(outs["fused"].err_post), np.asarray(outs["scan"].err_post), rtol=1e-3)
+
+
+def test_fused_planner_rollout_needs_an_mlp(hc):
+    from gralb_jax.errors import GralbError
+
+    cfg, learner, params, norm = _setup(hc, "rebal")
+    pcfg = planners.PlannerConfig(num_samples=8, horizon=3, rollout="fused")
+    with pytest.raises(GralbError, match="needs an MLP model"):
+        jax.eval_shape(online.make_rollout(hc, learner, pcfg, cfg.M, cfg.K, 4), jax.random.PRNGKey(0), params, norm,
+                       hc.constant_task(hc.disabled_joint(1)), jnp.bool_(False))
+    with pytest.raises(GralbError, match="not rebal"):
+        get_config("hc_disabled", "rebal", "tiny", planner_rollout="fused")

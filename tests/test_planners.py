@@ -1,6 +1,7 @@
 """Planners: scan rollouts against a Python loop, MPPI against the optimum of a linear-quadratic
 problem, random shooting against brute force over its own candidates."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -191,3 +192,76 @@ def test_default_mppi_with_the_true_physics_runs_forward():
     ret = oracle_return("hc_disabled", "mppi", d.mppi_temperature_scale, d.mppi_temperature, samples=64, horizon=8,
                         steps=60, noise_std=d.mppi_noise_std)
     assert ret > 15.0, ret
+
+
+def _random_mlp_and_normalizer(hidden, dtype=None, O=5, A=3):
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.update_rules import make_grbal
+
+    learner = make_grbal(O, A, hidden, 4, 4, 0.01, dtype=dtype)
+    theta = learner.init(jax.random.PRNGKey(0))["theta"]
+    k = jax.random.split(jax.random.PRNGKey(1), 6)
+    u = lambda i, n: 0.5 + jax.random.uniform(k[i], (n,))
+    norm = Normalizer(jax.random.normal(k[0], (O,)), u(1, O), 0.1 * jax.random.normal(k[2], (A,)), u(3, A),
+                      0.1 * jax.random.normal(k[4], (O,)), u(5, O))
+    return learner, theta, norm
+
+
+def _reward(obs, act, nxt):
+    return nxt[..., 0] - obs[..., 1] - 0.1 * jnp.sum(act**2, axis=-1)
+
+
+@pytest.mark.parametrize("dtype,hidden,rtol", [(None, (48, 32), 1e-5), (jnp.bfloat16, (32, 32, 32), 3e-2)])
+def test_fused_rollout_matches_scan_rollout(dtype, hidden, rtol):
+    """The Pallas kernel (interpreted on the CPU) against the scan rollout of the same model: hidden
+    sizes that need padding, a sample count that is not a multiple of the block, a batch of envs
+    under vmap, and a normaliser that is not the identity."""
+    from gralb_jax.fused_rollout import make_mlp_rollout
+
+    learner, theta, norm = _random_mlp_and_normalizer(hidden, dtype)
+    obs0 = jax.random.normal(jax.random.PRNGKey(2), (2, 5))
+    acts = jax.random.uniform(jax.random.PRNGKey(3), (2, 37, 4, 3), minval=-1, maxval=1)
+    step = lambda c, x, a: learner.predict(theta, norm, c, x, a)
+    want = jax.vmap(lambda o, a: planners.rollout_returns(step, _reward, o, (), a))(obs0, acts)
+    fused = make_mlp_rollout(theta, norm, _reward, dtype, block_rows=16, chunk=16)
+    got = jax.jit(jax.vmap(lambda o, a: fused(o, (), a)))(obs0, acts)
+    chex.assert_shape(got, (2, 37))
+    np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * float(jnp.std(want)))
+    # The MPPI step with the fused rollout plans as with the scan one (same candidates, same weights).
+    cfg = planners.PlannerConfig(num_samples=37, horizon=4)
+    mean = jnp.zeros((4, 3))
+    a_scan = planners.plan(jax.random.PRNGKey(4), cfg, step, _reward, obs0[0], (), mean)[0]
+    a_fused = planners.plan(jax.random.PRNGKey(4), cfg, step, _reward, obs0[0], (), mean, rollout_fn=fused)[0]
+    np.testing.assert_allclose(a_fused, a_scan, atol=0.05 if dtype else 1e-4)
+
+
+@pytest.mark.parametrize("num_stages", [1, 2])
+def test_fused_rollout_lowers_to_triton_for_the_gpu(num_stages):
+    """Cross-lowering for CUDA on this CPU: the kernel passes Pallas' Triton lowering (its ops, shapes
+    and block specs), one Triton call per control step, batched over envs in its grid."""
+    from jax import export
+
+    from gralb_jax.fused_rollout import make_mlp_rollout
+
+    learner, theta, norm = _random_mlp_and_normalizer((64, 64), jnp.bfloat16)
+    fused = make_mlp_rollout(theta, norm, _reward, jnp.bfloat16, block_rows=32, chunk=32, num_stages=num_stages,
+                             interpret=False)
+    fn = jax.jit(jax.vmap(lambda o, a: fused(o, (), a)))
+    args = (jax.ShapeDtypeStruct((3, 5), jnp.float32), jax.ShapeDtypeStruct((3, 100, 4, 3), jnp.float32))
+    target = "__gpu$xla.gpu.triton"
+    text = export.export(fn, platforms=["cuda"], disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(
+        *args).mlir_module()
+    calls = [ln for ln in text.splitlines() if target in ln]
+    assert len(calls) == 1
+    assert "grid_x = 4 : i32, grid_y = 3 : i32" in calls[0]  # ceil(100 / 32) blocks x 3 envs
+
+
+def test_fused_rollout_rejects_a_mismatched_model():
+    from gralb_jax.fused_rollout import make_mlp_rollout
+
+    _, theta, norm = _random_mlp_and_normalizer((32,))
+    fused = make_mlp_rollout(theta, norm, _reward)
+    with pytest.raises(GralbError, match="do not fit"):
+        fused(jnp.zeros((6,)), (), jnp.zeros((8, 4, 3)))
+    with pytest.raises(GralbError, match="MLPDynamics"):
+        make_mlp_rollout({"rnn": {}}, norm, _reward)(jnp.zeros((5,)), (), jnp.zeros((8, 4, 3)))

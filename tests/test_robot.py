@@ -366,3 +366,34 @@ def test_path_tracking_follows_a_figure8_in_order_and_reward_by_hand():
     assert abs(float(mr.path_reward(local, obs, None, nxt)) - 0.03) < 1e-6
     nxt[1] = 0.02
     assert abs(float(mr.path_reward(local, obs, None, nxt)) - (0.03 - 0.02)) < 1e-6
+
+
+def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
+    """The robot's control step (adapt, plan along the path) with the planner's rollout as the Pallas
+    kernel (interpreted here): the path reward is written for one transition, and the action and the
+    warm start come out as with the scan rollout."""
+    import jax
+    import jax.numpy as jnp
+
+    from gralb_jax import planners
+    from gralb_jax.models.normalizer import Normalizer
+    from gralb_jax.robot.controller import make_control_step
+    from gralb_jax.transitions import Transitions
+    from gralb_jax.update_rules import make_grbal
+
+    learner = make_grbal(mr.OBS_SIZE, mr.ACTION_SIZE, (32, 32), 4, 4, 0.01)
+    params = learner.init(jax.random.PRNGKey(0))
+    norm = Normalizer.identity(mr.OBS_SIZE, mr.ACTION_SIZE)
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    window = Transitions(jax.random.normal(k[0], (4, mr.OBS_SIZE)), jax.random.uniform(k[1], (4, 2), minval=-1),
+                         jax.random.normal(k[2], (4, mr.OBS_SIZE)), jnp.ones(4))
+    path = jnp.asarray(mr.local_path(mr.path_in_world("left", 0.0, 0.0, 0.0), 0), jnp.float32)
+    out = {}
+    for rollout in ("scan", "fused"):
+        cfg = planners.PlannerConfig(num_samples=50, horizon=5, temperature_scale="absolute", temperature=1.0,
+                                     rollout=rollout)
+        step = jax.jit(make_control_step(learner, cfg))
+        out[rollout] = step(params, norm, window, jnp.zeros(mr.OBS_SIZE), path, jnp.zeros((5, 2)),
+                            jax.random.PRNGKey(3))
+    np.testing.assert_allclose(out["fused"][0], out["scan"][0], atol=1e-4)
+    np.testing.assert_allclose(out["fused"][1], out["scan"][1], atol=1e-4)

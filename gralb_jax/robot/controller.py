@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gralb_jax import planners
+from gralb_jax.online import planner_rollout_fn
 from gralb_jax.robot import millirobot as mr
 from gralb_jax.transitions import Transitions
 from gralb_jax.update_rules import adapt_or_keep
@@ -38,7 +39,8 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
         def reward(o, a, n):
             return mr.path_reward(path, o, a, n)
 
-        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward, obs, adapted.carry, mean)
+        fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, reward)
+        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward, obs, adapted.carry, mean, rollout_fn=fused)
         return action, mean
 
     return step
