@@ -19,7 +19,7 @@ import json
 from benchmarks.run import planner_program, timed, write_json
 from gralb_jax.configs import MODEL_DTYPES
 
-DEFAULT_CONFIGS = "16x64x4x1,32x64x4x1,32x64x8x1,64x64x8x1,32x64x4x2,32x128x4x2,64x64x8x2,64x128x8x3"
+DEFAULT_CONFIGS = "32x64x4x1,32x64x4x2,64x64x8x2,16x64x4x1,32x128x4x2,64x128x8x3,32x64x8x1"
 
 
 def parse_configs(text: str):
