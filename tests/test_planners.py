@@ -244,10 +244,14 @@ def test_fused_rollout_lowers_to_triton_for_the_gpu(num_stages):
     from gralb_jax.fused_rollout import make_mlp_rollout
 
     learner, theta, norm = _random_mlp_and_normalizer((64, 64), jnp.bfloat16)
-    fused = make_mlp_rollout(theta, norm, _reward, jnp.bfloat16, block_rows=32, chunk=32, num_stages=num_stages,
-                             interpret=False)
-    fn = jax.jit(jax.vmap(lambda o, a: fused(o, (), a)))
-    args = (jax.ShapeDtypeStruct((3, 5), jnp.float32), jax.ShapeDtypeStruct((3, 100, 4, 3), jnp.float32))
+
+    def rollout(th, o, a):  # each env its own (adapted) weights, as in Algorithm 2
+        return make_mlp_rollout(th, norm, _reward, jnp.bfloat16, block_rows=32, chunk=32, num_stages=num_stages,
+                                interpret=False)(o, (), a)
+
+    fn = jax.jit(jax.vmap(rollout))
+    thetas = jax.tree.map(lambda x: jax.ShapeDtypeStruct((3, *x.shape), x.dtype), theta)
+    args = (thetas, jax.ShapeDtypeStruct((3, 5), jnp.float32), jax.ShapeDtypeStruct((3, 100, 4, 3), jnp.float32))
     target = "__gpu$xla.gpu.triton"
     text = export.export(fn, platforms=["cuda"], disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(
         *args).mlir_module()
