@@ -175,7 +175,9 @@ def mlp_predict_sequence(theta, norm: Normalizer, obs0, actions, dtype=None, blo
         in_specs=in_specs,
         out_specs=(pl.BlockSpec((H, block_rows, OP), lambda i: (0, i, 0)),
                    pl.BlockSpec((2, block_rows, DP), lambda i: (0, i, 0))),
-        compiler_params=plt.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+        # Named TritonCompilerParams in older JAX releases.
+        compiler_params=(getattr(plt, "CompilerParams", None) or plt.TritonCompilerParams)(
+            num_warps=num_warps, num_stages=num_stages),
         interpret=interpret,
         name="gralb_mlp_rollout",
     )(*args)
