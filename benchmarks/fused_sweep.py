@@ -39,7 +39,6 @@ def return_agreement(env_name, samples, horizon, hidden, dtype, options):
     import jax.numpy as jnp
 
     from gralb_jax import envs, planners
-    from gralb_jax.fused_rollout import make_mlp_rollout
     from gralb_jax.models.normalizer import Normalizer
     from gralb_jax.update_rules import make_grbal
 
@@ -52,7 +51,7 @@ def return_agreement(env_name, samples, horizon, hidden, dtype, options):
     acts = jax.random.uniform(jax.random.PRNGKey(3), (samples, horizon, A), minval=-1.0, maxval=1.0)
     fn = lambda c, x, a: learner.predict(theta, norm, c, x, a)
     scan = jax.jit(lambda o, a: planners.rollout_returns(fn, env.reward, o, (), a, horizon))(obs0, acts)
-    fused = jax.jit(make_mlp_rollout(theta, norm, env.reward, jnp.dtype(dtype), **options))(obs0, (), acts)
+    fused = jax.jit(learner.fused_rollout(theta, norm, env.reward, **options))(obs0, (), acts)
     spread = float(jnp.std(scan))
     return float(jnp.max(jnp.abs(fused - scan))) / max(spread, 1e-12), spread
 

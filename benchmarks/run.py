@@ -84,11 +84,7 @@ def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unr
     norm = Normalizer.identity(O, A)
     fused = unroll == "fused"
     cfg = planners.PlannerConfig(kind="mppi", num_samples=num_samples, horizon=horizon, unroll=1 if fused else unroll)
-    rollout_fn = None
-    if fused:
-        from gralb_jax.fused_rollout import make_mlp_rollout
-
-        rollout_fn = make_mlp_rollout(params["theta"], norm, env.reward, jnp.dtype(dtype), **(kernel_options or {}))
+    rollout_fn = learner.fused_rollout(params["theta"], norm, env.reward, **(kernel_options or {})) if fused else None
 
     def plan_batch(keys, obs, means):
         def one(k, o, m):

@@ -26,6 +26,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
 
 from gralb_jax.errors import GralbError
 from gralb_jax.models.normalizer import Normalizer
@@ -58,14 +60,13 @@ def _kernel(*refs, n_hidden: int, horizon: int, chunk: int, dims, dtype, barrier
 
     def sync():
         if barrier:
-            from jax.experimental.pallas import triton as plt
-
             plt.debug_barrier()
 
     def dense_chunks(h_fn, d_out, bias_ref, dst):
         # Column chunks keep the weight operand of each product within on-chip memory.
         def one(j, carry=None):
-            cols = pl_ds(pl_multiple(j * chunk, chunk), chunk)
+            start = j * chunk if isinstance(j, int) else pl.multiple_of(j * chunk, chunk)
+            cols = pl.ds(start, chunk)
             y = h_fn(cols) + bias_ref[:, cols]
             buf_ref[dst, :, cols] = jnp.maximum(y, 0.0).astype(buf_ref.dtype)
             return carry
@@ -88,12 +89,12 @@ def _kernel(*refs, n_hidden: int, horizon: int, chunk: int, dims, dtype, barrier
         sync()
         src = 0
         for i, (w_ref, b_ref) in enumerate(mids):
-            h = buf_ref[src, :, pl_ds(0, dims[i])]
+            h = buf_ref[src, :, pl.ds(0, dims[i])]
             dense_chunks(lambda cols, h=h, w_ref=w_ref: jnp.dot(h, w_ref[:, cols], preferred_element_type=jnp.float32),
                          dims[i + 1], b_ref, 1 - src)
             sync()
             src = 1 - src
-        h = buf_ref[src, :, pl_ds(0, dims[-1])]
+        h = buf_ref[src, :, pl.ds(0, dims[-1])]
         y = jnp.dot(h, wo_ref[...], preferred_element_type=jnp.float32) + bo_ref[...]
         obs = obs + y * ds_ref[...] + dm_ref[...]
         out_ref[t] = obs
@@ -101,18 +102,6 @@ def _kernel(*refs, n_hidden: int, horizon: int, chunk: int, dims, dtype, barrier
 
     obs0 = jnp.broadcast_to(obs0_ref[...], out_ref.shape[1:])
     jax.lax.fori_loop(0, horizon, step, obs0)
-
-
-def pl_ds(start, size):
-    from jax.experimental import pallas as pl
-
-    return pl.ds(start, size)
-
-
-def pl_multiple(x, m):
-    from jax.experimental import pallas as pl
-
-    return x if isinstance(x, int) else pl.multiple_of(x, m)
 
 
 def mlp_predict_sequence(theta, norm: Normalizer, obs0, actions, dtype=None, block_rows: int = 32,
@@ -124,9 +113,6 @@ def mlp_predict_sequence(theta, norm: Normalizer, obs0, actions, dtype=None, blo
     device loops that Triton software-pipelines). interpret: run Pallas' interpreter (default: on any
     backend but the GPU).
     """
-    from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as plt
-
     layers = mlp_layers(theta)
     if len(layers) < 2:
         raise GralbError("the fused rollout needs an MLP with at least one hidden layer")

@@ -70,6 +70,7 @@ def masked_mean_median(e, w):
     mean = jnp.sum(jnp.where(w > 0, e, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
     return mean, jnp.nanmedian(jnp.where(w > 0, e, jnp.nan))
 
+
 def planner_rollout_fn(learner, planner_cfg: planners.PlannerConfig, theta, norm, reward_fn):
     """The `rollout_fn` that `planners.plan` takes for planner_cfg.rollout: None for the scan rollout,
     the fused kernel of the (adapted) MLP theta for 'fused'."""
