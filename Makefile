@@ -1,4 +1,4 @@
-# gralb_jax: make install | train | eval | test | bench | scaling
+# gralb_jax: make install | train | eval | test | lint | bench | scaling
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -30,7 +30,7 @@ train:
 millirobot:
 	$(MAKE) train ENV=millirobot ALGO=grbal
 	$(MAKE) train ENV=millirobot ALGO=mb
-	$(PY) -m gralb_jax.robot.evaluate --grbal runs/millirobot_grbal_$(PRESET)_s$(SEED) \
+	$(PY) -m gralb_jax.robot evaluate --grbal runs/millirobot_grbal_$(PRESET)_s$(SEED) \
 	  --mb runs/millirobot_mb_$(PRESET)_s$(SEED) --out results/millirobot_$(PRESET)
 
 eval:
@@ -47,5 +47,7 @@ bench:
 scaling:
 	$(PY) -m benchmarks.scaling $(ARGS)
 
+# ruff, and the architecture contract of pyproject.toml (each layer imports only from those below it).
 lint:
 	$(PY) -m ruff check gralb_jax tests benchmarks experiments
+	$(VENV)/bin/lint-imports

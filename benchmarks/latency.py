@@ -46,7 +46,7 @@ FLAG_SETS = {
     "trace_cache_64": "--xla_cmd_buffer_trace_cache_size=64",
     "concurrent_regions": "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS",
     # Every GEMM a Triton kernel: at batch 32 the two 512-wide layers go to cuBLAS, whose calls come with a
-    # host-visible wait and a workspace memset each (30 of each per step, 0.13 ms idle in session 16's trace).
+    # host-visible wait and a workspace memset each (30 of each per step, 0.13 ms idle in an H200 trace).
     "no_cublas_fallback": "--xla_gpu_cublas_fallback=false",
     "cublaslt": "--xla_gpu_enable_cublaslt=true",
 }

@@ -38,17 +38,18 @@ VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float3
 def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, seed: int = 0, out_path=None) -> dict:
     """Rows per variant (see the module docstring); written to out_path after each one, if given."""
     from gralb_jax import dataset as ds_lib
-    from gralb_jax.eval import evaluate, load, resolve_tasks
-    from gralb_jax.update_rules import make_learner
+    from gralb_jax import experiment
+    from gralb_jax.evaluation import resolve_tasks
 
-    cfg, env, _, state = load(checkpoint)
+    exp, state = experiment.load(checkpoint)
+    cfg, env = exp.cfg, exp.env
     if cfg.algo == "rebal":
         raise SystemExit("the precision study is for MLP checkpoints (grbal, mb)")
     n = int(state.data.num_transitions())
     if n == 0:
         raise SystemExit(f"{checkpoint}: the checkpoint holds no data to measure prediction error on")
     algo = cfg.algo
-    base = make_learner(cfg, env.observation_size, env.action_size)
+    base = exp.learner
     win = ds_lib.sample_windows(state.data, jax.random.PRNGKey(seed), windows, base.train_window)
     T = cfg.eval_episode_length or cfg.episode_length
     letters = resolve_tasks(env, tasks, T) if tasks else []
@@ -57,8 +58,8 @@ def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, se
     ref_pred = None
     for name in variants:
         precision, dtype = VARIANTS[name]
-        vcfg = cfg.replace(model_dtype=dtype)
-        learner = make_learner(vcfg, env.observation_size, env.action_size)
+        vexp = experiment.for_test_time(exp, overrides={"model_dtype": dtype})
+        learner = vexp.learner
         with jax.default_matmul_precision(None if precision == "default" else precision):
             def losses(params, norm, w):
                 _, aux = jax.vmap(learner.train_loss, in_axes=(None, None, 0))(params, norm, w)
@@ -79,8 +80,7 @@ def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, se
                 dev = np.abs(pred - ref_pred) / np.asarray(state.norm.delta_std)
                 row.update(pred_dev_max=float(dev.max()), pred_dev_mean=float(dev.mean()))
             if letters:
-                res = evaluate(vcfg, env, learner, state.params, state.norm, letters, episodes,
-                               jax.random.PRNGKey(seed + 1), T)
+                res = experiment.evaluate(vexp, state, letters, episodes, jax.random.PRNGKey(seed + 1), T)
                 row["returns"] = {k: v["return_mean"] for k, v in res.items() if not k.startswith("_")}
                 row["err_post"] = {k: v["err_post"] for k, v in res.items() if not k.startswith("_")}
         out["rows"].append(row)

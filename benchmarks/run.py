@@ -172,7 +172,7 @@ def bench_meta_step(batches, hidden, M, K, rows, loop_steps=50):
 
 
 BRAX_NAMES = {"hc_disabled": "halfcheetah", "ant_crippled": "ant"}
-# Per size: model, planner (n_A, H) per env, batches, meta batches (windows: the preset's, then the old reading), Alg. 1 preset, physics batches and steps.
+# Per size: model, planner (n_A, H) per env, batches, meta batches (windows: the preset's, then 500 windows, the other reading of the tables), Alg. 1 preset, physics batches and steps.
 SIZES = {
     "paper": dict(matmul=8192, hidden=(512, 512, 512), planner={"hc_disabled": (2500, 15), "ant_crippled": (1000, 15)},
                   plan_batches=(1, 32), meta_batch=(8, 500), iteration=("paper", {}), physics_batches=(1, 1024, 8192),
@@ -375,7 +375,7 @@ def timed_iterations(trainer, n: int):
     """
     state = trainer.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
-    opts = runtime.compiler_options(trainer.cfg)
+    opts = runtime.compiler_options(False)
     collect = jax.jit(trainer.collect).lower(state).compile(compiler_options=opts)
     after = jax.eval_shape(trainer.collect, state)[0]
     train = jax.jit(trainer.meta_train).lower(after).compile(compiler_options=opts)
@@ -394,14 +394,11 @@ def timed_iterations(trainer, n: int):
 
 def bench_iteration(env_name, preset, rows, **overrides):
     """One Algorithm 1 iteration after the random-action one, split into collection and meta-training."""
-    from gralb_jax import envs
+    from gralb_jax import experiment
     from gralb_jax.configs import get_config
-    from gralb_jax.meta_train import Trainer
-    from gralb_jax.update_rules import make_learner
 
     cfg = get_config(env_name, "grbal", preset, **overrides)
-    env = envs.make(env_name)
-    trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size))
+    trainer = experiment.build(cfg).trainer
     # iteration 0 (random actions), then iteration 1 (planning): time the second
     compile_s, times, _ = timed_iterations(trainer, 2)
     c, tr, steps = times[-1]

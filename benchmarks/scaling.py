@@ -44,11 +44,9 @@ def count_collectives(compiled) -> dict:
 
 
 def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: dict | None = None) -> dict:
-    from gralb_jax import envs
+    from gralb_jax import experiment
     from gralb_jax.configs import get_config
-    from gralb_jax.meta_train import Trainer
     from gralb_jax.sharding import data_mesh
-    from gralb_jax.update_rules import make_learner
 
     ref = base or {}
     cfg0 = get_config(env_name, "grbal", preset)
@@ -57,9 +55,8 @@ def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: 
     if epochs is not None:
         over["epochs"] = epochs
     cfg = get_config(env_name, "grbal", preset, **over)
-    env = envs.make(env_name)
     mesh = data_mesh(jax.devices()[:n])
-    trainer = Trainer(cfg, env, make_learner(cfg, env.observation_size, env.action_size), mesh=mesh)
+    trainer = experiment.build(cfg, mesh=mesh).trainer
     # iteration 0 random actions, 1 planning (timed), 2 planning (re-use check)
     compile_s, times, out = timed_iterations(trainer, 3)
     collect, train, state = out["collect"], out["meta_train"], out["state"]

@@ -14,9 +14,10 @@ import json
 import jax
 import numpy as np
 
+from gralb_jax import experiment
 from gralb_jax.envs.ant import LEG_GEOMS
 from gralb_jax.errors import GralbError
-from gralb_jax.eval import load, run_tasks
+from gralb_jax.evaluation import run_tasks
 
 
 def parts(env):
@@ -29,11 +30,12 @@ def parts(env):
 
 
 def per_part(checkpoint: str, episodes: int, seed: int, test_planner: bool) -> dict:
-    cfg, env, learner, state = load(checkpoint)
+    exp, state = experiment.load(checkpoint)
+    cfg, env = exp.cfg, exp.env
     labelled = parts(env)
     tasks = [t for _, t in labelled for _ in range(episodes)]
-    roll = run_tasks(cfg, env, learner, state.params, state.norm, tasks, jax.random.PRNGKey(seed), cfg.episode_length,
-                     test_planner=test_planner)
+    roll = run_tasks(env, exp.learner, experiment.planner_config(cfg, test=test_planner), cfg.M, cfg.K, state.params,
+                     state.norm, tasks, jax.random.PRNGKey(seed), cfg.episode_length)
     ret = np.asarray(roll.reward.sum(-1)).reshape(len(labelled), episodes)
     return {label: {"return_mean": float(r.mean()), "return_std": float(r.std())} for (label, _), r in zip(labelled, ret, strict=True)}
 

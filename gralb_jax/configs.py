@@ -10,14 +10,14 @@ real-world experience" of section 4.1 (HC: 10 x 64000 steps x 0.01 s = 1.8 h; an
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any
 
+from gralb_jax.envs.registry import ENV_NAMES
+from gralb_jax.envs.registry import OFFLINE_ENVS as REGISTERED_OFFLINE_ENVS
 from gralb_jax.errors import GralbError, did_you_mean
 
-ENVS = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force", "millirobot")
-# Envs trained from a dataset of files (robot data) instead of on-policy collection in MJX.
-OFFLINE_ENVS = ("millirobot",)
+# The env names are the registry's; OFFLINE_ENVS train from recorded data instead of collecting in MJX.
+ENVS, OFFLINE_ENVS = ENV_NAMES, REGISTERED_OFFLINE_ENVS
 # Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
 ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled",
          "arm_force": "arm_force", "millirobot": "millirobot"}
@@ -26,68 +26,77 @@ PRESETS = ("small", "paper", "tiny")
 MODEL_DTYPES = ("float32", "bfloat16", "float16")
 
 
+def _field(group: str, default, doc: str = ""):
+    return dataclasses.field(default=default, metadata={"group": group, "doc": doc})
+
+
+# Field groups. A checkpoint's state is fixed by "run" and "algorithm"; the others change how it is
+# used: "adaptation" the window and step at test time, "planner" and "evaluation" the test-time
+# procedure, "numerics" the arithmetic of the same model, "execution" only how programs are compiled.
+GROUPS = ("run", "algorithm", "adaptation", "planner", "evaluation", "numerics", "execution")
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
-    env: str = "hc_disabled"
-    algo: str = "grbal"
-    preset: str = "small"
-    seed: int = 0
+    """Every setting of a run, flat (a command line sets any field as field=value), each field in
+    one of `GROUPS` (`fields_of`). Library functions take the small typed configs the experiment
+    builder derives from it, never a Config."""
+
+    env: str = _field("run", "hc_disabled")
+    algo: str = _field("run", "grbal")
+    preset: str = _field("run", "small")
+    seed: int = _field("run", 0)
     # Algorithm 1
-    num_iterations: int = 3
-    episode_length: int = 100  # T
-    num_envs: int = 8  # rollouts per iteration (# TS/itr = num_envs * T)
-    num_tasks: int = 8  # tasks sampled per iteration; env i gets task i % num_tasks
-    epochs: int = 5
-    batch_size: int = 64  # per gradient step: windows of M + K (GrBAL/ReBAL) or transitions (MB); presets convert
-    lr: float = 1e-3
-    psi_lr: float = 1e-3  # eta, Algorithm 1 line 14
-    max_grad_norm: float = 10.0
-    # update rules
-    M: int = 16
-    K: int = 16
-    inner_lr: float = 0.01  # initial psi (GrBAL) or fixed DE step size (MB+DE)
-    first_order: bool = False
-    learn_psi: bool = True
-    hidden_sizes: tuple = (64, 64)
-    rnn_hidden: int = 64
-    rnn_cell: str = "gru"
+    num_iterations: int = _field("algorithm", 3)
+    episode_length: int = _field("algorithm", 100, "T")
+    num_envs: int = _field("algorithm", 8, "rollouts per iteration (# TS/itr = num_envs * T)")
+    num_tasks: int = _field("algorithm", 8, "tasks sampled per iteration; env i gets task i % num_tasks")
+    epochs: int = _field("algorithm", 5)
+    batch_size: int = _field("algorithm", 64, "per gradient step: windows of M + K (GrBAL/ReBAL) or transitions (MB)")
+    lr: float = _field("algorithm", 1e-3)
+    psi_lr: float = _field("algorithm", 1e-3, "eta, Algorithm 1 line 14")
+    max_grad_norm: float = _field("algorithm", 10.0)
+    first_order: bool = _field("algorithm", False)
+    learn_psi: bool = _field("algorithm", True)
+    hidden_sizes: tuple = _field("algorithm", (64, 64))
+    rnn_hidden: int = _field("algorithm", 64)
+    rnn_cell: str = _field("algorithm", "gru")
+    dataset: str = _field("algorithm", "", "offline envs: folder of the dataset (millirobot: data/millirobot)")
+    dataset_minutes: float = _field("algorithm", 0.0, "offline envs: minutes per terrain collected if the folder is empty")
+    # update rules: M past transitions to adapt on, K future ones to score
+    M: int = _field("adaptation", 16)
+    K: int = _field("adaptation", 16)
+    inner_lr: float = _field("adaptation", 0.01, "initial psi (GrBAL) or fixed DE step size (MB+DE)")
     # planning
-    planner: str = "mppi"
-    train_num_samples: int = 64
-    train_horizon: int = 5
-    test_num_samples: int = 128
-    test_horizon: int = 8
-    # MPPI's lambda as a fraction of the spread (std) of the candidates' predicted returns: the
-    # same setting means the same selectivity in every env, whatever its reward scale. Chosen with
-    # the env's own physics as the model on training tasks (benchmarks/NOTES.md, session 4):
-    # half-cheetah return over 300 steps 633 at 0.1 x std vs 7 at the old fixed lambda of 1.0.
-    mppi_temperature: float = 0.1
-    mppi_temperature_scale: str = "std"
-    mppi_noise_std: float = 0.5
-    mppi_iterations: int = 1
-    planner_unroll: int = 1  # unroll of the planner's horizon scan (>= H: no loop; see benchmarks/NOTES.md)
-    planner_rollout: str = "scan"  # 'scan', or 'fused': the MLP's horizon as one Pallas kernel (grbal, mb, mbde)
+    planner: str = _field("planner", "mppi")
+    train_num_samples: int = _field("planner", 64)
+    train_horizon: int = _field("planner", 5)
+    test_num_samples: int = _field("planner", 128)
+    test_horizon: int = _field("planner", 8)
+    # MPPI's lambda as a fraction of the spread (std) of the candidates' predicted returns: the same
+    # setting means the same selectivity in every env, whatever its reward scale (README, Definitions).
+    mppi_temperature: float = _field("planner", 0.1)
+    mppi_temperature_scale: str = _field("planner", "std")
+    mppi_noise_std: float = _field("planner", 0.5)
+    mppi_iterations: int = _field("planner", 1)
+    planner_unroll: int = _field("planner", 1, "unroll of the planner's horizon scan (>= H: no loop)")
+    planner_rollout: str = _field("planner", "scan", "'scan', or 'fused': the MLP's horizon as one Pallas kernel")
     # evaluation at the end of training
-    eval_tasks: str = ""  # comma-separated letters; empty = all test tasks of the env
-    eval_episodes: int = 1
-    eval_episode_length: int = 0  # 0 = episode_length
-    # driver
-    dataset: str = ""  # offline envs: folder of the dataset (millirobot: data/millirobot)
-    dataset_minutes: float = 0.0  # offline envs: minutes per terrain `make train` collects if the folder is empty
-    split_timing: bool = False  # run collection and meta-training as two compiled programs, timed apart
-    # GPU: compile the iteration's loops (meta-training steps, rollout steps) into the CUDA graph, as
-    # conditional nodes, so the host neither waits on each trip's loop condition nor launches each trip's
-    # body (XLA command buffers with WHILE and CONDITIONAL; see runtime.compiler_options). Ignored on CPU.
-    cuda_graph_loops: bool = False
+    eval_tasks: str = _field("evaluation", "", "comma-separated letters; empty = all test tasks of the env")
+    eval_episodes: int = _field("evaluation", 1)
+    eval_episode_length: int = _field("evaluation", 0, "0 = episode_length")
+    matmul_precision: str = _field("numerics", "default", "jax_default_matmul_precision (GPU float32: TF32 by default)")
+    # float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16 matmuls, TF32's 10-bit mantissa
+    # at bf16's speed; evaluation and planning only: meta-training has no loss scaling).
+    model_dtype: str = _field("numerics", "float32", "compute dtype of the MLP model")
+    split_timing: bool = _field("execution", False, "collection and meta-training as two programs, timed apart")
+    # GPU: the iteration's loops (meta-training steps, rollout steps) inside the CUDA graph as conditional
+    # nodes, so the host neither waits on each trip's loop condition nor launches each trip's body.
+    cuda_graph_loops: bool = _field("execution", False)
     # Meta-training steps per trip of the outer loop. The step count grows with the data, so the loop's
-    # length is only known on the device, and the host must read its condition back after every trip
-    # before it can launch the next one. An inner loop of train_chunk steps has a known length; the same
-    # steps run in the same order either way.
-    train_chunk: int = 1
-    matmul_precision: str = "default"  # jax_default_matmul_precision for float32 matmuls (GPU: TF32 by default)
-    # Compute dtype of the MLP model, float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16
-    # matmuls, TF32's 10-bit mantissa at bf16's speed; for evaluation and planning only, see Trainer).
-    model_dtype: str = "float32"
+    # length is only known on the device and the host reads its condition back after every trip; an
+    # inner loop of train_chunk steps has a known length. The same steps run in the same order either way.
+    train_chunk: int = _field("execution", 1)
 
     def replace(self, **kw) -> "Config":
         return dataclasses.replace(self, **kw)
@@ -246,8 +255,18 @@ def parse_overrides(items) -> dict:
     return out
 
 
-# Fields that change how the compiled programs run, not what they compute: `--resume` may change them.
-EXECUTION_FIELDS = ("split_timing", "cuda_graph_loops", "train_chunk")
+def fields_of(*groups: str) -> tuple[str, ...]:
+    """Names of the Config fields in `groups`."""
+    unknown = set(groups) - set(GROUPS)
+    if unknown:
+        raise ValueError(f"unknown field groups {sorted(unknown)}; choose from {list(GROUPS)}")
+    return tuple(f.name for f in dataclasses.fields(Config) if f.metadata["group"] in groups)
+
+
+# `--resume` may change these: they change how the compiled programs run, not what they compute.
+RESUME_FIELDS = fields_of("execution")
+# Evaluation of a checkpoint may change these: the test-time procedure and arithmetic, not the model.
+EVAL_FIELDS = fields_of("adaptation", "planner", "evaluation", "numerics", "execution")
 
 
 def validate(cfg: Config) -> None:
@@ -276,6 +295,3 @@ def validate(cfg: Config) -> None:
     if cfg.model_dtype != "float32" and cfg.algo == "rebal":
         raise GralbError(f"model_dtype={cfg.model_dtype} is for the MLP models (grbal, mb, mbde), not rebal")
 
-
-def dumps(cfg: Config) -> str:
-    return json.dumps(cfg.to_dict(), indent=1, sort_keys=True)

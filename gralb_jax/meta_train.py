@@ -10,6 +10,8 @@ iteration(state) = meta_train(collect(state)):
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -18,7 +20,6 @@ from flax import struct
 from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
 from gralb_jax import sharding as shd
-from gralb_jax.errors import GralbError
 from gralb_jax.models.normalizer import Normalizer
 
 try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
@@ -37,65 +38,71 @@ class TrainState:
     key: jax.Array
 
 
-def make_optimizer(cfg, params) -> optax.GradientTransformation:
+@dataclasses.dataclass(frozen=True)
+class TrainerConfig:
+    """What Algorithm 1 needs besides the env and the learner.
+
+    num_iterations x num_envs paths of episode_length steps is the dataset's capacity; M and K are the
+    windows of Algorithm 2's online adaptation and K-step errors during collection; planner is the
+    training planner (n_A, H of the tables' training columns).
+    """
+
+    num_iterations: int = 3
+    episode_length: int = 100
+    num_envs: int = 8
+    num_tasks: int = 8
+    epochs: int = 5
+    batch_size: int = 64
+    lr: float = 1e-3
+    psi_lr: float = 1e-3
+    max_grad_norm: float = 10.0
+    M: int = 16
+    K: int = 16
+    train_chunk: int = 1
+    planner: planners.PlannerConfig = planners.PlannerConfig()
+
+    @property
+    def capacity(self) -> int:
+        """Paths the on-device dataset of an online run holds: every rollout of every iteration."""
+        return self.num_iterations * self.num_envs
+
+
+def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float) -> optax.GradientTransformation:
     """Adam with lr on theta and psi_lr on psi, global-norm clipping, and a skip of non-finite steps."""
     labels = {k: k for k in params}
     inner = optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm),
-        optax.multi_transform({"theta": optax.adam(cfg.lr), "psi": optax.adam(cfg.psi_lr)}, labels),
+        optax.clip_by_global_norm(max_grad_norm),
+        optax.multi_transform({"theta": optax.adam(lr), "psi": optax.adam(psi_lr)}, labels),
     )
     # NaN guard (the reference's ReBAL loss went to NaN): non-finite updates are dropped.
     return optax.apply_if_finite(inner, max_consecutive_errors=1_000_000)
 
 
-def dataset_capacity(cfg) -> int:
-    """Paths the on-device dataset of an online run holds: every rollout of every iteration."""
-    return cfg.num_iterations * cfg.num_envs
-
-
-def planner_config(cfg, test: bool) -> planners.PlannerConfig:
-    return planners.PlannerConfig(
-        kind=cfg.planner,
-        num_samples=cfg.test_num_samples if test else cfg.train_num_samples,
-        horizon=cfg.test_horizon if test else cfg.train_horizon,
-        temperature=cfg.mppi_temperature,
-        temperature_scale=cfg.mppi_temperature_scale,
-        noise_std=cfg.mppi_noise_std,
-        num_iterations=cfg.mppi_iterations,
-        unroll=cfg.planner_unroll,
-        rollout=cfg.planner_rollout,
-    )
-
-
 class Trainer:
-    """Builds the pure functions of Algorithm 1 for one config: init, collect, meta_train, iteration.
+    """The pure functions of Algorithm 1 for one env, learner and TrainerConfig: init, collect,
+    meta_train, iteration.
 
     mesh: devices to spread the env batch and the window batch over (default: all visible).
     """
 
     checkpoint_extra: dict = {}
 
-    def __init__(self, cfg, env, learner, mesh=None):
-        if cfg.model_dtype == "float16":
-            # float16's exponent range is narrow and meta-training has no loss scaling: small gradients
-            # would flush to zero. bf16 keeps float32's range.
-            raise GralbError("model_dtype=float16 is for evaluation and planning, not training (no loss scaling): "
-                             "train in float32 or bfloat16, then evaluate with "
-                             "`python -m gralb_jax.eval --checkpoint DIR model_dtype=float16`")
+    def __init__(self, env, learner, cfg: TrainerConfig, mesh=None):
         self.cfg, self.env, self.learner = cfg, env, learner
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("num_envs", cfg.num_envs, self.mesh)
         shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
-        self.rollout = online.make_batched_rollout(
-            env, learner, planner_config(cfg, test=False), cfg.M, cfg.K, cfg.episode_length
-        )
+        self.rollout = online.make_batched_rollout(env, learner, cfg.planner, cfg.M, cfg.K, cfg.episode_length)
+
+    def _optimizer(self, params) -> optax.GradientTransformation:
+        return make_optimizer(params, self.cfg.lr, self.cfg.psi_lr, self.cfg.max_grad_norm)
 
     def init(self, key) -> TrainState:
         cfg, env = self.cfg, self.env
         key_params, key = jax.random.split(key)
         params = self.learner.init(key_params)
-        opt_state = make_optimizer(cfg, params).init(params)
-        data = ds_lib.Dataset.create(dataset_capacity(cfg), cfg.episode_length, env.observation_size, env.action_size)
+        opt_state = self._optimizer(params).init(params)
+        data = ds_lib.Dataset.create(cfg.capacity, cfg.episode_length, env.observation_size, env.action_size)
         norm = Normalizer.identity(env.observation_size, env.action_size)
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
         if isinstance(key, _Tracer):  # under jit / eval_shape: placement is the caller's
@@ -133,7 +140,7 @@ class Trainer:
     def meta_train(self, state: TrainState):
         """`epochs` passes of meta-training over the dataset; returns (state, metrics)."""
         cfg, learner = self.cfg, self.learner
-        opt = make_optimizer(cfg, state.params)
+        opt = self._optimizer(state.params)
         L = learner.train_window
         num_steps = cfg.epochs * ds_lib.steps_per_epoch(state.data, cfg.batch_size, L)
         key, key_train = jax.random.split(state.key)
@@ -186,7 +193,7 @@ class OfflineTrainer(Trainer):
     to build the state's structure only (restoring a checkpoint).
     """
 
-    def __init__(self, cfg, env, learner, arrays=None, num_paths: int | None = None, mesh=None):
+    def __init__(self, env, learner, cfg: TrainerConfig, arrays=None, num_paths: int | None = None, mesh=None):
         self.cfg, self.env, self.learner = cfg, env, learner
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
@@ -198,7 +205,7 @@ class OfflineTrainer(Trainer):
         cfg, env = self.cfg, self.env
         key_params, key = jax.random.split(key)
         params = self.learner.init(key_params)
-        opt_state = make_optimizer(cfg, params).init(params)
+        opt_state = self._optimizer(params).init(params)
         data = ds_lib.Dataset.create(self.num_paths, cfg.episode_length, env.observation_size, env.action_size)
         norm = Normalizer.identity(env.observation_size, env.action_size)
         if self.arrays is not None:

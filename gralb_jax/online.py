@@ -81,6 +81,31 @@ def planner_rollout_fn(learner, planner_cfg: planners.PlannerConfig, theta, norm
     return learner.fused_rollout(theta, norm, reward_fn)
 
 
+def make_control_step(learner, planner_cfg: planners.PlannerConfig):
+    """The adapt-and-plan step of Algorithm 2, for the simulated envs and the robot alike:
+
+    step(key, params, norm, window, obs, carry_mean, reward_fn) -> (action [A], next warm-start mean [H, A])
+
+    window: the newest M transitions (Transitions [M, ...], masked where fewer exist) the model adapts
+    on (theta' = u_psi(window, theta), or the unadapted model where the step is not finite); obs [O]:
+    the current observation; mean [H, A]: the planner's warm start; reward_fn(obs, act, next_obs): the
+    reward the planner scores predicted steps with (a closure, e.g. over a desired path).
+    """
+
+    def step(key, params, norm, window, obs, mean, reward_fn):
+        adapted = adapt_or_keep(learner, params, norm, window)
+
+        def step_fn(c, o, a):
+            return learner.predict(adapted.theta, norm, c, o, a)
+
+        fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, reward_fn)
+        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward_fn, obs, adapted.carry, mean,
+                                        rollout_fn=fused)
+        return action, mean
+
+    return step
+
+
 def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
     """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
 
@@ -96,23 +121,16 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
         hist = History.create(max(W, 1), O, A)
         mean = planners.init_plan(planner_cfg, A)
         pre_model = learner.unadapted(params)
+        control_step = make_control_step(learner, planner_cfg)
 
         def body(carry, key_t):
             state, hist, mean = carry
             t = state.step
-            # Adapt on the newest M transitions and plan with the adapted model.
-            adapted = adapt_or_keep(learner, params, norm, hist.window(t - M, t))
-
-            def step_fn(c, obs, act):
-                return learner.predict(adapted.theta, norm, c, obs, act)
-
             key_plan, key_rand = jax.random.split(key_t)
 
             def do_plan(mean):
-                fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, env.reward)
-                a, m, _ = planners.plan(key_plan, planner_cfg, step_fn, env.reward, state.obs, adapted.carry, mean,
-                                        rollout_fn=fused)
-                return a, m
+                # Adapt on the newest M transitions and plan with the adapted model.
+                return control_step(key_plan, params, norm, hist.window(t - M, t), state.obs, mean, env.reward)
 
             def do_random(mean):
                 return jax.random.uniform(key_rand, (A,), minval=-1.0, maxval=1.0), mean
@@ -140,4 +158,4 @@ def make_batched_rollout(env, learner, planner_cfg, M: int, K: int, episode_leng
     return jax.vmap(one, in_axes=(0, None, None, 0, None))
 
 
-__all__ = ["History", "Rollout", "make_batched_rollout", "make_rollout"]
+__all__ = ["History", "Rollout", "make_batched_rollout", "make_control_step", "make_rollout", "masked_mean_median"]

@@ -31,7 +31,7 @@ class PlannerConfig:
     num_iterations: int = 1  # MPPI refinement iterations per control step
     unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
     # 'scan': the model's step in a lax.scan over the horizon; 'fused': MLP models only, the whole
-    # horizon in one Pallas kernel (gralb_jax.fused_rollout), built by the caller, who knows the model.
+    # horizon in one Pallas kernel (gralb_jax.models.fused_rollout), built by the caller, who knows the model.
     rollout: str = "scan"
 
     def __post_init__(self):
@@ -50,7 +50,7 @@ def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):
 
     def one(seq):
         # The return is summed in the carry, not stacked per step and reduced after: one fewer kernel
-        # (a dynamic-update-slice) per horizon step on the GPU (benchmarks/NOTES.md, session 15).
+        # (a dynamic-update-slice) per horizon step on the GPU.
         def body(c, a):
             obs, carry, ret = c
             nxt, carry = step_fn(carry, obs, a)
@@ -124,7 +124,7 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean, rollou
         return jnp.where(any_ok, new, mean), top
 
     # Unrolled (num_iterations is a few): even a one-trip scan is a while loop, and a GPU while loop
-    # has a fixed cost per trip and splits the step's command buffer (benchmarks/NOTES.md, session 16).
+    # has a fixed cost per trip and splits the step's command buffer (benchmarks/README.md).
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations), unroll=True)
     action = mean[0]
     # Warm start for the next step: shift by one, append zeros.

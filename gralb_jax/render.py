@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import os
 
+# An entry point: MuJoCo picks its OpenGL backend when `mujoco` is first imported, so the headless
+# default (EGL) must be in place before that import.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
@@ -18,39 +20,22 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gralb_jax import envs  # noqa: E402
+from gralb_jax import envs, experiment, runtime  # noqa: E402
 from gralb_jax.errors import GralbError  # noqa: E402
+from gralb_jax.online import make_rollout  # noqa: E402
 
 RED = np.array([0.9, 0.1, 0.1, 1.0], np.float32)
-
-
-def highlight_geoms(env, m: mujoco.MjModel, params) -> np.ndarray:
-    """Geoms of bodies whose actuators the task masks, or the arm's object under a force."""
-    ids = []
-    mask = getattr(params, "action_mask", None)
-    if mask is not None:
-        for a in np.flatnonzero(np.asarray(mask) == 0):
-            body = m.jnt_bodyid[m.actuator_trnid[a, 0]]
-            ids += list(np.flatnonzero(m.geom_bodyid == body))
-            ids += list(np.flatnonzero(m.body_parentid[m.geom_bodyid] == body))  # the leg's lower part
-    force = getattr(params, "force", None)
-    if force is not None and float(np.abs(np.asarray(force)).sum()) > 0:
-        ids.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object_geom"))
-    return np.unique(np.asarray(ids, np.int64))
 
 
 def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
     """qpos [steps + 1, nq] of one episode on `task`."""
     if checkpoint:
-        from gralb_jax import eval as eval_lib
-        from gralb_jax.meta_train import planner_config
-        from gralb_jax.online import make_rollout
-
-        cfg, env2, learner, state = eval_lib.load(checkpoint)
-        if env2.name != env.name:
+        exp, state = experiment.load(checkpoint)
+        cfg = exp.cfg
+        if exp.env.name != env.name:
             raise GralbError(f"checkpoint was trained on {cfg.env}, not on this env")
         # Re-run Algorithm 2 with qpos recorded: the rollout returns observations only, so replay its actions.
-        roll = jax.jit(make_rollout(env, learner, planner_config(cfg, test=True), cfg.M, cfg.K, steps))
+        roll = jax.jit(make_rollout(env, exp.learner, experiment.planner_config(cfg, test=True), cfg.M, cfg.K, steps))
         actions = roll(key, state.params, state.norm, task, jnp.bool_(False)).act
         key_reset = jax.random.split(key)[0]
     else:
@@ -85,7 +70,7 @@ def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25
                 if f != "hfield_data":  # the terrain is uploaded once, above
                     getattr(m, f)[:] = np.asarray(getattr(env._apply_task(env.model, params), f))
             m.geom_rgba[:] = base_rgba
-            m.geom_rgba[highlight_geoms(env, m, params)] = RED
+            m.geom_rgba[env.highlight_geoms(m, params)] = RED
             d.qpos[:] = qpos[t]
             mujoco.mj_forward(m, d)
             renderer.update_scene(d, camera=cam)
@@ -97,8 +82,6 @@ def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25
 
 
 def main(argv=None):
-    from gralb_jax import runtime
-
     p = argparse.ArgumentParser(prog="python -m gralb_jax.render", description=__doc__.splitlines()[0])
     p.add_argument("--env", required=True)
     p.add_argument("--task", required=True, help="test task letter")
@@ -119,6 +102,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    from gralb_jax.runtime import run_cli
-
-    run_cli(main)
+    runtime.run_cli(main)

@@ -1,5 +1,5 @@
-"""Set-up for entry points: compilation cache, matmul precision, warnings (process-level), and the XLA
-compile options of the training and evaluation programs."""
+"""Process set-up for entry points: XLA flags, compilation cache, matmul precision and logging, and the
+XLA compile options of the training and evaluation programs. Nothing here runs on import."""
 
 from __future__ import annotations
 
@@ -7,9 +7,54 @@ import logging
 import os
 import sys
 import warnings
+from importlib import metadata
+
+from gralb_jax.errors import GralbError
+
+# XLA's command-buffer command types: kernels and library calls, plus loops and conditionals as CUDA graph
+# conditional nodes (benchmarks.latency's `command_buffer_with_loops`). A per-executable option replaces
+# the whole list; XLA_FLAGS' "+WHILE" form is not parsed there.
+LOOP_COMMAND_BUFFER = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+
+
+def _add_xla_flag(flag: str) -> None:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
+def configure_xla() -> None:
+    """Set the XLA flags gralb_jax relies on, unless XLA_FLAGS already names them. Takes effect only
+    before JAX starts a backend (the first computation), so entry points call it first.
+
+    - `--xla_cpu_use_fusion_emitters=false` with jaxlib 0.10: XLA's CPU fusion emitters make MJX
+      kinematics of deep chains exponentially slow (the 7-DoF arm: 4 vs 8.5k vmapped steps/s on a
+      2-core CPU; benchmarks/README.md). XLA aborts on flags it does not know, and its CPU backend is
+      retiring the legacy emitters, so the flag is only set on the jaxlib line it was measured on.
+    - GRALB_JAX_CPU_DEVICES=N (or auto: one per core) splits the CPU into N host devices, so the
+      data-parallel mesh (gralb_jax.sharding) spreads collection over the cores.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    try:
+        jaxlib = metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        jaxlib = ""
+    if "xla_cpu_use_fusion_emitters" not in flags and jaxlib.startswith("0.10."):
+        _add_xla_flag("--xla_cpu_use_fusion_emitters=false")
+    cpu_devices = os.environ.get("GRALB_JAX_CPU_DEVICES", "").strip()
+    if cpu_devices and "xla_force_host_platform_device_count" not in flags:
+        if cpu_devices == "auto":
+            n = os.cpu_count() or 1
+        elif cpu_devices.isdigit() and int(cpu_devices) >= 1:
+            n = int(cpu_devices)
+        else:
+            raise GralbError(f"GRALB_JAX_CPU_DEVICES={cpu_devices!r}: give a device count >= 1 or 'auto'")
+        _add_xla_flag(f"--xla_force_host_platform_device_count={n}")
 
 
 def setup(matmul_precision: str = "default") -> None:
+    """Everything an entry point sets before its first computation: XLA flags, the persistent
+    compilation cache (GRALB_JAX_CACHE, default ./.jax_cache; 0 turns it off), the float32 matmul
+    precision, and quiet logging."""
+    configure_xla()
     import jax
 
     cache = os.environ.get("GRALB_JAX_CACHE", os.path.join(os.getcwd(), ".jax_cache"))
@@ -22,20 +67,16 @@ def setup(matmul_precision: str = "default") -> None:
     quiet()
 
 
-# XLA's command-buffer command types: kernels and library calls, plus loops and conditionals as CUDA graph
-# conditional nodes (benchmarks.latency's `command_buffer_with_loops`). A per-executable option replaces
-# the whole list; XLA_FLAGS' "+WHILE" form is not parsed there.
-LOOP_COMMAND_BUFFER = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-
-
-def compiler_options(cfg) -> dict:
-    """XLA compile options of the training and evaluation programs for `cfg` (jax.jit's compiler_options).
-    `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph; CPU ignores GPU options."""
-    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if cfg.cuda_graph_loops else {}
+def compiler_options(cuda_graph_loops: bool) -> dict:
+    """XLA compile options (jax.jit's compiler_options) of the training and evaluation programs:
+    `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph. The CPU compiler
+    ignores GPU options."""
+    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if cuda_graph_loops else {}
 
 
 def quiet() -> None:
-    # MuJoCo warns on every brax asset compile; MJX logs its optional warp import.
+    """Silence warnings a user can do nothing about: MuJoCo's on every brax asset compile, brax's
+    maintenance notice, absl and MJX logging."""
     warnings.filterwarnings("ignore", message=".*settotalmass.*")
     warnings.filterwarnings("ignore", category=UserWarning, module="brax")
     logging.getLogger("absl").setLevel(logging.ERROR)
@@ -45,8 +86,6 @@ def quiet() -> None:
 
 def run_cli(main_fn) -> None:
     """Run main_fn(); user errors become one line on stderr and exit status 2."""
-    from gralb_jax.errors import GralbError
-
     try:
         main_fn()
     except GralbError as e:

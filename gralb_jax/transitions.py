@@ -23,7 +23,3 @@ class Transitions:
 
     def with_mask(self, mask) -> "Transitions":
         return self.replace(mask=mask.astype(self.obs.dtype))
-
-    @property
-    def length(self) -> int:
-        return self.mask.shape[-1]

@@ -18,17 +18,19 @@ MB+DE: MB's training; at test time one gradient step with a fixed step size on t
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from gralb_jax.configs import ALGOS
+from gralb_jax.errors import GralbError, did_you_mean
 from gralb_jax.models.dynamics import init_mlp, init_recurrent
+from gralb_jax.models.fused_rollout import make_mlp_rollout
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.transitions import Transitions
-
-ALGOS = ("grbal", "rebal", "mb", "mbde")
 
 
 @struct.dataclass
@@ -47,17 +49,14 @@ class Learner(NamedTuple):
     train_loss: Callable
     predict: Callable
     unadapted: Callable  # params -> Adapted with no adaptation (the pre-update model)
-    meta_split: int  # M: transitions of a training window used for adaptation (0 for MB)
     train_window: int  # M + K (MB: 1)
     # MLP learners: (theta, norm, reward_fn) -> rollout_fn for `planners.plan`, the horizon as one
-    # Pallas kernel (gralb_jax.fused_rollout); None for recurrent models.
+    # Pallas kernel (gralb_jax.models.fused_rollout); None for recurrent models.
     fused_rollout: Callable | None = None
 
 
 def _fused_rollout(dtype):
     def make(theta, norm, reward_fn, **kernel_options):
-        from gralb_jax.fused_rollout import make_mlp_rollout
-
         return make_mlp_rollout(theta, norm, reward_fn, dtype, **kernel_options)
 
     return make
@@ -129,7 +128,7 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
         pre = jax.lax.stop_gradient(loss(unadapted(params), norm, future))
         return post, {"loss_pre": pre, "loss_post": post}
 
-    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M, M + K, _fused_rollout(dtype))
+    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype))
 
 
 def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:
@@ -158,7 +157,7 @@ def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_
         return value, {"loss_pre": value, "loss_post": value}
 
     name = "mbde" if dynamic_eval else "mb"
-    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 0, 1, _fused_rollout(dtype))
+    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 1, _fused_rollout(dtype))
 
 
 def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
@@ -203,11 +202,31 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
         carry, delta = model.apply({"params": theta}, carry, norm.inputs(obs, act))
         return norm.next_obs(obs, delta), carry
 
-    return Learner("rebal", init, adapt, loss, train_loss, predict, unadapted, M, M + K)
+    return Learner("rebal", init, adapt, loss, train_loss, predict, unadapted, M + K)
 
 
-def make_learner(cfg, obs_size: int, action_size: int) -> Learner:
-    """The learner selected by cfg.algo (grbal, rebal, mb, mbde)."""
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """What `make_learner` needs: the algorithm, the model, M and K, and the adaptation step.
+
+    inner_lr: GrBAL's initial psi, or MB+DE's fixed test-time step size. model_dtype: the MLP's compute
+    dtype (float32 weights either way).
+    """
+
+    algo: str = "grbal"
+    hidden_sizes: tuple = (512, 512, 512)
+    M: int = 16
+    K: int = 16
+    inner_lr: float = 0.01
+    first_order: bool = False
+    learn_psi: bool = True
+    rnn_hidden: int = 256
+    rnn_cell: str = "gru"
+    model_dtype: str = "float32"
+
+
+def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int) -> Learner:
+    """The learner of cfg.algo (grbal, rebal, mb, mbde) for observations [obs_size], actions [action_size]."""
     dtype = None if cfg.model_dtype == "float32" else jnp.dtype(cfg.model_dtype)  # None: the inputs' dtype
     if cfg.algo == "grbal":
         return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
@@ -219,6 +238,4 @@ def make_learner(cfg, obs_size: int, action_size: int) -> Learner:
     if cfg.algo == "mbde":
         return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
                        dtype=dtype)
-    from gralb_jax.errors import GralbError, did_you_mean
-
     raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")

@@ -9,17 +9,17 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # One compilation cache for this process and the CLI processes the tests start.
 os.environ.setdefault("GRALB_JAX_CACHE", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".jax_cache"))
 
+from gralb_jax import runtime  # noqa: E402
+
+runtime.configure_xla()  # the XLA CPU flags, before jax starts a backend; inherited by the CLI processes
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
-
-import gralb_jax  # noqa: F401  (sets the XLA CPU flag before jax starts a backend)
 
 # Tests share a persistent compilation cache so reruns skip XLA compilation.
 jax.config.update("jax_compilation_cache_dir", os.environ["GRALB_JAX_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-from gralb_jax import runtime  # noqa: E402
 
 runtime.quiet()
 

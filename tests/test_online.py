@@ -7,10 +7,9 @@ import pytest
 
 from gralb_jax import online, planners
 from gralb_jax.configs import get_config
-from gralb_jax.meta_train import planner_config
+from gralb_jax.experiment import make_learner, planner_config
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.transitions import Transitions
-from gralb_jax.update_rules import make_learner
 
 T = 12
 

@@ -184,7 +184,7 @@ def test_mppi_with_returns_near_the_float32_limit_gives_a_finite_plan(scale):
 
 def test_default_mppi_with_the_true_physics_runs_forward():
     """The shipped MPPI settings plan: with the env's own physics as the model the half-cheetah
-    moves forward (measured 36.6 over 60 steps; the old fixed lambda of 1.0 gave 1.6, standing)."""
+    moves forward (measured 36.6 over 60 steps; a fixed lambda of 1.0 gives 1.6, standing)."""
     from benchmarks.oracle_planner import oracle_return
     from gralb_jax.configs import Config
 
@@ -216,7 +216,7 @@ def test_fused_rollout_matches_scan_rollout(dtype, hidden, rtol):
     """The Pallas kernel (interpreted on the CPU) against the scan rollout of the same model: hidden
     sizes that need padding, a sample count that is not a multiple of the block, a batch of envs
     under vmap, and a normaliser that is not the identity."""
-    from gralb_jax.fused_rollout import make_mlp_rollout
+    from gralb_jax.models.fused_rollout import make_mlp_rollout
 
     learner, theta, norm = _random_mlp_and_normalizer(hidden, dtype)
     obs0 = jax.random.normal(jax.random.PRNGKey(2), (2, 5))
@@ -241,7 +241,7 @@ def test_fused_rollout_lowers_to_triton_for_the_gpu(num_stages):
     and block specs), one Triton call per control step, batched over envs in its grid."""
     from jax import export
 
-    from gralb_jax.fused_rollout import make_mlp_rollout
+    from gralb_jax.models.fused_rollout import make_mlp_rollout
 
     learner, theta, norm = _random_mlp_and_normalizer((64, 64), jnp.bfloat16)
 
@@ -261,7 +261,7 @@ def test_fused_rollout_lowers_to_triton_for_the_gpu(num_stages):
 
 
 def test_fused_rollout_rejects_a_mismatched_model():
-    from gralb_jax.fused_rollout import make_mlp_rollout
+    from gralb_jax.models.fused_rollout import make_mlp_rollout
 
     _, theta, norm = _random_mlp_and_normalizer((32,))
     fused = make_mlp_rollout(theta, norm, _reward)

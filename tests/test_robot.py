@@ -14,12 +14,13 @@ import time
 import numpy as np
 import pytest
 
+from gralb_jax.envs import millirobot as mr
 from gralb_jax.errors import GralbError
-from gralb_jax.robot import millirobot as mr
+from gralb_jax.robot import paths
 from gralb_jax.robot import protocol as P
 from gralb_jax.robot.bridge import Bridge, BridgeConfig, RobotStopped
 from gralb_jax.robot.controller import RandomSafePolicy
-from gralb_jax.robot.sim import SETPOINT_LIMITS, MillirobotSim, serve
+from gralb_jax.robot.sim import MillirobotSim, serve
 from gralb_jax.robot.transport import SerialTransport, open_transport
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -139,7 +140,7 @@ def test_bridge_holds_10hz_and_records_everything(tmp_path):
     assert len(ticks) == summary["ticks"]
     sent = [p for p in packets if p["dir"] == "tx" and p["type"] == "SETPOINT"]
     assert len(sent) == summary["setpoints_sent"] == summary["ticks"]
-    lo, hi = SETPOINT_LIMITS
+    lo, hi = mr.SETPOINT_LIMITS
     assert all(lo <= v <= hi for p in sent for v in p["payload"])
     assert any(v in (lo, hi) for p in sent for v in p["payload"])  # the 5x actions were clipped
     assert [p["type"] for p in packets if p["dir"] == "tx"][-3:] == ["STOP"] * 3
@@ -246,10 +247,10 @@ def test_killed_robot_process_and_ctrl_c(tmp_path):
     """The robot as its own process, killed mid-run; then the bridge CLI stopped by SIGINT or SIGTERM."""
     env = {**os.environ, "PYTHONPATH": ROOT}
     port = free_port()
-    robot = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.sim", "--port", str(port)], env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    robot = subprocess.Popen([sys.executable, "-u", "-m", "gralb_jax.robot", "sim", "--port", str(port)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        time.sleep(2.0)  # imports
+        assert "listening" in robot.stdout.readline()  # imports done, the socket bound
         link = open_transport(f"udp://127.0.0.1:{port}")
         rec = str(tmp_path / "killed")
         threading.Timer(1.5, robot.kill).start()
@@ -278,7 +279,7 @@ def _bridge_stopped_by_signal(rec, env, sig, ignore_int, label):
     # An ignored SIGINT is inherited across exec, as a shell's `cmd &` passes it on.
     old = signal.signal(signal.SIGINT, signal.SIG_IGN if ignore_int else signal.default_int_handler)
     try:
-        bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot.bridge", "--robot",
+        bridge = subprocess.Popen([sys.executable, "-m", "gralb_jax.robot", "bridge", "--robot",
                                    f"udp://127.0.0.1:{port}", "--duration", "30", "--record", rec], env=env,
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     finally:
@@ -330,9 +331,9 @@ def test_train_from_data_and_control_the_robot(tmp_path):
     """make train ENV=millirobot's path (collect, train GrBAL from files), then the trained model
     drives the simulated robot through the bridge at 10 Hz."""
     from gralb_jax.configs import get_config
+    from gralb_jax.driver import train
+    from gralb_jax.experiment import load_policy
     from gralb_jax.robot.collect import collect_sim
-    from gralb_jax.robot.controller import ModelPolicy
-    from gralb_jax.train import train
 
     folder = str(tmp_path / "data")
     collect_sim(folder, minutes=0.5, episode_s=15.0, log=lambda *_: None)
@@ -340,7 +341,7 @@ def test_train_from_data_and_control_the_robot(tmp_path):
     workdir = str(tmp_path / "run")
     _, history, _ = train(cfg, workdir, progress=False)
     assert len(history) == cfg.num_iterations and np.isfinite(history[-1]["train_loss_post"])
-    policy = ModelPolicy.from_checkpoint(workdir, trajectory="left")
+    policy = load_policy(workdir, trajectory="left")
     port = free_port()
     start_sim(port, duration=5.0)
     link = open_transport(f"udp://127.0.0.1:{port}")
@@ -352,20 +353,20 @@ def test_train_from_data_and_control_the_robot(tmp_path):
 
 
 def test_path_tracking_follows_a_figure8_in_order_and_reward_by_hand():
-    path = mr.path_in_world("figure8", 0.0, 0.0, 0.0)
+    path = paths.path_in_world("figure8", 0.0, 0.0, 0.0)
     half = len(path) // 2
-    full = mr.path_cost(path, path[::3])
+    full = paths.path_cost(path, path[::3])
     assert full["cost_cm"] < 0.5 and full["progress"] > 0.99
     # Going round the first loop twice: the tracker does not jump to the end at the crossing.
-    twice = mr.path_cost(path, np.concatenate([path[:half:3], path[:half:3]]))
+    twice = paths.path_cost(path, np.concatenate([path[:half:3], path[:half:3]]))
     assert 0.45 < twice["progress"] < 0.6 and twice["cost_cm"] > 10, twice
     # Reward on the straight path: 3 cm forward on it = +0.03; 2 cm to the side costs 0.02.
-    local = mr.local_path(mr.path_in_world("straight", 0.0, 0.0, 0.0), 0)
+    local = paths.local_path(paths.path_in_world("straight", 0.0, 0.0, 0.0), 0)
     obs, nxt = np.zeros(24, np.float32), np.zeros(24, np.float32)
     nxt[0] = 0.03
-    assert abs(float(mr.path_reward(local, obs, None, nxt)) - 0.03) < 1e-6
+    assert abs(float(paths.path_reward(local, obs, None, nxt)) - 0.03) < 1e-6
     nxt[1] = 0.02
-    assert abs(float(mr.path_reward(local, obs, None, nxt)) - (0.03 - 0.02)) < 1e-6
+    assert abs(float(paths.path_reward(local, obs, None, nxt)) - (0.03 - 0.02)) < 1e-6
 
 
 def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
@@ -377,7 +378,8 @@ def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
 
     from gralb_jax import planners
     from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.robot.controller import make_control_step
+    from gralb_jax.online import make_control_step
+    from gralb_jax.robot.paths import path_reward
     from gralb_jax.transitions import Transitions
     from gralb_jax.update_rules import make_grbal
 
@@ -387,13 +389,13 @@ def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
     k = jax.random.split(jax.random.PRNGKey(1), 3)
     window = Transitions(jax.random.normal(k[0], (4, mr.OBS_SIZE)), jax.random.uniform(k[1], (4, 2), minval=-1),
                          jax.random.normal(k[2], (4, mr.OBS_SIZE)), jnp.ones(4))
-    path = jnp.asarray(mr.local_path(mr.path_in_world("left", 0.0, 0.0, 0.0), 0), jnp.float32)
+    path = jnp.asarray(paths.local_path(paths.path_in_world("left", 0.0, 0.0, 0.0), 0), jnp.float32)
     out = {}
     for rollout in ("scan", "fused"):
         cfg = planners.PlannerConfig(num_samples=50, horizon=5, temperature_scale="absolute", temperature=1.0,
                                      rollout=rollout)
-        step = jax.jit(make_control_step(learner, cfg))
-        out[rollout] = step(params, norm, window, jnp.zeros(mr.OBS_SIZE), path, jnp.zeros((5, 2)),
-                            jax.random.PRNGKey(3))
+        step = jax.jit(make_control_step(learner, cfg), static_argnums=6)
+        out[rollout] = step(jax.random.PRNGKey(3), params, norm, window, jnp.zeros(mr.OBS_SIZE), jnp.zeros((5, 2)),
+                            lambda o, a, n: path_reward(path, o, a, n))
     np.testing.assert_allclose(out["fused"][0], out["scan"][0], atol=1e-4)
     np.testing.assert_allclose(out["fused"][1], out["scan"][1], atol=1e-4)

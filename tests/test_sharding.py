@@ -16,7 +16,7 @@ SCRIPT = r"""
 import json, sys, jax
 from gralb_jax import runtime
 from gralb_jax.configs import get_config
-from gralb_jax.train import train
+from gralb_jax.driver import train
 sys.path.insert(0, sys.argv[3])
 from test_sharding import _summary
 runtime.setup()
@@ -49,9 +49,9 @@ def test_four_devices_agree_with_one_and_their_checkpoint_restores_on_one(tmp_pa
     import jax
     import numpy as np
 
-    from gralb_jax import eval as eval_lib
+    from gralb_jax import experiment
     from gralb_jax.configs import get_config
-    from gralb_jax.train import train
+    from gralb_jax.driver import train
 
     wd = str(tmp_path / "four")
     env = dict(os.environ, PYTHONPATH=ROOT, GRALB_JAX_CPU_DEVICES="4", JAX_PLATFORMS="cpu", XLA_FLAGS=_xla_flags())
@@ -66,11 +66,11 @@ def test_four_devices_agree_with_one_and_their_checkpoint_restores_on_one(tmp_pa
     for k, v in _summary(state, history).items():
         np.testing.assert_allclose(v, four[k], rtol=1e-4, atol=1e-4, err_msg=k)
 
-    cfg, env_, learner, restored = eval_lib.load(wd)
+    exp, restored = experiment.load(wd)
     leaves = jax.tree.leaves(restored.params)
     assert all(len(x.sharding.device_set) == 1 for x in leaves)
     np.testing.assert_allclose([float(np.asarray(x).sum()) for x in leaves], four["params"], rtol=1e-6)
-    res = eval_lib.evaluate(cfg, env_, learner, restored.params, restored.norm, ["a"], 1, jax.random.PRNGKey(0))
+    res = experiment.evaluate(exp, restored, ["a"], 1, jax.random.PRNGKey(0))
     assert np.isfinite(res["a"]["return_mean"])
 
 

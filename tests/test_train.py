@@ -10,13 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from gralb_jax import eval as eval_lib
-from gralb_jax import planners, runtime
+from gralb_jax import experiment, planners, runtime
 from gralb_jax.configs import get_config
+from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import Trainer, planner_config
-from gralb_jax.train import train
-from gralb_jax.update_rules import make_learner
+from gralb_jax.experiment import make_trainer, planner_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -31,7 +29,7 @@ def trained(tmp_path_factory):
 
 def test_iteration_compiles_once(hc):
     cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=3)
-    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    trainer = experiment.build(cfg).trainer
     traces = []
 
     def counted(state):
@@ -54,11 +52,11 @@ def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
     options) and an iteration gives the same state as without it."""
     cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=2)
     on = cfg.replace(cuda_graph_loops=True)
-    assert runtime.compiler_options(cfg) == {}
-    assert "WHILE" in runtime.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
-    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    assert experiment.compiler_options(cfg) == {} == runtime.compiler_options(False)
+    assert "WHILE" in experiment.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
+    trainer = experiment.build(cfg).trainer
     state = trainer.init(jax.random.PRNGKey(0))
-    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=runtime.compiler_options(c))(state)
+    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=experiment.compiler_options(c))(state)
             for c in (cfg, on)]
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
 
@@ -66,11 +64,11 @@ def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
 def test_train_chunk_runs_the_same_steps(hc):
     """Meta-training in trips of train_chunk steps plus a remainder gives the unchunked result."""
     cfg = get_config("hc_disabled", "grbal", "tiny", num_iterations=2, epochs=7)
-    trainer = Trainer(cfg, hc, make_learner(cfg, hc.observation_size, hc.action_size))
+    trainer = experiment.build(cfg).trainer
     state, _ = jax.jit(trainer.collect)(trainer.init(jax.random.PRNGKey(0)))
     results = {}
     for k in (1, 3):
-        chunked = Trainer(cfg.replace(train_chunk=k), hc, trainer.learner)
+        chunked = make_trainer(cfg.replace(train_chunk=k), hc, trainer.learner)
         results[k] = jax.jit(chunked.meta_train)(state)
     steps = int(results[1][1]["train_steps"])
     assert steps % 3 != 0 and steps > 3, steps  # both the chunks and the remainder run
@@ -97,8 +95,9 @@ def test_training_metrics_and_files(trained):
 
 def test_checkpoint_round_trip_gives_identical_actions(trained):
     cfg, workdir, state, _ = trained
-    cfg2, env, learner, restored = eval_lib.load(workdir)
-    assert cfg2 == cfg
+    exp, restored = experiment.load(workdir)
+    env, learner = exp.env, exp.learner
+    assert exp.cfg == cfg
     pcfg = planner_config(cfg, test=True)
     obs = jax.random.normal(jax.random.PRNGKey(0), (env.observation_size,))
 

@@ -122,7 +122,7 @@ def test_nan_guard_skips_nonfinite_updates():
     cfg = get_config("hc_disabled", "rebal", "tiny")
     learner = ur.make_rebal(O, A, 4, "gru", 2, 2)
     params = learner.init(jax.random.PRNGKey(0))
-    opt = make_optimizer(cfg, params)
+    opt = make_optimizer(params, cfg.lr, cfg.psi_lr, cfg.max_grad_norm)
     state = opt.init(params)
     bad = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
     upd, state = opt.update(bad, state, params)
@@ -149,9 +149,8 @@ def test_normalizer_round_trip():
 def test_make_learner_unknown_algo():
     from gralb_jax.errors import GralbError
 
-    cfg = get_config("hc_disabled", "grbal", "tiny").replace(algo="grbl")
     with pytest.raises(GralbError, match="unknown algorithm 'grbl'.*did you mean 'grbal'"):
-        ur.make_learner(cfg, O, A)
+        ur.make_learner(ur.LearnerConfig(algo="grbl"), O, A)
 
 
 def test_bfloat16_model_is_float32_within_bf16_rounding():

@@ -95,6 +95,10 @@ class AntEnv(base.MJXEnv):
     def _ctrl_mask(self, params):
         return params.action_mask
 
+    def highlight_geoms(self, m, params):
+        """The crippled leg."""
+        return base.masked_actuator_geoms(m, params.action_mask)
+
     def observation(self, data):
         rot = data.xmat[self._torso].reshape(-1)
         com = data.subtree_com[self._torso]

@@ -84,6 +84,12 @@ class ArmEnv(base.MJXEnv):
         xfrc = data.xfrc_applied.at[self._object, :3].set(params.force.astype(data.xfrc_applied.dtype))
         return data.replace(xfrc_applied=xfrc)
 
+    def highlight_geoms(self, m, params):
+        """The object, while a force acts on it."""
+        if float(np.abs(np.asarray(params.force)).sum()) == 0:
+            return np.zeros((0,), np.int64)
+        return np.asarray([base.geom_id(m, "object_geom")], np.int64)
+
     def observation(self, data):
         obj = data.xpos[self._object]
         goal = data.qpos[self._goal_qpos]

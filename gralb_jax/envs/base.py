@@ -14,6 +14,10 @@ and qvel + 0.1 N(0,1), episodes never terminate early.
 
 from __future__ import annotations
 
+import abc
+import contextlib
+import io
+import sys
 from typing import Any
 
 import jax
@@ -21,9 +25,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from gralb_jax.errors import GralbError
+
+# MJX prints a line to stdout for each optional Warp backend it cannot import; neither is used here.
+with contextlib.redirect_stdout(io.StringIO()) as _mjx_import_output:
+    from mujoco import mjx
+for _line in _mjx_import_output.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+        print(_line, file=sys.stdout)
 
 NEVER = np.int32(2**30)  # start step of an unused schedule segment
 
@@ -86,12 +96,73 @@ class EnvState:
     task: Task
 
 
-class MJXEnv:
+class EnvSpec(abc.ABC):
+    """What the learning code asks of any robot: its name, sizes, control period and the reward of a
+    transition computed from observations alone (the planner scores predicted observations with it).
+    An env trained from recorded data (`offline = True`, the millirobot) provides no more than this
+    and `read_dataset`."""
+
+    name: str = "base"
+    offline: bool = False
+
+    @property
+    @abc.abstractmethod
+    def observation_size(self) -> int: ...
+
+    @property
+    @abc.abstractmethod
+    def action_size(self) -> int: ...
+
+    @property
+    @abc.abstractmethod
+    def dt(self) -> float:
+        """Seconds of one env step."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        """Scalar reward of (obs [O], action [A], next_obs [O])."""
+
+
+class Env(EnvSpec):
+    """A simulated env with tasks as data: pure `reset(key, task)` / `step(state, action)`, the training
+    task distribution, the named test tasks of the paper, and what a render should highlight."""
+
+    @abc.abstractmethod
+    def reset(self, key: jax.Array, task: Task) -> EnvState: ...
+
+    @abc.abstractmethod
+    def step(self, state: EnvState, action: jax.Array) -> EnvState: ...
+
+    @abc.abstractmethod
+    def sample_train_task(self, key: jax.Array) -> Task:
+        """One task of the training distribution (vmap over keys for many)."""
+
+    @abc.abstractmethod
+    def test_tasks(self, episode_length: int) -> dict[str, tuple[str, Task]]:
+        """{letter: (description, Task)} of the paper's test tasks, switch times scaled to `episode_length`."""
+
+    @abc.abstractmethod
+    def highlight_geoms(self, m: mujoco.MjModel, params: Any) -> np.ndarray:
+        """Geom ids [n] a render draws in red under task parameters `params` (one segment's)."""
+
+
+def masked_actuator_geoms(m: mujoco.MjModel, action_mask) -> np.ndarray:
+    """Geoms of the bodies moved by the actuators that `action_mask` [nu] zeroes, with their children's."""
+    ids = []
+    for a in np.flatnonzero(np.asarray(action_mask) == 0):
+        body = m.jnt_bodyid[m.actuator_trnid[a, 0]]
+        ids += list(np.flatnonzero(m.geom_bodyid == body))
+        ids += list(np.flatnonzero(m.body_parentid[m.geom_bodyid] == body))  # the leg's lower part
+    return np.unique(np.asarray(ids, np.int64))
+
+
+class MJXEnv(Env):
     """Base class: an MJX model, action scaling, reset noise and a pure `reset`/`step`.
 
     Subclasses set `name`, build the MjModel in `_build_mj_model`, and implement
-    `_apply_task(model, params) -> model`, `_ctrl_mask(params) -> [nu]`, `observation(data)`
-    and the static `reward(obs, action, next_obs)` which the planner also uses.
+    `_apply_task(model, params) -> model`, `_ctrl_mask(params) -> [nu]`, `observation(data)`,
+    the static `reward(obs, action, next_obs)`, and the task distribution of `Env`.
     """
 
     name: str = "base"
@@ -136,11 +207,11 @@ class MJXEnv:
         return float(self.mj_model.opt.timestep) * self.frame_skip
 
     # ---- to be provided by subclasses --------------------------------------------------------
-    def _build_mj_model(self) -> mujoco.MjModel:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _build_mj_model(self) -> mujoco.MjModel: ...
 
-    def default_params(self) -> Any:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def default_params(self) -> Any: ...
 
     def _apply_task(self, model: mjx.Model, params: Any) -> mjx.Model:
         return model
@@ -148,12 +219,8 @@ class MJXEnv:
     def _ctrl_mask(self, params: Any) -> jax.Array:
         return jnp.ones((self.action_size,), jnp.float32)
 
-    def observation(self, data: mjx.Data) -> jax.Array:
-        raise NotImplementedError
-
-    @staticmethod
-    def reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def observation(self, data: mjx.Data) -> jax.Array: ...
 
     # ---- tasks -------------------------------------------------------------------------------
     def make_task(self, segments) -> Task:
@@ -221,7 +288,7 @@ class MJXEnv:
                 data = mjx.step(model, data)
             else:  # the control and the task are held over the env step's physics steps
                 # Unrolled: each trip of a GPU while loop cost about 20 us at batch 8192, 2-4% of the
-                # ant's step (benchmarks/NOTES.md, session 16), and frame_skip is a handful of steps.
+                # ant's step (benchmarks/README.md), and frame_skip is a handful of steps.
                 data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip,
                                     unroll=True)[0]
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.

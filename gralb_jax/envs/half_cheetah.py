@@ -18,7 +18,6 @@ from flax import struct
 from gralb_jax.envs import base
 
 DT = 0.01
-JOINTS = ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")
 TRAIN_JOINTS = (1, 2, 3, 4, 5)  # joint 0 (bthigh) is never disabled in training
 
 
@@ -55,6 +54,10 @@ class HalfCheetahEnv(base.MJXEnv):
 
     def _ctrl_mask(self, params):
         return params.action_mask
+
+    def highlight_geoms(self, m, params):
+        """The disabled joint's body (and the body below it)."""
+        return base.masked_actuator_geoms(m, params.action_mask)
 
     def observation(self, data):
         com = data.subtree_com[self._torso]

@@ -90,6 +90,10 @@ class HalfCheetahPierEnv(HalfCheetahEnv):
     def _ctrl_mask(self, params):
         return jnp.ones((6,), jnp.float32)
 
+    def highlight_geoms(self, m, params):
+        """Nothing: every joint works; the terrain is the task."""
+        return np.zeros((0,), np.int64)
+
     def observation(self, data):
         com = data.subtree_com[self._torso]
         q, v = data.qpos[self._cheetah_qpos], data.qvel[self._cheetah_qvel]

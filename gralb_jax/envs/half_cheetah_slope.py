@@ -77,6 +77,10 @@ class HalfCheetahSlopeEnv(HalfCheetahEnv):
     def _ctrl_mask(self, params):
         return jnp.ones((6,), jnp.float32)
 
+    def highlight_geoms(self, m, params):
+        """Nothing: every joint works; the terrain is the task."""
+        return np.zeros((0,), np.int64)
+
     def sample_train_task(self, key) -> base.Task:
         k_sign, k_w, k_h = jax.random.split(key, 3)
         sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, (NUM_RAMPS,)), 1.0, -1.0).at[:2].set(1.0)

@@ -1,6 +1,6 @@
 """The host-side bridge: a fixed-rate (10 Hz) loop between a robot that speaks `protocol` and a policy.
 
-    python -m gralb_jax.robot.bridge --robot udp://ROBOT_IP:9000 --checkpoint runs/millirobot_grbal \
+    python -m gralb_jax.robot bridge --robot udp://ROBOT_IP:9000 --checkpoint runs/millirobot_grbal \
         --trajectory figure8 --duration 20 --record runs/robot/figure8
 
 Each tick: drain the transport and keep the newest valid STATE (malformed, duplicated, out-of-order
@@ -19,7 +19,6 @@ Record (`--record DIR`, written as the run goes, so a crash keeps everything up 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -28,8 +27,8 @@ import time
 
 import numpy as np
 
+from gralb_jax.envs import millirobot as mr
 from gralb_jax.errors import GralbError
-from gralb_jax.robot import millirobot as mr
 from gralb_jax.robot import protocol as P
 
 
@@ -219,7 +218,7 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
 
 
-def _stop_on_signals() -> None:
+def stop_on_signals() -> None:
     """SIGINT and SIGTERM end the run through the Ctrl-C path (STOP sent, record closed, exit 130).
 
     SIGINT is set explicitly: a process started in the background by a non-interactive shell
@@ -228,43 +227,3 @@ def _stop_on_signals() -> None:
     """
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupt)
-
-
-def main(argv=None):
-    from gralb_jax import runtime
-    from gralb_jax.robot.controller import ModelPolicy, RandomSafePolicy
-    from gralb_jax.robot.transport import open_transport
-
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.bridge", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", required=True, help="udp://HOST:PORT or serial://PORT[?baud=N]")
-    p.add_argument("--checkpoint", default=None, help="training workdir; without it, the random+safety policy runs")
-    p.add_argument("--algo", default=None, help="run an MB checkpoint as mbde (dynamic evaluation)")
-    p.add_argument("--trajectory", default="straight", help=f"one of {list(mr.PATHS)}")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: the trajectory's length)")
-    p.add_argument("--record", default=None, help="folder for the run's record")
-    p.add_argument("--condition", default="unknown", help="label stored with the recorded episode")
-    p.add_argument("--state-timeout", type=float, default=BridgeConfig.state_timeout)
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    runtime.setup()
-    _stop_on_signals()
-    if args.checkpoint:
-        policy = ModelPolicy.from_checkpoint(args.checkpoint, args.trajectory, args.algo, args.seed)
-        print(f"compiled the control step in {policy.compile_s:.1f} s")
-    else:
-        policy = RandomSafePolicy(args.seed)
-    duration = args.duration or mr.PATHS.get(args.trajectory, (None, None, 100))[2] * mr.CONTROL_DT
-    link = open_transport(args.robot)
-    bridge = Bridge(link, policy, BridgeConfig(state_timeout=args.state_timeout), args.record, args.condition)
-    try:
-        summary = bridge.run(duration_s=duration)
-    finally:
-        link.close()
-    if summary["reason"].startswith("interrupted"):
-        raise SystemExit(130)
-
-
-if __name__ == "__main__":
-    from gralb_jax.runtime import run_cli
-
-    run_cli(main)

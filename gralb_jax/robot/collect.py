@@ -1,7 +1,7 @@
 """Collect millirobot training data with the random policy plus the safety policy (Appendix C).
 
-    python -m gralb_jax.robot.collect --out data/millirobot --minutes 30            # simulated robot
-    python -m gralb_jax.robot.collect --out data/carpet --minutes 30 \
+    python -m gralb_jax.robot collect --out data/millirobot --minutes 30            # simulated robot
+    python -m gralb_jax.robot collect --out data/carpet --minutes 30 \
         --robot udp://ROBOT_IP:9000 --condition carpet                                # a real robot
 
 With the simulated robot, every training terrain (carpet, styrofoam, turf) gets `--minutes` of data,
@@ -12,16 +12,17 @@ dataset in the `millirobot.SCHEMA` format that `make train ENV=millirobot` reads
 
 from __future__ import annotations
 
-import argparse
 import glob
 import os
 import time
 
 import numpy as np
 
-from gralb_jax.robot import millirobot as mr
+from gralb_jax.envs import millirobot as mr
+from gralb_jax.robot.bridge import Bridge, RobotStopped
 from gralb_jax.robot.controller import RandomSafePolicy
 from gralb_jax.robot.sim import TRAIN_TERRAINS, MillirobotSim
+from gralb_jax.robot.transport import open_transport
 
 
 def run_episode(sim: MillirobotSim, policy, ticks: int):
@@ -63,48 +64,29 @@ def collect_sim(out: str, minutes: float, terrains=TRAIN_TERRAINS, episode_s: fl
     return {"episodes": index, "seconds": time.perf_counter() - t0}
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.collect", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="data/millirobot")
-    p.add_argument("--minutes", type=float, default=30.0, help="per terrain (simulated) or in total (--robot)")
-    p.add_argument("--episode-s", type=float, default=60.0)
-    p.add_argument("--terrains", default=",".join(TRAIN_TERRAINS), help="simulated terrains to collect on")
-    p.add_argument("--robot", default=None, help="udp://HOST:PORT or serial://PORT of a robot speaking the protocol")
-    p.add_argument("--condition", default="unknown", help="label of the recorded data (with --robot)")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    if args.robot is None:
-        stats = collect_sim(args.out, args.minutes, [t.strip() for t in args.terrains.split(",") if t.strip()],
-                            args.episode_s, args.seed)
-        print(f"wrote {stats['episodes']} episodes to {args.out} in {stats['seconds']:.1f} s")
-        return
-    from gralb_jax.robot.bridge import Bridge, RobotStopped
-    from gralb_jax.robot.transport import open_transport
-
-    link = open_transport(args.robot)
-    policy = RandomSafePolicy(args.seed)
-    index = len(glob.glob(os.path.join(args.out, "episode_*.npz")))
+def collect_robot(url: str, out: str, minutes: float, episode_s: float = 60.0, condition: str = "unknown",
+                  seed: int = 0, log=print) -> int:
+    """About `minutes` of random+safety data from the robot at `url`, through the bridge's 10 Hz loop,
+    one recorded episode per `episode_s` seconds; returns the number of episodes in `out`."""
+    link = open_transport(url)
+    policy = RandomSafePolicy(seed)
+    index = len(glob.glob(os.path.join(out, "episode_*.npz")))
     try:
-        for _ in range(max(1, int(round(args.minutes * 60 / args.episode_s)))):
-            run_dir = os.path.join(args.out, "runs", f"{index:05d}")
-            bridge = Bridge(link, policy, record=run_dir, condition=args.condition)
+        for _ in range(max(1, int(round(minutes * 60 / episode_s)))):
+            run_dir = os.path.join(out, "runs", f"{index:05d}")
+            bridge = Bridge(link, policy, record=run_dir, condition=condition)
             try:
-                bridge.run(duration_s=args.episode_s)
+                bridge.run(duration_s=episode_s)
             finally:
                 ep = os.path.join(run_dir, "episode_00000.npz")
                 if os.path.exists(ep):
                     with np.load(ep) as z:
-                        mr.write_episode(args.out, index, z["states"], z["setpoints"], args.condition,
+                        mr.write_episode(out, index, z["states"], z["setpoints"], condition,
                                          {"policy": "random+safety", "record": run_dir})
                     index += 1
     except RobotStopped:
-        print(f"collection ended early; {index} episodes in {args.out}")
+        log(f"collection ended early; {index} episodes in {out}")
         raise
     finally:
         link.close()
-
-
-if __name__ == "__main__":
-    from gralb_jax.runtime import run_cli
-
-    run_cli(main)
+    return index

@@ -17,79 +17,41 @@ import jax.numpy as jnp
 import numpy as np
 
 from gralb_jax import planners
-from gralb_jax.online import planner_rollout_fn
-from gralb_jax.robot import millirobot as mr
+from gralb_jax.envs import millirobot as mr
+from gralb_jax.online import make_control_step
+from gralb_jax.robot import paths
 from gralb_jax.transitions import Transitions
-from gralb_jax.update_rules import adapt_or_keep
-
-
-def make_control_step(learner, planner_cfg: planners.PlannerConfig):
-    """step(params, norm, window, obs, path, mean, key) -> (action [A], next warm-start mean [H, A]).
-
-    window: the last M transitions (Transitions [M, ...], masked where fewer exist) the model adapts
-    on; path [LOCAL_POINTS, 2]: the part of the desired x-y path ahead, which the reward follows.
-    """
-
-    def step(params, norm, window, obs, path, mean, key):
-        adapted = adapt_or_keep(learner, params, norm, window)
-
-        def step_fn(c, o, a):
-            return learner.predict(adapted.theta, norm, c, o, a)
-
-        def reward(o, a, n):
-            return mr.path_reward(path, o, a, n)
-
-        fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, reward)
-        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward, obs, adapted.carry, mean, rollout_fn=fused)
-        return action, mean
-
-    return step
 
 
 class ModelPolicy:
-    """GrBAL / MB / MB+DE control of the robot along a desired path, from a training checkpoint.
+    """GrBAL / MB / MB+DE control of the robot along a desired path: Algorithm 2's control step
+    (`online.make_control_step`) with the path-following reward, on the last M transitions.
 
     The control step is lowered and compiled when the policy is built, so the first tick is as fast
-    as the others. `algo='mbde'` evaluates an MB checkpoint with dynamic evaluation.
+    as the others. `experiment.load_policy` builds one from a checkpoint.
     """
 
-    def __init__(self, cfg, learner, params, norm, trajectory: str = "straight", seed: int = 0, planner_cfg=None):
-        from gralb_jax.meta_train import planner_config
-
-        self.cfg, self.learner, self.params, self.norm = cfg, learner, params, norm
+    def __init__(self, learner, params, norm, planner_cfg: planners.PlannerConfig, M: int,
+                 trajectory: str = "straight", seed: int = 0):
+        self.learner, self.params, self.norm, self.planner_cfg = learner, params, norm, planner_cfg
         self.trajectory = trajectory
-        self.M = max(cfg.M, 1)
-        self.planner_cfg = planner_cfg or planner_config(cfg, test=True)
+        self.M = max(M, 1)
         self.key = jax.random.PRNGKey(seed)
-        step = make_control_step(learner, self.planner_cfg)
+        control_step = make_control_step(learner, planner_cfg)
+
+        def step(params, norm, window, obs, path, mean, key):
+            return control_step(key, params, norm, window, obs, mean, lambda o, a, n: paths.path_reward(path, o, a, n))
+
         window = self._window()
-        mean = planners.init_plan(self.planner_cfg, mr.ACTION_SIZE)
-        path = jnp.zeros((mr.LOCAL_POINTS, 2), jnp.float32)
+        mean = planners.init_plan(planner_cfg, mr.ACTION_SIZE)
+        path = jnp.zeros((paths.LOCAL_POINTS, 2), jnp.float32)
         t0 = time.perf_counter()
         # The warm-start mean is donated: its output reuses the input's buffer, so the addresses a GPU
-        # command buffer was recorded with stay valid from tick to tick (benchmarks/NOTES.md, session 16).
+        # command buffer was recorded with stay valid from tick to tick.
         self._step = jax.jit(step, donate_argnums=(5,)).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path,
                                                               mean, self.key).compile()
         self.compile_s = time.perf_counter() - t0
         self.reset(np.zeros(mr.OBS_SIZE, np.float32))
-
-    @classmethod
-    def from_checkpoint(cls, checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0,
-                        **overrides):
-        from gralb_jax.eval import load
-        from gralb_jax.update_rules import make_learner
-
-        cfg, _, learner, state = load(checkpoint)
-        if overrides:
-            cfg = cfg.replace(**overrides)
-        if algo and algo != cfg.algo:
-            from gralb_jax.errors import GralbError
-
-            if {algo, cfg.algo} != {"mb", "mbde"}:
-                raise GralbError(f"cannot run a {cfg.algo} checkpoint as {algo} (only mb <-> mbde)")
-            cfg = cfg.replace(algo=algo)
-        learner = make_learner(cfg, mr.OBS_SIZE, mr.ACTION_SIZE)
-        return cls(cfg, learner, state.params, state.norm, trajectory, seed)
 
     def _window(self) -> Transitions:
         return Transitions(jnp.zeros((self.M, mr.OBS_SIZE)), jnp.zeros((self.M, mr.ACTION_SIZE)),
@@ -98,7 +60,7 @@ class ModelPolicy:
     def reset(self, obs):
         """Start a run: empty history, the desired path placed at the robot's current pose."""
         x, y, yaw = mr.pose(obs)
-        self.path = mr.path_in_world(self.trajectory, float(x), float(y), float(yaw))
+        self.path = paths.path_in_world(self.trajectory, float(x), float(y), float(yaw))
         self.hist = {k: np.zeros((self.M, n), np.float32) for k, n in
                      (("obs", mr.OBS_SIZE), ("act", mr.ACTION_SIZE), ("next_obs", mr.OBS_SIZE))}
         self.count = 0
@@ -111,8 +73,8 @@ class ModelPolicy:
         mask[self.M - n :] = 1.0
         window = Transitions(self.hist["obs"], self.hist["act"], self.hist["next_obs"], mask)
         self.key, k = jax.random.split(self.key)
-        self.index, _ = mr.track(self.path, self.index, mr.pose(obs)[:2])
-        local = mr.local_path(self.path, self.index)
+        self.index, _ = paths.track(self.path, self.index, mr.pose(obs)[:2])
+        local = paths.local_path(self.path, self.index)
         action, self.mean = self._step(self.params, self.norm, window, jnp.asarray(obs, jnp.float32),
                                        jnp.asarray(local), self.mean, k)
         return np.asarray(action)
@@ -156,4 +118,4 @@ class RandomSafePolicy:
         pass
 
 
-__all__ = ["ModelPolicy", "RandomSafePolicy", "make_control_step"]
+__all__ = ["ModelPolicy", "RandomSafePolicy"]

@@ -2,7 +2,7 @@
 terrains) and Figs. 5-6 (GrBAL vs MB vs MB+DE under a missing leg, a slope, a pose-estimation error
 and a pulled payload), with x-y plots.
 
-    python -m gralb_jax.robot.evaluate --grbal runs/millirobot_grbal --mb runs/millirobot_mb --out results/millirobot
+    python -m gralb_jax.robot evaluate --grbal runs/millirobot_grbal --mb runs/millirobot_mb --out results/millirobot
 
 Each episode starts the robot at the origin with a random heading, places the desired path at its
 measured pose, and runs the policy (adapt on the last M transitions, random-shooting plan) at
@@ -13,17 +13,11 @@ Writes results.json, results.md, table1_xy.png, fig5_costs.png and fig6_xy.png.
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import time
-
 import numpy as np
 
-from gralb_jax.robot import millirobot as mr
+from gralb_jax.robot import paths
 from gralb_jax.robot.collect import run_episode
-from gralb_jax.robot.controller import ModelPolicy
-from gralb_jax.robot.sim import TRAIN_TERRAINS, MillirobotSim
+from gralb_jax.robot.sim import MillirobotSim
 
 TEST_CONDITIONS = ("missing_leg", "slope", "pose_error", "payload")
 
@@ -32,9 +26,9 @@ def follow(policy, condition: str, trajectory: str, seed: int):
     sim = MillirobotSim(condition, seed=seed)
     sim.reset(yaw=float(np.random.default_rng(seed).uniform(-np.pi, np.pi)))
     policy.trajectory = trajectory
-    states, setpoints, _ = run_episode(sim, policy, mr.PATHS[trajectory][2])
+    states, setpoints, _ = run_episode(sim, policy, paths.PATHS[trajectory][2])
     xy = states[:, :2]
-    return {**mr.path_cost(policy.path, xy), "xy": np.round(xy, 4).tolist(), "path": np.round(policy.path[::4], 4).tolist()}
+    return {**paths.path_cost(policy.path, xy), "xy": np.round(xy, 4).tolist(), "path": np.round(policy.path[::4], 4).tolist()}
 
 
 def evaluate(policies: dict, conditions, trajectories, episodes: int, seed: int = 0, log=print) -> dict:
@@ -112,46 +106,3 @@ def plot_costs(results: dict, path: str):
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
-
-
-def main(argv=None):
-    from gralb_jax import runtime
-
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.evaluate", description=__doc__.splitlines()[0])
-    p.add_argument("--grbal", required=True, help="GrBAL training workdir")
-    p.add_argument("--mb", required=True, help="MB training workdir (also run as MB+DE)")
-    p.add_argument("--out", default="results/millirobot")
-    p.add_argument("--episodes", type=int, default=2, help="seeds per (condition, trajectory, algo)")
-    p.add_argument("--trajectories", default=",".join(mr.PATHS))
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    runtime.setup()
-    trajs = [t.strip() for t in args.trajectories.split(",") if t.strip()]
-    for t in trajs:
-        mr.path_in_world(t, 0, 0, 0)  # clear error for an unknown name
-    os.makedirs(args.out, exist_ok=True)
-    t0 = time.perf_counter()
-    pol = {"grbal": ModelPolicy.from_checkpoint(args.grbal, seed=args.seed),
-           "mb": ModelPolicy.from_checkpoint(args.mb, seed=args.seed)}
-    table1 = evaluate(pol, TRAIN_TERRAINS, trajs, args.episodes, args.seed)
-    pol["mbde"] = ModelPolicy.from_checkpoint(args.mb, algo="mbde", seed=args.seed)
-    fig5 = evaluate(pol, TEST_CONDITIONS, trajs, args.episodes, args.seed)
-    md = "\n\n".join([markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
-                      markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
-    with open(os.path.join(args.out, "results.md"), "w") as f:
-        f.write(md + "\n")
-    with open(os.path.join(args.out, "results.json"), "w") as f:
-        json.dump({"table1": table1, "fig5": fig5, "episodes": args.episodes, "checkpoints":
-                   {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0}, f)
-    plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
-    plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
-    plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
-    print(md)
-    print(f"wrote {args.out}/results.md, results.json, table1_xy.png, fig5_costs.png, fig6_xy.png "
-          f"in {time.perf_counter() - t0:.0f} s")
-
-
-if __name__ == "__main__":
-    from gralb_jax.runtime import run_cli
-
-    run_cli(main)

@@ -27,6 +27,8 @@ import zlib
 
 import numpy as np
 
+from gralb_jax.envs.millirobot import STATE_FIELDS
+
 VERSION = 1
 MAGIC = b"GJ"
 STATE, SETPOINT, STOP = 1, 2, 3
@@ -35,17 +37,6 @@ PAYLOAD_LEN = {STATE: 24, SETPOINT: 2, STOP: 0}
 _HEADER = struct.Struct("<2sBBId")
 _CRC = struct.Struct("<I")
 
-# The robot's 24-dimensional state (paper, Appendix C), in this order.
-STATE_FIELDS = (
-    "x", "y", "z",  # centre-of-mass position, m (motion capture)
-    "vx", "vy", "vz",  # centre-of-mass velocity, m/s
-    "cos_roll", "sin_roll", "cos_pitch", "sin_pitch", "cos_yaw", "sin_yaw",  # pose
-    "wx", "wy", "wz",  # angular velocity, rad/s
-    "bemf_left", "bemf_right",  # motor back-EMF, V
-    "cos_leg_left", "sin_leg_left", "cos_leg_right", "sin_leg_right",  # leg motor encoder angles
-    "leg_vel_left", "leg_vel_right",  # leg motor velocities, rad/s
-    "battery",  # battery voltage, V
-)
 assert len(STATE_FIELDS) == PAYLOAD_LEN[STATE]
 
 

@@ -1,6 +1,6 @@
 """Simulated six-legged millirobot (MuJoCo C engine) that speaks the bridge protocol.
 
-    python -m gralb_jax.robot.sim --port 9000 --condition carpet [--speed 1] [--seed 0]
+    python -m gralb_jax.robot sim --port 9000 --condition carpet [--speed 1] [--seed 0]
 
 The robot: a 10 x 4 cm, 40 g body with three legs per side. Each leg is a two-spoke wheel-leg on a
 hinge; one DC motor per side drives that side's three legs, coupled by joint equality constraints,
@@ -17,18 +17,19 @@ compliance); and, on carpet, a 10 degree slope, a missing right-middle leg, a po
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import mujoco
 import numpy as np
 
+from gralb_jax.envs.millirobot import SETPOINT_LIMITS
 from gralb_jax.errors import GralbError, did_you_mean
+from gralb_jax.robot import protocol as P
+from gralb_jax.robot.transport import open_transport
 
 DT = 0.001  # physics and PID rate
 LEG_RADIUS = 0.022
-SETPOINT_LIMITS = (0.0, 20.0)  # rad/s of the legs, per side
 WATCHDOG_S = 0.5
 
 
@@ -121,7 +122,7 @@ class MillirobotSim:
     K_E = 0.15  # V per rad/s of the leg (after the gearbox)
     K_T = 0.15  # N m per A at the leg
     R = 12.0  # ohm
-    KP, KI, KD = 0.8, 6.0, 0.0
+    KP, KI = 0.8, 6.0  # a PI loop: the motor model needs no derivative term
 
     def __init__(self, condition: str = "carpet", seed: int = 0):
         if condition not in CONDITIONS:
@@ -229,9 +230,6 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
 
     Runs for `duration` seconds (None: until interrupted) or until `stop` (a threading.Event) is set.
     """
-    from gralb_jax.robot import protocol as P
-    from gralb_jax.robot.transport import open_transport
-
     link = open_transport(url, listen=True)
     incoming = P.Filter(P.SETPOINT, max_age=1.0)
     seq, period = 0, 1.0 / state_hz
@@ -263,26 +261,3 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
             time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
         link.close()
-
-
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot.sim", description=__doc__.splitlines()[0])
-    p.add_argument("--port", type=int, default=9000)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--condition", default="carpet", help=f"one of {list(CONDITIONS)}")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall-clock second")
-    p.add_argument("--state-hz", type=float, default=50.0)
-    p.add_argument("--duration", type=float, default=None, help="exit after this many wall-clock seconds")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    sim = MillirobotSim(args.condition, args.seed)
-    try:
-        serve(sim, f"udp://{args.host}:{args.port}", args.state_hz, args.speed, args.duration)
-    except KeyboardInterrupt:
-        pass
-
-
-if __name__ == "__main__":
-    from gralb_jax.runtime import run_cli
-
-    run_cli(main)

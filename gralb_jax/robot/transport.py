@@ -41,9 +41,8 @@ class UDPTransport:
         # not late; one the network delayed is.
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            self._kernel_stamps = True
         except OSError:  # not Linux: receive time is when we read the frame
-            self._kernel_stamps = False
+            pass
         self.peer = peer
         self.learn_peer = peer is None
 

@@ -2,7 +2,7 @@
 
 The scan rollout (`planners.rollout_returns`) runs one GPU kernel per layer and horizon step: at the
 paper's test settings about 95 graph nodes a control step, whose launch (0.25 ms on an H100) costs as
-much as the kernels at batch 1 (benchmarks/NOTES.md, sessions 15-16). Each candidate's rollout is
+much as the kernels at batch 1 (benchmarks/README.md). Each candidate's rollout is
 independent of the others, so one program per block of candidates can run all H steps of the model in
 registers and on-chip memory, leaving a handful of nodes per control step.
 

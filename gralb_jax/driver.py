@@ -1,0 +1,135 @@
+"""The training driver of Algorithm 1 (MB, MB+DE, GrBAL, ReBAL): a Python loop around one compiled
+iteration, with an orbax checkpoint after every iteration, `resume`, a progress bar, and metrics as
+JSON lines and TensorBoard events. `python -m gralb_jax.train` is its command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
+from gralb_jax import checkpoint as ckpt
+from gralb_jax import experiment
+from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config
+from gralb_jax.errors import GralbError
+
+
+def _host(metrics) -> dict:
+    return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
+
+
+def _compile(fn, state, options: dict):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, donate_argnums=0).lower(state).compile(compiler_options=options)
+    return compiled, time.perf_counter() - t0
+
+
+def _restore_extended(workdir, step, saved: Config, state):
+    """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
+    started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
+    target = state
+    old_cap = experiment.trainer_config(saved).capacity
+    grow = saved.env not in OFFLINE_ENVS and old_cap != state.data.capacity
+    if grow:
+        def saved_shape(x):
+            return jax.ShapeDtypeStruct((old_cap, *x.shape[1:]), x.dtype, sharding=x.sharding)
+
+        d = state.data
+        target = state.replace(data=d.replace(obs=saved_shape(d.obs), act=saved_shape(d.act),
+                                              next_obs=saved_shape(d.next_obs)))
+    start, restored, _ = ckpt.restore(workdir, target, step)
+    if grow:
+        new, got = state.data, restored.data
+        n = got.capacity
+        data = new.replace(obs=new.obs.at[:n].set(got.obs), act=new.act.at[:n].set(got.act),
+                           next_obs=new.next_obs.at[:n].set(got.next_obs), num_paths=got.num_paths)
+        restored = restored.replace(data=data)
+    return start, restored
+
+
+def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
+          time_budget_s: float | None = None, collect_sim: bool = False):
+    """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
+
+    stop_after: end after this many iterations of this call (as if killed after a checkpoint).
+    time_budget_s: start no iteration that would end past this many seconds of the loop (a shortened
+      run; every finished iteration is checkpointed and `resume` continues it).
+    log_fn(row): called with each iteration's metrics row.
+    """
+    exp = experiment.build(cfg, collect_sim_data=collect_sim)
+    trainer = exp.trainer
+    os.makedirs(workdir, exist_ok=True)
+    mngr = ckpt.manager(workdir)
+    state = trainer.init(jax.random.PRNGKey(cfg.seed))
+    start = 0
+    if resume:
+        step, _, saved = experiment.saved_config(workdir)
+        keep = dict(num_iterations=cfg.num_iterations, **{f: getattr(cfg, f) for f in RESUME_FIELDS})
+        if saved.replace(**keep) != cfg:
+            diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
+            raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
+        if cfg.num_iterations < step:
+            raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
+                             f"already run {step} iterations")
+        start, state = _restore_extended(workdir, step, saved, state)
+    elif mngr.all_steps():
+        raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
+
+    options = experiment.compiler_options(cfg)
+    split = cfg.split_timing and not exp.env.offline  # offline envs have no collection to time apart
+    if split:
+        collect, c1 = _compile(trainer.collect, state, options)
+        abstract = jax.eval_shape(trainer.collect, state)[0]
+        meta_train, c2 = _compile(trainer.meta_train, abstract, options)
+        compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
+    else:
+        iteration, c = _compile(trainer.iteration, state, options)
+        compile_s = {"compile_s": c}
+
+    history = []
+    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    end = cfg.num_iterations if stop_after is None else min(cfg.num_iterations, start + stop_after)
+    bar = tqdm(range(start, end), initial=start, total=cfg.num_iterations, disable=not progress,
+               desc=f"{cfg.env}/{cfg.algo}")
+    loop_start = time.perf_counter()
+    with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
+        for it in bar:
+            t0 = time.perf_counter()
+            if time_budget_s is not None and history:
+                if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
+                    print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
+                    break
+            if split:
+                state, m1 = collect(state)
+                jax.block_until_ready(state)
+                t1 = time.perf_counter()
+                state, m2 = meta_train(state)
+                metrics = _host({**m1, **m2})
+                t2 = time.perf_counter()
+                timing = {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
+            else:
+                state, metrics = iteration(state)
+                metrics = _host(metrics)
+                timing = {"iteration_s": time.perf_counter() - t0}
+            row = {"iteration": it, **metrics, **timing, **(compile_s if it == start else {})}
+            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra})
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            for k, v in row.items():
+                writer.add_scalar(k, v, it)
+            writer.flush()
+            history.append(row)
+            bar.set_postfix(ret=f"{metrics.get('return', float('nan')):.1f}", pre=f"{metrics['train_loss_pre']:.3f}",
+                            post=f"{metrics['train_loss_post']:.3f}")
+            if log_fn:
+                log_fn(row)
+    writer.close()
+    return state, history, exp
+
+
+__all__ = ["train"]

@@ -1,0 +1,192 @@
+"""The experiment builder: from a `Config` to the objects that run it, and from a checkpoint back to
+them. Every entry point (train, eval, render, the robot, the benchmarks) builds and loads runs here, and
+this is the only module that reads a `Config` into the library's small typed configs.
+
+    exp = build(get_config("ant_crippled", "grbal", "small"))   # env, learner, trainer
+    exp, state = load("runs/ant_crippled_grbal_small_s0")       # and the trained TrainState
+    results = evaluate(exp, state, letters=["h", "j"], episodes=2, key=jax.random.PRNGKey(1))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+
+from gralb_jax import checkpoint as ckpt
+from gralb_jax import envs, evaluation, planners, runtime
+from gralb_jax.configs import Config, apply_overrides
+from gralb_jax.errors import GralbError
+from gralb_jax.meta_train import OfflineTrainer, Trainer, TrainerConfig, TrainState
+from gralb_jax.robot.collect import collect_sim
+from gralb_jax.robot.controller import ModelPolicy
+from gralb_jax.update_rules import Learner, LearnerConfig
+from gralb_jax.update_rules import make_learner as _make_learner
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A run's config and the objects built from it."""
+
+    cfg: Config
+    env: envs.EnvSpec
+    learner: Learner
+    trainer: Trainer
+
+
+# ---- Config -> the library's configs -------------------------------------------------------------
+
+def learner_config(cfg: Config) -> LearnerConfig:
+    return LearnerConfig(algo=cfg.algo, hidden_sizes=tuple(cfg.hidden_sizes), M=cfg.M, K=cfg.K, inner_lr=cfg.inner_lr,
+                         first_order=cfg.first_order, learn_psi=cfg.learn_psi, rnn_hidden=cfg.rnn_hidden,
+                         rnn_cell=cfg.rnn_cell, model_dtype=cfg.model_dtype)
+
+
+def make_learner(cfg: Config, obs_size: int, action_size: int) -> Learner:
+    """The update rule and model of cfg.algo for an env of these sizes."""
+    return _make_learner(learner_config(cfg), obs_size, action_size)
+
+
+def planner_config(cfg: Config, test: bool) -> planners.PlannerConfig:
+    """The test-time (n_A, H of the tables' test columns) or the training planner of cfg."""
+    return planners.PlannerConfig(
+        kind=cfg.planner,
+        num_samples=cfg.test_num_samples if test else cfg.train_num_samples,
+        horizon=cfg.test_horizon if test else cfg.train_horizon,
+        temperature=cfg.mppi_temperature,
+        temperature_scale=cfg.mppi_temperature_scale,
+        noise_std=cfg.mppi_noise_std,
+        num_iterations=cfg.mppi_iterations,
+        unroll=cfg.planner_unroll,
+        rollout=cfg.planner_rollout,
+    )
+
+
+def trainer_config(cfg: Config) -> TrainerConfig:
+    return TrainerConfig(num_iterations=cfg.num_iterations, episode_length=cfg.episode_length, num_envs=cfg.num_envs,
+                         num_tasks=cfg.num_tasks, epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr,
+                         psi_lr=cfg.psi_lr, max_grad_norm=cfg.max_grad_norm, M=cfg.M, K=cfg.K,
+                         train_chunk=cfg.train_chunk, planner=planner_config(cfg, test=False))
+
+
+def compiler_options(cfg: Config) -> dict:
+    """XLA compile options of cfg's training and evaluation programs."""
+    return runtime.compiler_options(cfg.cuda_graph_loops)
+
+
+def eval_episode_length(cfg: Config) -> int:
+    return cfg.eval_episode_length or cfg.episode_length
+
+
+# ---- building and loading ------------------------------------------------------------------------
+
+def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, arrays=None,
+                 num_paths: int | None = None) -> Trainer:
+    """Algorithm 1 for cfg: on-policy collection in the env, or (offline envs) meta-training on `arrays`
+    (obs, act, next_obs) [N, T, ...], or on `num_paths` paths' worth of structure (restoring)."""
+    if cfg.model_dtype == "float16":
+        # float16's exponent range is narrow and meta-training has no loss scaling: small gradients
+        # would flush to zero. bf16 keeps float32's range.
+        raise GralbError("model_dtype=float16 is for evaluation and planning, not training (no loss scaling): "
+                         "train in float32 or bfloat16, then evaluate with "
+                         "`python -m gralb_jax.eval --checkpoint DIR model_dtype=float16`")
+    tcfg = trainer_config(cfg)
+    if env.offline:
+        return OfflineTrainer(env, learner, tcfg, arrays=arrays, num_paths=num_paths, mesh=mesh)
+    return Trainer(env, learner, tcfg, mesh=mesh)
+
+
+def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = False, mesh=None) -> Experiment:
+    """The experiment of cfg. Offline envs (the millirobot) read cfg.dataset, or take only its size
+    `num_paths` (to restore a checkpoint); collect_sim_data first fills an empty dataset folder from the
+    simulated robot."""
+    env = envs.make(cfg.env)
+    learner = make_learner(cfg, env.observation_size, env.action_size)
+    if not env.offline:
+        return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh))
+    if num_paths is not None:
+        return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh, num_paths=num_paths))
+    if not cfg.dataset:
+        raise GralbError(f"{cfg.env} trains from data: set dataset=FOLDER")
+    if collect_sim_data and not os.path.exists(os.path.join(cfg.dataset, "schema.json")):
+        print(f"no dataset in {cfg.dataset}: collecting {cfg.dataset_minutes:g} min per terrain from the simulated robot")
+        collect_sim(cfg.dataset, cfg.dataset_minutes)
+    obs, act, nxt, info = env.read_dataset(cfg.dataset, cfg.episode_length)
+    print(f"dataset {cfg.dataset}: {info['minutes']:.1f} min, {info['chunks']} chunks of {cfg.episode_length}, "
+          f"{info['per_condition']}")
+    return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh, arrays=(obs, act, nxt)))
+
+
+def workdir_of(checkpoint: str) -> tuple[str, int | None]:
+    """(training workdir, step or None for the latest) of a workdir, its checkpoints/ or checkpoints/N."""
+    path = os.path.abspath(checkpoint)
+    step = None
+    if os.path.basename(path).isdigit() and os.path.basename(os.path.dirname(path)) == "checkpoints":
+        step, path = int(os.path.basename(path)), os.path.dirname(os.path.dirname(path))
+    elif os.path.basename(path) == "checkpoints":
+        path = os.path.dirname(path)
+    return path, step
+
+
+def saved_config(workdir: str, step: int | None = None) -> tuple[int, dict, Config]:
+    """(step, metadata, Config) of a workdir's latest (or given) checkpoint."""
+    step, meta = ckpt.read_meta(workdir, step)
+    try:
+        cfg = Config.from_dict(meta["config"])
+    except (TypeError, GralbError) as e:
+        raise GralbError(f"corrupt checkpoint {workdir}: bad config ({e})") from None
+    return step, meta, cfg
+
+
+def load(checkpoint: str) -> tuple[Experiment, TrainState]:
+    """The experiment and TrainState saved in a workdir, its checkpoints/ folder or a step folder."""
+    if not os.path.exists(os.path.abspath(checkpoint)):
+        raise GralbError(f"checkpoint {checkpoint!r} does not exist")
+    workdir, step = workdir_of(checkpoint)
+    _, meta, cfg = saved_config(workdir, step)
+    exp = build(cfg, num_paths=meta.get("dataset_paths"))
+    abstract = jax.eval_shape(exp.trainer.init, jax.random.PRNGKey(0))
+    _, state, _ = ckpt.restore(workdir, abstract, step)
+    return exp, state
+
+
+def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | None = None) -> Experiment:
+    """The experiment with test-time changes: `algo` switches MB <-> MB+DE (they share training),
+    `overrides` set test-time fields (configs.EVAL_FIELDS); the learner is rebuilt where they change it."""
+    cfg = apply_overrides(exp.cfg, overrides or {})
+    if algo and algo != cfg.algo:
+        if {algo, cfg.algo} != {"mb", "mbde"}:
+            raise GralbError(f"cannot evaluate a {cfg.algo} checkpoint as {algo} (only mb <-> mbde)")
+        cfg = cfg.replace(algo=algo)
+    learner = exp.learner if learner_config(cfg) == learner_config(exp.cfg) else \
+        make_learner(cfg, exp.env.observation_size, exp.env.action_size)
+    return dataclasses.replace(exp, cfg=cfg, learner=learner)
+
+
+def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: int, key,
+             episode_length: int | None = None) -> dict:
+    """Algorithm 2 with cfg's test-time planner on test tasks `letters` ({letter: stats})."""
+    if not isinstance(exp.env, envs.Env):
+        raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
+    cfg = exp.cfg
+    return evaluation.evaluate(exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, state.params,
+                               state.norm, letters, episodes, key, episode_length or eval_episode_length(cfg),
+                               compiler_options(cfg))
+
+
+def table_title(cfg: Config) -> str:
+    return f"evaluation: env={cfg.env} algo={cfg.algo} preset={cfg.preset}"
+
+
+def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0) -> ModelPolicy:
+    """The robot controller of a millirobot checkpoint (GrBAL, MB, or MB as MB+DE with algo='mbde')."""
+    exp, state = load(checkpoint)
+    exp = for_test_time(exp, algo)
+    return ModelPolicy(exp.learner, state.params, state.norm, planner_config(exp.cfg, test=True), exp.cfg.M,
+                       trajectory, seed)
+
+
+__all__ = ["Experiment", "build", "compiler_options", "evaluate", "for_test_time", "learner_config", "load",
+           "load_policy", "make_learner", "make_trainer", "planner_config", "saved_config", "trainer_config",
+           "workdir_of"]

@@ -1,0 +1,160 @@
+"""The robot path's command line: `python -m gralb_jax.robot COMMAND [options]`.
+
+    sim       serve the simulated millirobot on a UDP port (it speaks the bridge protocol)
+    collect   random+safety data from the simulated robot, or from a real one (--robot)
+    bridge    drive a robot at 10 Hz with a trained checkpoint (or the random+safety policy)
+    evaluate  Table 1 and Figs. 5-6 on the simulated robot: GrBAL vs MB vs MB+DE
+
+`python -m gralb_jax.robot COMMAND --help` lists each command's options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+from gralb_jax import experiment, runtime
+from gralb_jax.envs import millirobot as mr
+from gralb_jax.errors import GralbError
+from gralb_jax.robot import bridge as bridge_lib
+from gralb_jax.robot import collect as collect_lib
+from gralb_jax.robot import evaluate as eval_lib
+from gralb_jax.robot import paths, sim
+from gralb_jax.robot.controller import RandomSafePolicy
+from gralb_jax.robot.transport import open_transport
+
+
+def _doc(module) -> str:
+    return module.__doc__.strip().splitlines()[0]
+
+
+def _sim_parser(sub):
+    p = sub.add_parser("sim", help=_doc(sim), description=_doc(sim))
+    p.add_argument("--port", type=int, default=9000)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--condition", default="carpet", help=f"one of {list(sim.CONDITIONS)}")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall-clock second")
+    p.add_argument("--state-hz", type=float, default=50.0)
+    p.add_argument("--duration", type=float, default=None, help="exit after this many wall-clock seconds")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run_sim(args):
+    robot = sim.MillirobotSim(args.condition, args.seed)
+    try:
+        sim.serve(robot, f"udp://{args.host}:{args.port}", args.state_hz, args.speed, args.duration)
+    except KeyboardInterrupt:
+        pass
+
+
+def _collect_parser(sub):
+    p = sub.add_parser("collect", help=_doc(collect_lib), description=_doc(collect_lib))
+    p.add_argument("--out", default="data/millirobot")
+    p.add_argument("--minutes", type=float, default=30.0, help="per terrain (simulated) or in total (--robot)")
+    p.add_argument("--episode-s", type=float, default=60.0)
+    p.add_argument("--terrains", default=",".join(sim.TRAIN_TERRAINS), help="simulated terrains to collect on")
+    p.add_argument("--robot", default=None, help="udp://HOST:PORT or serial://PORT of a robot speaking the protocol")
+    p.add_argument("--condition", default="unknown", help="label of the recorded data (with --robot)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run_collect(args):
+    if args.robot is None:
+        terrains = [t.strip() for t in args.terrains.split(",") if t.strip()]
+        stats = collect_lib.collect_sim(args.out, args.minutes, terrains, args.episode_s, args.seed)
+        print(f"wrote {stats['episodes']} episodes to {args.out} in {stats['seconds']:.1f} s")
+        return
+    collect_lib.collect_robot(args.robot, args.out, args.minutes, args.episode_s, args.condition, args.seed)
+
+
+def _bridge_parser(sub):
+    p = sub.add_parser("bridge", help=_doc(bridge_lib), description=_doc(bridge_lib))
+    p.add_argument("--robot", required=True, help="udp://HOST:PORT or serial://PORT[?baud=N]")
+    p.add_argument("--checkpoint", default=None, help="training workdir; without it, the random+safety policy runs")
+    p.add_argument("--algo", default=None, help="run an MB checkpoint as mbde (dynamic evaluation)")
+    p.add_argument("--trajectory", default="straight", help=f"one of {list(paths.PATHS)}")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: the trajectory's length)")
+    p.add_argument("--record", default=None, help="folder for the run's record")
+    p.add_argument("--condition", default="unknown", help="label stored with the recorded episode")
+    p.add_argument("--state-timeout", type=float, default=bridge_lib.BridgeConfig.state_timeout)
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run_bridge(args):
+    bridge_lib.stop_on_signals()
+    if args.checkpoint:
+        policy = experiment.load_policy(args.checkpoint, args.trajectory, args.algo, args.seed)
+        print(f"compiled the control step in {policy.compile_s:.1f} s")
+    else:
+        policy = RandomSafePolicy(args.seed)
+    duration = args.duration or paths.PATHS.get(args.trajectory, (None, None, 100))[2] * mr.CONTROL_DT
+    link = open_transport(args.robot)
+    cfg = bridge_lib.BridgeConfig(state_timeout=args.state_timeout)
+    bridge = bridge_lib.Bridge(link, policy, cfg, args.record, args.condition)
+    try:
+        summary = bridge.run(duration_s=duration)
+    finally:
+        link.close()
+    if summary["reason"].startswith("interrupted"):
+        raise SystemExit(130)
+
+
+def _evaluate_parser(sub):
+    p = sub.add_parser("evaluate", help=_doc(eval_lib), description=_doc(eval_lib))
+    p.add_argument("--grbal", required=True, help="GrBAL training workdir")
+    p.add_argument("--mb", required=True, help="MB training workdir (also run as MB+DE)")
+    p.add_argument("--out", default="results/millirobot")
+    p.add_argument("--episodes", type=int, default=2, help="seeds per (condition, trajectory, algo)")
+    p.add_argument("--trajectories", default=",".join(paths.PATHS))
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run_evaluate(args):
+    trajs = [t.strip() for t in args.trajectories.split(",") if t.strip()]
+    for t in trajs:
+        paths.path_in_world(t, 0, 0, 0)  # clear error for an unknown name
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    pol = {"grbal": experiment.load_policy(args.grbal, seed=args.seed),
+           "mb": experiment.load_policy(args.mb, seed=args.seed)}
+    table1 = eval_lib.evaluate(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
+    pol["mbde"] = experiment.load_policy(args.mb, algo="mbde", seed=args.seed)
+    fig5 = eval_lib.evaluate(pol, eval_lib.TEST_CONDITIONS, trajs, args.episodes, args.seed)
+    md = "\n\n".join([eval_lib.markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
+                      eval_lib.markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
+    with open(os.path.join(args.out, "results.md"), "w") as f:
+        f.write(md + "\n")
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump({"table1": table1, "fig5": fig5, "episodes": args.episodes, "checkpoints":
+                   {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0}, f)
+    eval_lib.plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
+    eval_lib.plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
+    eval_lib.plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
+    print(md)
+    print(f"wrote {args.out}/results.md, results.json, table1_xy.png, fig5_costs.png, fig6_xy.png "
+          f"in {time.perf_counter() - t0:.0f} s")
+
+
+# command -> (parser, run, whether it runs JAX programs and so needs the process set-up)
+COMMANDS = {"sim": (_sim_parser, run_sim, False), "collect": (_collect_parser, run_collect, False),
+            "bridge": (_bridge_parser, run_bridge, True), "evaluate": (_evaluate_parser, run_evaluate, True)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot", description=__doc__.strip().splitlines()[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", help=" | ".join(COMMANDS))
+    for make_parser, _, _ in COMMANDS.values():
+        make_parser(sub)
+    args = p.parse_args(argv)
+    if args.command is None:
+        raise GralbError(f"name a command: python -m gralb_jax.robot {{{','.join(COMMANDS)}}} [options]")
+    _, run, uses_jax = COMMANDS[args.command]
+    if uses_jax:
+        runtime.setup()
+    run(args)
+
+
+if __name__ == "__main__":
+    runtime.run_cli(main)
