@@ -17,7 +17,10 @@ import argparse
 import json
 
 from benchmarks.run import planner_program, timed, write_json
+from gralb_jax import envs, planners, runtime
 from gralb_jax.configs import MODEL_DTYPES
+from gralb_jax.models.normalizer import Normalizer
+from gralb_jax.update_rules import make_grbal
 
 DEFAULT_CONFIGS = "32x64x4x1,32x64x4x2,64x64x8x2,16x64x4x1,32x128x4x2,64x128x8x3,32x64x8x1"
 
@@ -38,9 +41,6 @@ def return_agreement(env_name, samples, horizon, hidden, dtype, options):
     import jax
     import jax.numpy as jnp
 
-    from gralb_jax import envs, planners
-    from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.update_rules import make_grbal
 
     env = envs.make(env_name)
     O, A = env.observation_size, env.action_size
@@ -73,7 +73,6 @@ def main(argv=None):
 
     import jax
 
-    from gralb_jax import runtime
 
     runtime.setup()
     result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "env": args.env,

@@ -24,9 +24,12 @@ import time
 
 import numpy as np
 
-from benchmarks.run import write_json
+from benchmarks.run import timed, write_json
+from gralb_jax import envs, planners, runtime
 from gralb_jax.configs import MODEL_DTYPES
+from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.runtime import LOOP_COMMAND_BUFFER
+from gralb_jax.update_rules import make_grbal
 
 # Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
 FLAG_SETS = {
@@ -56,10 +59,6 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
     import jax
     import jax.numpy as jnp
 
-    from benchmarks.run import timed
-    from gralb_jax import envs, planners
-    from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.update_rules import make_grbal
 
     env = envs.make(env_name)
     O, A = env.observation_size, env.action_size
@@ -151,7 +150,6 @@ def main(argv=None):
         p.error(f"unknown --flag-sets {unknown or '(none given)'}; choose from {', '.join(FLAG_SETS)}")
     hidden = tuple(int(h) for h in args.hidden.split(","))
     if not args.sweep:
-        from gralb_jax import runtime
 
         runtime.setup()
         row = measure(args.env, args.samples, args.horizon, args.batch, args.dtype, args.unroll, args.scan_steps, hidden,

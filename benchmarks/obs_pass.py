@@ -30,9 +30,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from benchmarks.run import BRAX_NAMES, _with_solver_of, brax_rollout_of, rollout_of, write_json
+from gralb_jax import envs
+from gralb_jax.envs.ant import AntEnv
+from gralb_jax.envs.base import mjx  # MJX, imported without its prints about the optional Warp backends
 
 
 def subtree_matrix(m: mujoco.MjModel) -> np.ndarray:
@@ -64,8 +66,6 @@ def subtree_pass(mj_model: mujoco.MjModel):
 
 
 def _unfused_ant():
-    from gralb_jax.envs.ant import AntEnv
-
     class UnfusedAnt(AntEnv):
         def _build_mj_model(self, crippled_leg=None, fusestatic=False):
             return super()._build_mj_model(crippled_leg, fusestatic=False)
@@ -84,7 +84,6 @@ def main(argv=None):
 
     from brax import envs as brax_envs
 
-    from gralb_jax import envs
 
     benv = brax_envs.get_environment(BRAX_NAMES[args.env], backend="mjx")
     n_frames = getattr(benv, "_n_frames", 1)

@@ -18,12 +18,12 @@ import time
 import jax
 
 from benchmarks.run import write_json
+from gralb_jax import envs, planners, runtime
 
 
 def oracle_return(env_name: str, kind: str, scale: str, temperature: float, samples: int, horizon: int,
                   steps: int, seed: int = 0, noise_std: float = 0.5) -> float:
     """Episode return of `steps` control steps planned through the true physics."""
-    from gralb_jax import envs, planners
 
     env = envs.make(env_name)
     task = env.sample_train_task(jax.random.PRNGKey(seed + 3))
@@ -50,8 +50,6 @@ def oracle_return(env_name: str, kind: str, scale: str, temperature: float, samp
 
 
 def main(argv=None):
-    from gralb_jax import runtime
-
     p = argparse.ArgumentParser(prog="python -m benchmarks.oracle_planner")
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--samples", type=int, default=256)

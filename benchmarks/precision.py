@@ -29,6 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.run import write_json
+from gralb_jax import dataset as ds_lib
+from gralb_jax import experiment, runtime
+from gralb_jax.evaluation import resolve_tasks
 
 VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float32"),
             "default": ("default", "float32"), "bf16pass": ("bfloat16", "float32"), "bf16": ("default", "bfloat16"),
@@ -37,9 +40,6 @@ VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float3
 
 def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, seed: int = 0, out_path=None) -> dict:
     """Rows per variant (see the module docstring); written to out_path after each one, if given."""
-    from gralb_jax import dataset as ds_lib
-    from gralb_jax import experiment
-    from gralb_jax.evaluation import resolve_tasks
 
     exp, state = experiment.load(checkpoint)
     cfg, env = exp.cfg, exp.env
@@ -103,8 +103,6 @@ def table(result) -> str:
 
 
 def main(argv=None):
-    from gralb_jax import runtime
-
     p = argparse.ArgumentParser(prog="python -m benchmarks.precision", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--variants", default="highest,tf32,default,bf16pass,bf16,fp16")

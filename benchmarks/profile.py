@@ -29,7 +29,8 @@ import time
 
 import numpy as np
 
-from benchmarks.run import write_json
+from benchmarks.run import planner_program, write_json
+from gralb_jax import runtime
 
 
 def _trace_events(trace_dir):
@@ -146,7 +147,6 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
     steps inside one `lax.scan` (the warm start carried, as Algorithm 2 runs them), one call each."""
     import jax
 
-    from benchmarks.run import planner_program
 
     plan_batch, _, example_args = planner_program(env_name, samples, horizon, hidden, dtype, unroll)
     keys, obs, means = example_args(batch)
@@ -196,7 +196,6 @@ def main(argv=None):
     p.add_argument("--scan-steps", type=int, default=0,
                    help="profile that many control steps inside one lax.scan per call instead of one step")
     args = p.parse_args(argv)
-    from gralb_jax import runtime
 
     runtime.setup()
     hidden = tuple(int(h) for h in args.hidden.split(","))

@@ -23,7 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax import runtime
+from gralb_jax import envs, experiment, planners, runtime
+from gralb_jax.configs import MODEL_DTYPES, get_config, parse_overrides
+from gralb_jax.errors import GralbError
+from gralb_jax.models.dynamics import count_macs
+from gralb_jax.models.normalizer import Normalizer
+from gralb_jax.transitions import Transitions
+from gralb_jax.update_rules import make_grbal
 
 
 def median_run_s(compiled, *args, repeats=5):
@@ -73,9 +79,6 @@ def planner_program(env_name, num_samples, horizon, hidden, dtype="float32", unr
     `dtype`, planning for a batch of envs; unroll 'fused': the rollout is `fused_rollout`'s kernel
     (kernel_options: its block_rows, chunk, num_warps, num_stages). Returns (plan_batch, env, example_args(batch)), where
     plan_batch(keys [B, 2], obs [B, O], means [B, H, A]) -> (actions [B, A], next means [B, H, A])."""
-    from gralb_jax import envs, planners
-    from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.update_rules import make_grbal
 
     env = envs.make(env_name)
     O, A = env.observation_size, env.action_size
@@ -104,7 +107,6 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
                   unroll=1, peers=None):
     """MPPI rows per batch; with `torch_peer`, the PyTorch planner of the same dtype is timed once per
     (env, batch, dtype) and kept in `peers`, so every unroll variant of this process gets its ratio."""
-    from gralb_jax.models.dynamics import count_macs
 
     plan_batch, env, example_args = planner_program(env_name, num_samples, horizon, hidden, dtype, unroll)
     O, A = env.observation_size, env.action_size
@@ -118,7 +120,7 @@ def bench_planner(env_name, num_samples, horizon, batches, hidden, rate, rows, t
                "ms_per_step": 1e3 * s, "gflop_per_step": flops / 1e9, "achieved_tflops": flops / s / 1e12,
                "fraction_of_matmul": flops / s / rate, "compile_s": c}
         if torch_peer:
-            from benchmarks.torch_peer import bench_torch_mppi
+            from benchmarks.torch_peer import bench_torch_mppi  # PyTorch is optional: only the peer rows need it
 
             key = (env_name, b, dtype)
             if key not in peers:
@@ -137,10 +139,6 @@ def bench_meta_step(batches, hidden, M, K, rows, loop_steps=50):
     overhead is not counted)."""
     import optax
 
-    from gralb_jax.models.dynamics import count_macs
-    from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.transitions import Transitions
-    from gralb_jax.update_rules import make_grbal
 
     O, A = 20, 6
     learner = make_grbal(O, A, hidden, M, K, 0.01)
@@ -215,7 +213,6 @@ def brax_rollout_of(benv, precision):
 
 def _physics_programs(env_name, brax_name, batches, steps):
     """[(env_name, batch, who, fn, args, n_frames)] for our env and brax's (if any), plus brax's error."""
-    from gralb_jax import envs
 
     env = envs.make(env_name)
     A = env.action_size
@@ -252,7 +249,7 @@ def _with_solver_of(env, opt, frame_skip=1):
     comparison. Only for timing: the env's reward keeps its own dt."""
     import copy
 
-    from mujoco import mjx
+    from gralb_jax.envs.base import mjx  # MJX without its prints about the optional Warp backends
 
     m = copy.deepcopy(env.mj_model)
     for f in ("timestep", "integrator", "solver", "iterations", "ls_iterations", "disableflags", "cone",
@@ -394,8 +391,6 @@ def timed_iterations(trainer, n: int):
 
 def bench_iteration(env_name, preset, rows, **overrides):
     """One Algorithm 1 iteration after the random-action one, split into collection and meta-training."""
-    from gralb_jax import experiment
-    from gralb_jax.configs import get_config
 
     cfg = get_config(env_name, "grbal", preset, **overrides)
     trainer = experiment.build(cfg).trainer
@@ -427,8 +422,6 @@ def main(argv=None):
     p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="config overrides for the Algorithm 1 iteration row, e.g. planner_unroll=15")
     args = p.parse_args(argv)
-    from gralb_jax.configs import MODEL_DTYPES, get_config, parse_overrides
-    from gralb_jax.errors import GralbError
 
     try:
         iteration_overrides = parse_overrides(args.iteration_overrides)

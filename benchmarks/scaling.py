@@ -28,6 +28,9 @@ import re
 import jax
 
 from benchmarks.run import timed_iterations, write_json
+from gralb_jax import experiment, runtime
+from gralb_jax.configs import get_config
+from gralb_jax.sharding import data_mesh
 
 COLLECTIVES = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute")
 
@@ -44,10 +47,6 @@ def count_collectives(compiled) -> dict:
 
 
 def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: dict | None = None) -> dict:
-    from gralb_jax import experiment
-    from gralb_jax.configs import get_config
-    from gralb_jax.sharding import data_mesh
-
     ref = base or {}
     cfg0 = get_config(env_name, "grbal", preset)
     over = dict(num_envs=cfg0.num_envs * n, num_tasks=cfg0.num_tasks * n, batch_size=cfg0.batch_size * n,
@@ -80,8 +79,6 @@ def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: 
 
 
 def main(argv=None):
-    from gralb_jax import runtime
-
     p = argparse.ArgumentParser(prog="python -m benchmarks.scaling")
     p.add_argument("--envs", default="hc_disabled,ant_crippled")
     p.add_argument("--preset", default=None, help="paper (default on GPU), small (default on CPU), tiny")
