@@ -46,6 +46,7 @@ class Config:
     algo: str = _field("run", "grbal")
     preset: str = _field("run", "small")
     seed: int = _field("run", 0)
+    num_seeds: int = _field("run", 1, "seeds seed, seed + 1, ... trained as one program (a leading seed axis)")
     # Algorithm 1
     num_iterations: int = _field("algorithm", 3)
     episode_length: int = _field("algorithm", 100, "T")
@@ -61,6 +62,7 @@ class Config:
     hidden_sizes: tuple = _field("algorithm", (64, 64))
     rnn_hidden: int = _field("algorithm", 64)
     rnn_cell: str = _field("algorithm", "gru")
+    train_task: str = _field("algorithm", "", "a test task letter: collect on that task alone (the MB oracle)")
     dataset: str = _field("algorithm", "", "offline envs: folder of the dataset (millirobot: data/millirobot)")
     dataset_minutes: float = _field("algorithm", 0.0, "offline envs: minutes per terrain collected if the folder is empty")
     # update rules: M past transitions to adapt on, K future ones to score
@@ -274,6 +276,8 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
     if cfg.num_tasks < 1 or cfg.num_envs < 1 or cfg.num_iterations < 1:
         raise GralbError("num_tasks, num_envs and num_iterations must be at least 1")
+    if cfg.num_seeds < 1:
+        raise GralbError(f"num_seeds must be at least 1, got {cfg.num_seeds}")
     if cfg.planner not in ("mppi", "rs"):
         raise GralbError(f"unknown planner {cfg.planner!r}; choose from ['mppi', 'rs']")
     if cfg.mppi_temperature_scale not in ("absolute", "std"):

@@ -20,7 +20,16 @@ from gralb_jax.errors import GralbError
 
 
 def _host(metrics) -> dict:
-    return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
+    """Scalars as floats; with a seed axis, [S] arrays as lists of floats."""
+    def value(v):
+        v = np.asarray(v)
+        return float(v) if v.ndim == 0 else [float(x) for x in v]
+
+    return {k: value(v) for k, v in jax.device_get(metrics).items()}
+
+
+def _mean(v) -> float:
+    return float(np.mean(v))
 
 
 def _compile(fn, state, options: dict):
@@ -33,11 +42,13 @@ def _restore_extended(workdir, step, saved: Config, state):
     """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
     started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
     target = state
+    axis = 1 if saved.num_seeds > 1 else 0  # the dataset's path axis, after the seed axis if there is one
     old_cap = experiment.trainer_config(saved).capacity
-    grow = saved.env not in OFFLINE_ENVS and old_cap != state.data.capacity
+    grow = saved.env not in OFFLINE_ENVS and old_cap != state.data.obs.shape[axis]
     if grow:
         def saved_shape(x):
-            return jax.ShapeDtypeStruct((old_cap, *x.shape[1:]), x.dtype, sharding=x.sharding)
+            shape = (*x.shape[:axis], old_cap, *x.shape[axis + 1:])
+            return jax.ShapeDtypeStruct(shape, x.dtype, sharding=x.sharding)
 
         d = state.data
         target = state.replace(data=d.replace(obs=saved_shape(d.obs), act=saved_shape(d.act),
@@ -45,27 +56,31 @@ def _restore_extended(workdir, step, saved: Config, state):
     start, restored, _ = ckpt.restore(workdir, target, step)
     if grow:
         new, got = state.data, restored.data
-        n = got.capacity
-        data = new.replace(obs=new.obs.at[:n].set(got.obs), act=new.act.at[:n].set(got.act),
-                           next_obs=new.next_obs.at[:n].set(got.next_obs), num_paths=got.num_paths)
+        idx = (slice(None),) * axis + (slice(0, old_cap),)
+        data = new.replace(obs=new.obs.at[idx].set(got.obs), act=new.act.at[idx].set(got.act),
+                           next_obs=new.next_obs.at[idx].set(got.next_obs), num_paths=got.num_paths)
         restored = restored.replace(data=data)
     return start, restored
 
 
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
-          time_budget_s: float | None = None, collect_sim: bool = False):
+          time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
 
+    With num_seeds > 1 every seed trains in the same program (a leading seed axis on the state) and each
+    metric of a row is a list over the seeds (row["seeds"]).
     stop_after: end after this many iterations of this call (as if killed after a checkpoint).
     time_budget_s: start no iteration that would end past this many seconds of the loop (a shortened
       run; every finished iteration is checkpointed and `resume` continues it).
     log_fn(row): called with each iteration's metrics row.
+    on_iteration(iteration, state, exp) -> dict: called after each iteration's checkpoint (e.g. an
+      evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
     """
     exp = experiment.build(cfg, collect_sim_data=collect_sim)
     trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
     mngr = ckpt.manager(workdir)
-    state = trainer.init(jax.random.PRNGKey(cfg.seed))
+    state = trainer.init(experiment.init_keys(cfg))
     start = 0
     if resume:
         step, _, saved = experiment.saved_config(workdir)
@@ -116,16 +131,25 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 state, metrics = iteration(state)
                 metrics = _host(metrics)
                 timing = {"iteration_s": time.perf_counter() - t0}
-            row = {"iteration": it, **metrics, **timing, **(compile_s if it == start else {})}
+            row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
+                   **(compile_s if it == start else {})}
             ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra})
+            if on_iteration is not None:
+                t_hook = time.perf_counter()
+                row.update(on_iteration(it, state, exp) or {})
+                row["hook_s"] = time.perf_counter() - t_hook
             log.write(json.dumps(row) + "\n")
             log.flush()
             for k, v in row.items():
-                writer.add_scalar(k, v, it)
+                if isinstance(v, list) and k != "seeds":
+                    for s, x in zip(exp.seeds, v, strict=True):
+                        writer.add_scalar(f"{k}/seed{s}", x, it)
+                elif isinstance(v, (int, float)):
+                    writer.add_scalar(k, v, it)
             writer.flush()
             history.append(row)
-            bar.set_postfix(ret=f"{metrics.get('return', float('nan')):.1f}", pre=f"{metrics['train_loss_pre']:.3f}",
-                            post=f"{metrics['train_loss_post']:.3f}")
+            bar.set_postfix(ret=f"{_mean(metrics.get('return', float('nan'))):.1f}",
+                            pre=f"{_mean(metrics['train_loss_pre']):.3f}", post=f"{_mean(metrics['train_loss_post']):.3f}")
             if log_fn:
                 log_fn(row)
     writer.close()

@@ -24,7 +24,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: config's eval_episodes)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="evaluation key (seed i of a seed batch: seed + i)")
     p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
     p.add_argument("overrides", nargs="*", help=f"test-time config overrides, field=value, of {sorted(EVAL_FIELDS)}")
     args = p.parse_args(argv)
@@ -48,8 +48,10 @@ def main(argv=None):
         raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
     letters = evaluation.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval_episodes
-    res = experiment.evaluate(exp, state, letters, episodes, jax.random.PRNGKey(args.seed), T)
-    print(evaluation.format_table(experiment.table_title(cfg), res))
+    keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)]) \
+        if exp.seed_axis else jax.random.PRNGKey(args.seed)
+    res = experiment.evaluate(exp, state, letters, episodes, keys, T)
+    print(experiment.format_tables(exp, res))
     workdir, _ = experiment.workdir_of(args.checkpoint)
     out = args.out or os.path.join(workdir, f"eval_{cfg.algo}.json" if args.algo else "eval.json")
     with open(out, "w") as f:

@@ -1,6 +1,6 @@
 """Evaluation on the paper's test tasks: Algorithm 2 with the test-time planner (n_A, H of Tables 3-5)
-on every (task, episode) pair in one vmapped program, summarised per task as the return and the K-step
-model error before and after adaptation."""
+on every (task, episode) pair in one vmapped program (and every seed of a seed batch in the same
+program), summarised per task as the return and the K-step model error before and after adaptation."""
 
 from __future__ import annotations
 
@@ -8,8 +8,12 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gralb_jax import envs, online, planners
+
+# log10 bin edges of the K-step error histograms (Fig. 8): 1e-4 .. 1e4; values outside go to the ends.
+HIST_EDGES = np.linspace(-4.0, 4.0, 41)
 
 
 def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
@@ -21,25 +25,51 @@ def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
     return letters
 
 
+def rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm, tasks: list,
+             key, episode_length: int, compiler_options: dict | None = None, seed_axis: bool = False,
+             explore: bool = False):
+    """Algorithm 2 on every task of `tasks` (one episode each) in one compiled call; the Rollout on the
+    host, leaves [len(tasks), T, ...], or [S, len(tasks), T, ...] with `seed_axis` (params, norm and key
+    then carry a leading [S] axis, and seed s's episodes use the keys a single-seed call with key[s]
+    uses). explore: uniform random actions instead of the planner (the random-policy anchor)."""
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
+    one = online.make_batched_rollout(env, learner, planner_cfg, M, K, episode_length)
+    n = len(tasks)
+    if seed_axis:
+        def run(keys, p, nm, b, e):
+            return jax.vmap(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
+    else:
+        def run(k, p, nm, b, e):
+            return one(jax.random.split(k, n), p, nm, b, e)
+    args = (key, params, norm, batch, jnp.bool_(explore))
+    compiled = jax.jit(run).lower(*args).compile(compiler_options=compiler_options or {})
+    return jax.device_get(compiled(*args))
+
+
 def run_tasks(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
               tasks: list, key, episode_length: int, compiler_options: dict | None = None):
     """Algorithm 2 on every task of `tasks` (one episode each) in one vmapped call; the Rollout, on
     the host, with leaves [len(tasks), T, ...]."""
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
-    rollout = jax.jit(online.make_batched_rollout(env, learner, planner_cfg, M, K, episode_length))
-    args = (jax.random.split(key, len(tasks)), params, norm, batch, jnp.bool_(False))
-    compiled = rollout.lower(*args).compile(compiler_options=compiler_options or {})
-    return jax.device_get(compiled(*args))
+    return rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, key, episode_length, compiler_options)
 
 
-def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
-             letters: list[str], episodes: int, key, episode_length: int, compiler_options: dict | None = None) -> dict:
-    """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds"."""
-    T = episode_length
-    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
-    t0 = time.perf_counter()
-    roll = run_tasks(env, learner, planner_cfg, M, K, params, norm, tasks, key, T, compiler_options)
-    seconds = time.perf_counter() - t0
+def _masked_per_step(e, w):
+    """Mean over episodes of e [E, T] where w is set, per step: [T] (None where no episode is valid)."""
+    n = w.sum(0)
+    mean = np.where(n > 0, (np.where(w > 0, e, 0.0)).sum(0) / np.maximum(n, 1), np.nan)
+    return [None if not np.isfinite(v) else float(v) for v in mean]
+
+
+def _histogram(e, w):
+    v = np.asarray(e)[np.asarray(w) > 0]
+    v = v[np.isfinite(v) & (v > 0)]
+    return np.histogram(np.clip(np.log10(v), HIST_EDGES[0], HIST_EDGES[-1]), HIST_EDGES)[0].astype(int).tolist()
+
+
+def summarise(env: envs.Env, roll, letters: list[str], episodes: int, episode_length: int,
+              detail: bool = False) -> dict:
+    """{letter: stats} of a host Rollout [len(letters) * episodes, T] in (task, episode) order. detail adds
+    the per-episode returns, the per-step errors (Fig. 9) and their histograms (Fig. 8)."""
     out = {}
     for i, letter in enumerate(letters):
         sl = slice(i * episodes, (i + 1) * episodes)
@@ -54,11 +84,42 @@ def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int
             "err_pre_median": float(pre_median),
             "err_post_median": float(post_median),
             "episodes": episodes,
-            "episode_length": T,
-            "description": env.test_tasks(T)[letter][0],
+            "episode_length": episode_length,
+            "description": env.test_tasks(episode_length)[letter][0],
         }
-    out["_seconds"] = seconds
+        if detail:
+            e_pre, e_post, w = (np.asarray(x[sl], np.float64) for x in (roll.err_pre, roll.err_post, roll.err_valid))
+            out[letter].update(returns=[float(r) for r in ret], err_pre_t=_masked_per_step(e_pre, w),
+                               err_post_t=_masked_per_step(e_post, w), hist_pre=_histogram(e_pre, w),
+                               hist_post=_histogram(e_post, w))
     return out
+
+
+def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
+             letters: list[str], episodes: int, key, episode_length: int, compiler_options: dict | None = None,
+             detail: bool = False, explore: bool = False) -> dict:
+    """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds"."""
+    T = episode_length
+    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
+    t0 = time.perf_counter()
+    roll = rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, key, T, compiler_options, explore=explore)
+    seconds = time.perf_counter() - t0
+    return {**summarise(env, roll, letters, episodes, T, detail), "_seconds": seconds}
+
+
+def evaluate_seeds(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
+                   letters: list[str], episodes: int, keys, episode_length: int, compiler_options: dict | None = None,
+                   detail: bool = False, explore: bool = False) -> list[dict]:
+    """`evaluate` for every seed of a seed batch (params, norm, keys with a leading [S] axis) in one
+    compiled program: a list of S {letter: stats} dicts, each with "_seconds" (the whole program's)."""
+    T = episode_length
+    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
+    t0 = time.perf_counter()
+    roll = rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, keys, T, compiler_options, seed_axis=True,
+                    explore=explore)
+    seconds = time.perf_counter() - t0
+    return [{**summarise(env, jax.tree.map(lambda x, s=s: x[s], roll), letters, episodes, T, detail),
+             "_seconds": seconds} for s in range(roll.reward.shape[0])]
 
 
 def format_table(title: str, results: dict) -> str:
@@ -73,4 +134,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["evaluate", "format_table", "resolve_tasks", "run_tasks"]
+__all__ = ["HIST_EDGES", "evaluate", "evaluate_seeds", "format_table", "resolve_tasks", "rollouts", "run_tasks",
+           "summarise"]

@@ -18,7 +18,7 @@ from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, planners, runtime
 from gralb_jax.configs import Config, apply_overrides
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import OfflineTrainer, Trainer, TrainerConfig, TrainState
+from gralb_jax.meta_train import OfflineTrainer, SeedBatch, Trainer, TrainerConfig, TrainState
 from gralb_jax.robot.collect import collect_sim
 from gralb_jax.robot.controller import ModelPolicy
 from gralb_jax.update_rules import Learner, LearnerConfig
@@ -32,7 +32,16 @@ class Experiment:
     cfg: Config
     env: envs.EnvSpec
     learner: Learner
-    trainer: Trainer
+    trainer: Trainer | SeedBatch
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        return seeds_of(self.cfg)
+
+    @property
+    def seed_axis(self) -> bool:
+        """Whether the train state carries a leading seed axis (num_seeds > 1)."""
+        return self.cfg.num_seeds > 1
 
 
 # ---- Config -> the library's configs -------------------------------------------------------------
@@ -79,6 +88,17 @@ def eval_episode_length(cfg: Config) -> int:
     return cfg.eval_episode_length or cfg.episode_length
 
 
+def seeds_of(cfg: Config) -> tuple[int, ...]:
+    """The seeds of cfg's run: seed, seed + 1, ..., seed + num_seeds - 1."""
+    return tuple(range(cfg.seed, cfg.seed + cfg.num_seeds))
+
+
+def init_keys(cfg: Config, offset: int = 0):
+    """The PRNG key of each seed (a stacked [S] array with a seed axis, else one key)."""
+    keys = [jax.random.PRNGKey(s + offset) for s in seeds_of(cfg)]
+    return jax.numpy.stack(keys) if cfg.num_seeds > 1 else keys[0]
+
+
 # ---- building and loading ------------------------------------------------------------------------
 
 def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, arrays=None,
@@ -93,8 +113,16 @@ def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, ar
                          "`python -m gralb_jax.eval --checkpoint DIR model_dtype=float16`")
     tcfg = trainer_config(cfg)
     if env.offline:
-        return OfflineTrainer(env, learner, tcfg, arrays=arrays, num_paths=num_paths, mesh=mesh)
-    return Trainer(env, learner, tcfg, mesh=mesh)
+        if cfg.train_task:
+            raise GralbError(f"train_task={cfg.train_task!r}: {cfg.env} trains from recorded data, not on a task")
+        trainer = OfflineTrainer(env, learner, tcfg, arrays=arrays, num_paths=num_paths, mesh=mesh)
+    else:
+        sample_task = None
+        if cfg.train_task:  # the MB oracle: every rollout on one test task, its switching schedule included
+            task = envs.test_task(env, cfg.train_task, cfg.episode_length)
+            sample_task = lambda key: task  # noqa: E731
+        trainer = Trainer(env, learner, tcfg, mesh=mesh, sample_task=sample_task)
+    return SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer
 
 
 def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = False, mesh=None) -> Experiment:
@@ -146,7 +174,7 @@ def load(checkpoint: str) -> tuple[Experiment, TrainState]:
     workdir, step = workdir_of(checkpoint)
     _, meta, cfg = saved_config(workdir, step)
     exp = build(cfg, num_paths=meta.get("dataset_paths"))
-    abstract = jax.eval_shape(exp.trainer.init, jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(exp.trainer.init, init_keys(cfg))
     _, state, _ = ckpt.restore(workdir, abstract, step)
     return exp, state
 
@@ -165,23 +193,36 @@ def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | No
 
 
 def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: int, key,
-             episode_length: int | None = None) -> dict:
-    """Algorithm 2 with cfg's test-time planner on test tasks `letters` ({letter: stats})."""
+             episode_length: int | None = None, detail: bool = False, explore: bool = False):
+    """Algorithm 2 with cfg's test-time planner on test tasks `letters`: {letter: stats}, or with a seed
+    axis a list of them, one per seed (key then holds a key per seed, e.g. `init_keys(cfg, offset=1)`)."""
     if not isinstance(exp.env, envs.Env):
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
     cfg = exp.cfg
-    return evaluation.evaluate(exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, state.params,
-                               state.norm, letters, episodes, key, episode_length or eval_episode_length(cfg),
-                               compiler_options(cfg))
+    args = (exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, state.params, state.norm, letters,
+            episodes, key, episode_length or eval_episode_length(cfg), compiler_options(cfg))
+    if exp.seed_axis:
+        return evaluation.evaluate_seeds(*args, detail=detail, explore=explore)
+    return evaluation.evaluate(*args, detail=detail, explore=explore)
 
 
 def table_title(cfg: Config) -> str:
     return f"evaluation: env={cfg.env} algo={cfg.algo} preset={cfg.preset}"
 
 
+def format_tables(exp: Experiment, results) -> str:
+    """The evaluation table of `evaluate`'s results, one per seed of a seed batch."""
+    title = table_title(exp.cfg)
+    if not exp.seed_axis:
+        return evaluation.format_table(title, results)
+    return "\n".join(evaluation.format_table(f"{title} seed={seed}", r) for seed, r in zip(exp.seeds, results, strict=True))
+
+
 def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0) -> ModelPolicy:
     """The robot controller of a millirobot checkpoint (GrBAL, MB, or MB as MB+DE with algo='mbde')."""
     exp, state = load(checkpoint)
+    if exp.seed_axis:
+        raise GralbError(f"{checkpoint} holds {exp.cfg.num_seeds} seeds; a robot runs one: train it with num_seeds=1")
     exp = for_test_time(exp, algo)
     return ModelPolicy(exp.learner, state.params, state.norm, planner_config(exp.cfg, test=True), exp.cfg.M,
                        trajectory, seed)

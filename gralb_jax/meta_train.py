@@ -83,12 +83,15 @@ class Trainer:
     meta_train, iteration.
 
     mesh: devices to spread the env batch and the window batch over (default: all visible).
+    sample_task(key) -> Task: the tasks collection runs on (default: the env's training distribution,
+    `env.sample_train_task`; the MB oracle passes one test task's schedule).
     """
 
     checkpoint_extra: dict = {}
 
-    def __init__(self, env, learner, cfg: TrainerConfig, mesh=None):
+    def __init__(self, env, learner, cfg: TrainerConfig, mesh=None, sample_task=None):
         self.cfg, self.env, self.learner = cfg, env, learner
+        self.sample_task = sample_task if sample_task is not None else env.sample_train_task
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("num_envs", cfg.num_envs, self.mesh)
         shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
@@ -111,9 +114,9 @@ class Trainer:
 
     def collect(self, state: TrainState):
         """Algorithm 2 on num_envs training tasks; returns (state with data added, metrics)."""
-        cfg, env = self.cfg, self.env
+        cfg = self.cfg
         key, key_task, key_roll = jax.random.split(state.key, 3)
-        task_pool = jax.vmap(env.sample_train_task)(jax.random.split(key_task, cfg.num_tasks))
+        task_pool = jax.vmap(self.sample_task)(jax.random.split(key_task, cfg.num_tasks))
         tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], task_pool)
         keys, tasks = shd.shard_leading((jax.random.split(key_roll, cfg.num_envs), tasks), self.mesh)
         explore = state.iteration == 0
@@ -221,3 +224,32 @@ class OfflineTrainer(Trainer):
 
     def iteration(self, state: TrainState):
         return self.meta_train(state)
+
+
+class SeedBatch:
+    """S seeds of one Trainer as one compiled program: every leaf of the train state (parameters, psi,
+    optimiser state, dataset, normaliser, key) carries a leading [S] axis, and init, collect, meta_train
+    and iteration are the single-seed functions vmapped over it. Seed i samples its own tasks and data
+    from its own key, so it computes what a single-seed run from key i computes."""
+
+    def __init__(self, trainer: Trainer, num_seeds: int):
+        self.trainer, self.num_seeds = trainer, num_seeds
+        self.cfg, self.env, self.learner, self.mesh = trainer.cfg, trainer.env, trainer.learner, trainer.mesh
+        self.checkpoint_extra = trainer.checkpoint_extra
+
+    def init(self, keys) -> TrainState:
+        """keys [S] -> the S seeds' initial states."""
+        state = jax.vmap(self.trainer.init)(keys)
+        if isinstance(keys, _Tracer):
+            return state
+        return shd.replicate(state, self.mesh)
+
+    def collect(self, state: TrainState):
+        return jax.vmap(self.trainer.collect)(state)
+
+    def meta_train(self, state: TrainState):
+        return jax.vmap(self.trainer.meta_train)(state)
+
+    def iteration(self, state: TrainState):
+        return jax.vmap(self.trainer.iteration)(state)
+

@@ -32,7 +32,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
     runtime.setup(cfg.matmul_precision)
-    workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_s{cfg.seed}")
+    seeds = f"s{cfg.seed}" if cfg.num_seeds == 1 else f"s{cfg.seed}-{cfg.seed + cfg.num_seeds - 1}"
+    workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
     state, history, exp = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
                                 time_budget_s=args.time_budget, collect_sim=args.collect_sim)
@@ -45,8 +46,8 @@ def main(argv=None):
         return
     T = experiment.eval_episode_length(cfg)
     letters = evaluation.resolve_tasks(exp.env, cfg.eval_tasks, T)
-    res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, jax.random.PRNGKey(cfg.seed + 1), T)
-    print(evaluation.format_table(experiment.table_title(cfg), res))
+    res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T)
+    print(experiment.format_tables(exp, res))
     with open(os.path.join(workdir, "eval.json"), "w") as f:
         json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
 

@@ -1,0 +1,114 @@
+"""Seeds as a batch axis: seed i of an S-seed program computes what a single-seed run of seed i computes,
+for a collection, a training step and an evaluation; the second iteration compiles nothing; S = 1 is the
+plain run; checkpoints hold every seed and resume."""
+
+import jax
+import numpy as np
+import pytest
+
+from gralb_jax import experiment
+from gralb_jax.configs import get_config
+from gralb_jax.driver import train
+from gralb_jax.meta_train import SeedBatch, Trainer
+
+SEEDS = 3
+
+
+def _cfg(**kw):
+    return get_config("hc_disabled", "grbal", "tiny", **kw)
+
+
+def _close(a, b, rtol=2e-4, atol=2e-5, what=""):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol,
+                                                         err_msg=what), a, b)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Two iterations (random actions, then planning) of a 3-seed program and of each seed alone."""
+    batch = experiment.build(_cfg(num_seeds=SEEDS))
+    assert isinstance(batch.trainer, SeedBatch) and batch.seeds == (0, 1, 2)
+    traces = []
+
+    def counted(state):
+        traces.append(1)
+        return batch.trainer.iteration(state)
+
+    it = jax.jit(counted)
+    state = batch.trainer.init(experiment.init_keys(batch.cfg))
+    collected, _ = jax.jit(batch.trainer.collect)(state)
+    history = []
+    for _ in range(2):
+        state, m = it(state)
+        history.append(jax.device_get(m))
+    singles = []
+    for s in batch.seeds:
+        one = experiment.build(_cfg(seed=s))
+        st = one.trainer.init(experiment.init_keys(one.cfg))
+        col, _ = jax.jit(one.trainer.collect)(st)
+        ms = []
+        for _ in range(2):
+            st, m = jax.jit(one.trainer.iteration)(st)
+            ms.append(jax.device_get(m))
+        singles.append((one, col, st, ms))
+    return batch, collected, state, history, singles, traces
+
+
+def test_seed_i_of_a_batch_equals_the_single_seed_run(runs):
+    batch, collected, state, history, singles, _ = runs
+    for i, (_, col, st, ms) in enumerate(singles):
+        pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)
+        # A collection (iteration 0, random actions): the same paths, statistics and key.
+        _close(pick(collected.data), col.data, what=f"collected data, seed {i}")
+        _close(pick(collected.norm), col.norm, what=f"normaliser, seed {i}")
+        # Two iterations, the second one planning with the model trained in the first.
+        _close(pick(state.params), st.params, rtol=1e-3, atol=1e-4, what=f"params, seed {i}")
+        _close(pick(state.opt_state), st.opt_state, rtol=1e-3, atol=1e-4, what=f"optimiser state, seed {i}")
+        for it in range(2):
+            for k in ("return", "train_loss_pre", "train_loss_post", "train_steps", "data_size"):
+                np.testing.assert_allclose(history[it][k][i], ms[it][k], rtol=2e-3, atol=1e-4, err_msg=f"{k} {it} {i}")
+    # The seeds really differ: their own tasks and data.
+    obs = np.asarray(collected.data.obs)
+    assert not np.allclose(obs[0], obs[1])
+
+
+def test_second_iteration_compiles_nothing(runs):
+    *_, traces = runs
+    assert len(traces) == 1
+
+
+def test_evaluation_of_every_seed_in_one_program(runs):
+    batch, _, state, _, singles, _ = runs
+    keys = experiment.init_keys(batch.cfg, offset=1)
+    res = experiment.evaluate(batch, state, ["a", "c"], 2, keys, 24, detail=True)
+    assert len(res) == SEEDS
+    for i, (one, _, st, _) in enumerate(singles):
+        alone = experiment.evaluate(one, st, ["a", "c"], 2, jax.random.PRNGKey(i + 1), 24, detail=True)
+        for letter in ("a", "c"):
+            np.testing.assert_allclose(res[i][letter]["returns"], alone[letter]["returns"], rtol=2e-3, atol=2e-3)
+            np.testing.assert_allclose(res[i][letter]["err_post"], alone[letter]["err_post"], rtol=2e-3, atol=1e-5)
+            assert len(res[i][letter]["err_pre_t"]) == 24 and sum(res[i][letter]["hist_post"]) > 0
+
+
+def test_one_seed_is_the_plain_run():
+    exp = experiment.build(_cfg())
+    assert isinstance(exp.trainer, Trainer) and not exp.seed_axis
+    state = exp.trainer.init(experiment.init_keys(exp.cfg))
+    assert state.data.obs.ndim == 3 and state.iteration.shape == ()
+
+
+def test_checkpoint_holds_every_seed_and_resumes(tmp_path):
+    cfg = _cfg(num_seeds=2)
+    straight, hist, _ = train(cfg, str(tmp_path / "straight"), progress=False)
+    assert hist[-1]["seeds"] == [0, 1] and len(hist[-1]["return"]) == 2
+    wd = str(tmp_path / "stopped")
+    train(cfg, wd, progress=False, stop_after=1)
+    resumed, rest, _ = train(cfg, wd, resume=True, progress=False)
+    assert [h["iteration"] for h in rest] == [1]
+    _close(resumed.params, straight.params, rtol=1e-4, atol=1e-5, what="resumed params")
+    exp, loaded = experiment.load(wd)
+    assert exp.seed_axis and loaded.data.obs.shape[0] == 2
+    _close(loaded.params, resumed.params, rtol=0, atol=0)
+    # More iterations: each seed's dataset grows along the path axis, after the seed axis.
+    grown, more, _ = train(cfg.replace(num_iterations=3), wd, resume=True, progress=False)
+    assert grown.data.obs.shape[:2] == (2, 3 * cfg.num_envs) and [h["iteration"] for h in more] == [2]
