@@ -12,7 +12,7 @@ CHECKPOINT ?= $(WORKDIR)
 TASKS ?=
 EPISODES ?=
 
-.PHONY: install train eval test bench scaling lint millirobot
+.PHONY: install train eval test bench scaling lint millirobot reproduce figures
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,15 @@ millirobot:
 	$(MAKE) train ENV=millirobot ALGO=mb
 	$(PY) -m gralb_jax.robot evaluate --grbal runs/millirobot_grbal_$(PRESET)_s$(SEED) \
 	  --mb runs/millirobot_mb_$(PRESET)_s$(SEED) --out results/millirobot_$(PRESET)
+
+# The paper's experiment grid (resumable: existing cells are skipped), then its figures and README.
+SEEDS ?= 3
+reproduce:
+	$(PY) -m experiments.reproduce --preset $(PRESET) --seeds $(SEEDS) --out results/$(PRESET) $(ARGS)
+	$(PY) -m experiments.figures results/$(PRESET)
+
+figures:
+	$(PY) -m experiments.figures results/$(PRESET)
 
 eval:
 	$(PY) -m gralb_jax.eval --checkpoint $(CHECKPOINT) $(if $(TASKS),--tasks $(TASKS)) $(if $(EPISODES),--episodes $(EPISODES))

@@ -63,6 +63,7 @@ class Config:
     rnn_hidden: int = _field("algorithm", 64)
     rnn_cell: str = _field("algorithm", "gru")
     train_task: str = _field("algorithm", "", "a test task letter: collect on that task alone (the MB oracle)")
+    train_force_range: tuple = _field("algorithm", (), "arm_force: (g_min, g_max) of the training forces (Fig. 7)")
     dataset: str = _field("algorithm", "", "offline envs: folder of the dataset (millirobot: data/millirobot)")
     dataset_minutes: float = _field("algorithm", 0.0, "offline envs: minutes per terrain collected if the folder is empty")
     # update rules: M past transitions to adapt on, K future ones to score
@@ -105,7 +106,8 @@ class Config:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
+        for name in ("hidden_sizes", "train_force_range"):
+            d[name] = list(getattr(self, name))
         return d
 
     @classmethod
@@ -114,8 +116,9 @@ class Config:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise GralbError(f"config has unknown fields {sorted(unknown)}")
-        if "hidden_sizes" in d:
-            d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        for name in ("hidden_sizes", "train_force_range"):
+            if name in d:
+                d[name] = tuple(d[name])
         if "mppi_temperature" in d and "mppi_temperature_scale" not in d:
             d["mppi_temperature_scale"] = "absolute"  # saved before the scale existed: keep its meaning
         return cls(**d)
@@ -227,6 +230,8 @@ def _coerce(name: str, value: Any, default: Any):
             return int(value)
         if isinstance(default, float):
             return float(value)
+        if isinstance(default, tuple) and name == "train_force_range":
+            return tuple(float(v) for v in value.split(",") if v)
         if isinstance(default, tuple):
             return tuple(int(v) for v in value.replace("x", ",").split(",") if v)
     except ValueError:
@@ -276,6 +281,11 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
     if cfg.num_tasks < 1 or cfg.num_envs < 1 or cfg.num_iterations < 1:
         raise GralbError("num_tasks, num_envs and num_iterations must be at least 1")
+    if cfg.train_force_range and (cfg.env != "arm_force" or len(cfg.train_force_range) != 2
+                                  or not 0 <= cfg.train_force_range[0] <= cfg.train_force_range[1]):
+        raise GralbError(f"train_force_range={cfg.train_force_range}: arm_force only, as g_min,g_max with 0 <= g_min <= g_max")
+    if cfg.train_task and cfg.train_force_range:
+        raise GralbError("train_task and train_force_range both choose the training tasks: set one")
     if cfg.num_seeds < 1:
         raise GralbError(f"num_seeds must be at least 1, got {cfg.num_seeds}")
     if cfg.planner not in ("mppi", "rs"):

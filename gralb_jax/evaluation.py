@@ -25,25 +25,60 @@ def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
     return letters
 
 
-def rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm, tasks: list,
-             key, episode_length: int, compiler_options: dict | None = None, seed_axis: bool = False,
-             explore: bool = False):
-    """Algorithm 2 on every task of `tasks` (one episode each) in one compiled call; the Rollout on the
-    host, leaves [len(tasks), T, ...], or [S, len(tasks), T, ...] with `seed_axis` (params, norm and key
-    then carry a leading [S] axis, and seed s's episodes use the keys a single-seed call with key[s]
-    uses). explore: uniform random actions instead of the planner (the random-policy anchor)."""
+def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, tasks: list,
+                  episode_length: int, seed_axis: bool = False, compiler_options: dict | None = None):
+    """`run(key, params, norm, explore) -> Rollout` of Algorithm 2 on every task of `tasks` (one episode
+    each), compiled on its first call and reused after: leaves [len(tasks), T, ...], or [S, len(tasks),
+    T, ...] with `seed_axis` (params, norm and key then carry a leading [S] axis, and seed s's episodes
+    use the keys a single-seed call with key[s] uses). explore: uniform random actions instead of the
+    planner (the random-policy anchor)."""
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
     one = online.make_batched_rollout(env, learner, planner_cfg, M, K, episode_length)
     n = len(tasks)
     if seed_axis:
-        def run(keys, p, nm, b, e):
+        def program(keys, p, nm, b, e):
             return jax.vmap(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
     else:
-        def run(k, p, nm, b, e):
+        def program(k, p, nm, b, e):
             return one(jax.random.split(k, n), p, nm, b, e)
-    args = (key, params, norm, batch, jnp.bool_(explore))
-    compiled = jax.jit(run).lower(*args).compile(compiler_options=compiler_options or {})
-    return jax.device_get(compiled(*args))
+    compiled = {}
+
+    def run(key, params, norm, explore: bool = False):
+        args = (key, params, norm, batch, jnp.bool_(explore))
+        if "fn" not in compiled:
+            compiled["fn"] = jax.jit(program).lower(*args).compile(compiler_options=compiler_options or {})
+        return jax.device_get(compiled["fn"](*args))
+
+    return run
+
+
+def rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm, tasks: list,
+             key, episode_length: int, compiler_options: dict | None = None, seed_axis: bool = False,
+             explore: bool = False):
+    """One call of `make_rollouts`' program: the host Rollout."""
+    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, episode_length, seed_axis, compiler_options)
+    return run(key, params, norm, explore)
+
+
+def make_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, letters: list[str],
+                   episodes: int, episode_length: int, seed_axis: bool = False, compiler_options: dict | None = None,
+                   detail: bool = False):
+    """`evaluate_fn(key, params, norm, explore=False)`: the results of `evaluate` (or, with `seed_axis`, of
+    `evaluate_seeds`) from one program compiled once, for evaluating a run after every iteration."""
+    T = episode_length
+    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
+    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, T, seed_axis, compiler_options)
+
+    def evaluate_fn(key, params, norm, explore: bool = False):
+        t0 = time.perf_counter()
+        roll = run(key, params, norm, explore)
+        seconds = time.perf_counter() - t0
+        if not seed_axis:
+            return {**summarise(env, roll, letters, episodes, T, detail), "_seconds": seconds}
+        return [{**summarise(env, jax.tree.map(lambda x, s=s: x[s], roll), letters, episodes, T, detail),
+                 "_seconds": seconds} for s in range(roll.reward.shape[0])]
+
+    return evaluate_fn
 
 
 def run_tasks(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
@@ -99,12 +134,8 @@ def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int
              letters: list[str], episodes: int, key, episode_length: int, compiler_options: dict | None = None,
              detail: bool = False, explore: bool = False) -> dict:
     """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds"."""
-    T = episode_length
-    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
-    t0 = time.perf_counter()
-    roll = rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, key, T, compiler_options, explore=explore)
-    seconds = time.perf_counter() - t0
-    return {**summarise(env, roll, letters, episodes, T, detail), "_seconds": seconds}
+    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, False, compiler_options,
+                          detail)(key, params, norm, explore)
 
 
 def evaluate_seeds(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
@@ -112,14 +143,8 @@ def evaluate_seeds(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, 
                    detail: bool = False, explore: bool = False) -> list[dict]:
     """`evaluate` for every seed of a seed batch (params, norm, keys with a leading [S] axis) in one
     compiled program: a list of S {letter: stats} dicts, each with "_seconds" (the whole program's)."""
-    T = episode_length
-    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
-    t0 = time.perf_counter()
-    roll = rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, keys, T, compiler_options, seed_axis=True,
-                    explore=explore)
-    seconds = time.perf_counter() - t0
-    return [{**summarise(env, jax.tree.map(lambda x, s=s: x[s], roll), letters, episodes, T, detail),
-             "_seconds": seconds} for s in range(roll.reward.shape[0])]
+    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, True, compiler_options,
+                          detail)(keys, params, norm, explore)
 
 
 def format_table(title: str, results: dict) -> str:
@@ -134,5 +159,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["HIST_EDGES", "evaluate", "evaluate_seeds", "format_table", "resolve_tasks", "rollouts", "run_tasks",
-           "summarise"]
+__all__ = ["HIST_EDGES", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
+           "resolve_tasks", "rollouts", "run_tasks", "summarise"]

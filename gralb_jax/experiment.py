@@ -121,6 +121,9 @@ def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, ar
         if cfg.train_task:  # the MB oracle: every rollout on one test task, its switching schedule included
             task = envs.test_task(env, cfg.train_task, cfg.episode_length)
             sample_task = lambda key: task  # noqa: E731
+        elif cfg.train_force_range:
+            g_min, g_max = cfg.train_force_range
+            sample_task = lambda key: env.sample_force_task(key, g_min, g_max)  # noqa: E731
         trainer = Trainer(env, learner, tcfg, mesh=mesh, sample_task=sample_task)
     return SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer
 
@@ -204,6 +207,19 @@ def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: i
     if exp.seed_axis:
         return evaluation.evaluate_seeds(*args, detail=detail, explore=explore)
     return evaluation.evaluate(*args, detail=detail, explore=explore)
+
+
+def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_length: int | None = None,
+                   detail: bool = False):
+    """`evaluate_fn(key, state, explore=False)`: `evaluate` from one program compiled once (for an
+    evaluation after every iteration)."""
+    if not isinstance(exp.env, envs.Env):
+        raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
+    cfg = exp.cfg
+    fn = evaluation.make_evaluator(exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, letters,
+                                   episodes, episode_length or eval_episode_length(cfg), exp.seed_axis,
+                                   compiler_options(cfg), detail)
+    return lambda key, state, explore=False: fn(key, state.params, state.norm, explore)
 
 
 def table_title(cfg: Config) -> str:

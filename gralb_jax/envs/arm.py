@@ -100,7 +100,11 @@ class ArmEnv(base.MJXEnv):
         return -jnp.sum(jnp.square(next_obs[..., -3:]), axis=-1)
 
     def sample_train_task(self, key) -> base.Task:
-        g = jax.random.uniform(key, (), minval=G_TRAIN[0], maxval=G_TRAIN[1])
+        return self.sample_force_task(key, *G_TRAIN)
+
+    def sample_force_task(self, key, g_min: float, g_max: float) -> base.Task:
+        """A constant downward force m * g with g ~ U(g_min, g_max) (Fig. 7's training force ranges)."""
+        g = jax.random.uniform(key, (), minval=g_min, maxval=g_max)
         return self.constant_task(_down(g))
 
     def test_tasks(self, episode_length: int) -> dict:

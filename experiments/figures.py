@@ -1,0 +1,450 @@
+"""Figures 3, 4, 7, 8 and 9 and the README of a grid's results folder, from whatever cells exist.
+
+    python -m experiments.figures results/small
+
+Statistics: the unit of replication is the training seed. Each seed's episodes are averaged first;
+means over seeds carry a 95% Student-t interval (n - 1 degrees of freedom; none with one seed). A
+difference between two algorithms (GrBAL - MB) is a Welch interval over the two sets of seeds, which
+share nothing but their seed numbers. Fig. 4 normalises a return affinely per task, with the random
+policy at 0 and the MB oracle at 1 (a ratio R / R_oracle flips sign or explodes when returns are near
+zero or negative, as many are at `small`); the anchors' own spread is not propagated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import sys
+import warnings
+
+import numpy as np
+from scipy import stats
+
+from experiments.reproduce import ALGO_CELLS, GRID_ENVS, cell_files, cells_of
+from gralb_jax import runtime
+from gralb_jax.evaluation import HIST_EDGES
+
+ALGOS = ("grbal", "rebal", "mb", "mbde")
+LABELS = {"grbal": "GrBAL", "rebal": "ReBAL", "mb": "MB", "mbde": "MB+DE", "random": "random", "oracle": "MB oracle"}
+COLORS = {"grbal": "tab:red", "rebal": "tab:orange", "mb": "tab:blue", "mbde": "tab:green"}
+ENV_ORDER = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
+FIG7_RANGES = ("none", "narrow", "train", "wide")
+# Test tasks whose MB oracle the paper says GrBAL beats (pier (g), fast-adapting ant (j)).
+ABOVE_ORACLE = ("g", "j")
+
+
+def load(folder: str) -> dict:
+    """{(env, cell): result} of every results file in folder."""
+    out = {}
+    for path in sorted(glob.glob(os.path.join(folder, "*__*.json"))):
+        with open(path) as f:
+            r = json.load(f)
+        out[(r["env"], r["cell"])] = r
+    return out
+
+
+def seed_values(result: dict, letter: str, key: str = "return_mean") -> np.ndarray:
+    """Per-seed value of `key` on task `letter` (episodes averaged within the seed)."""
+    return np.asarray([s["tasks"][letter][key] for s in result["per_seed"] if letter in s["tasks"]], np.float64)
+
+
+def mean_ci(x) -> tuple[float, float]:
+    """Mean over seeds and the half-width of its 95% t interval (nan with fewer than 2 seeds)."""
+    x = np.asarray(x, np.float64)
+    if len(x) < 2:
+        return (float(x.mean()) if len(x) else math.nan), math.nan
+    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def welch_ci(a, b) -> tuple[float, float, float]:
+    """mean(a) - mean(b) and its 95% Welch interval (lo, hi)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    d = a.mean() - b.mean()
+    if len(a) < 2 or len(b) < 2:
+        return float(d), math.nan, math.nan
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return float(d), float(d), float(d)
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    h = stats.t.ppf(0.975, dof) * se
+    return float(d), float(d - h), float(d + h)
+
+
+def verdict(lo: float, hi: float) -> str:
+    if math.isnan(lo):
+        return "not shown (one seed)"
+    if lo > 0:
+        return "holds"
+    if hi < 0:
+        return "does not hold"
+    return "not shown (interval spans 0)"
+
+
+def tasks_of(results: dict, env: str) -> list[str]:
+    letters = set()
+    for (e, cell), r in results.items():
+        if e == env and not cell.startswith("fig7_"):
+            for s in r["per_seed"]:
+                letters |= set(s["tasks"])
+    return sorted(letters)
+
+
+def oracle_of(results: dict, env: str, letter: str):
+    return results.get((env, f"mb_oracle_{letter}"))
+
+
+def normalised(results: dict, env: str, letter: str, result: dict):
+    """Per-seed returns of `result` on `letter` with random = 0 and the MB oracle = 1, or None."""
+    rnd, orc = results.get((env, "random")), oracle_of(results, env, letter)
+    if rnd is None or orc is None:
+        return None
+    lo, hi = seed_values(rnd, letter).mean(), seed_values(orc, letter).mean()
+    if hi == lo:
+        return None
+    return (seed_values(result, letter) - lo) / (hi - lo)
+
+
+# ---- figures -------------------------------------------------------------------------------------
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig3(results: dict, path: str) -> bool:
+    """Return on the test tasks (mean over the env's tasks) against the data used, per env."""
+    envs_ = [e for e in ENV_ORDER if any((e, a) in results and results[(e, a)]["curve"] for a in ALGOS)]
+    if not envs_:
+        return False
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(envs_), figsize=(4.2 * len(envs_), 3.4), squeeze=False)
+    for ax, env in zip(axes[0], envs_, strict=True):
+        for algo in ALGOS:
+            r = results.get((env, algo))
+            if r is None or not r["curve"]:
+                continue
+            x = np.asarray([c["env_steps"] for c in r["curve"]], np.float64)
+            # per iteration: mean over tasks of each seed's return, then mean and interval over seeds
+            per = [np.mean([np.asarray(v) for v in c["test_return"].values()], axis=0) for c in r["curve"]]
+            m = np.asarray([mean_ci(p)[0] for p in per])
+            h = np.nan_to_num(np.asarray([mean_ci(p)[1] for p in per]))
+            ax.plot(x, m, color=COLORS[algo], label=LABELS[algo])
+            ax.fill_between(x, m - h, m + h, color=COLORS[algo], alpha=0.15)
+        dt = next(results[(env, a)]["dt"] for a in ALGOS if (env, a) in results)
+        ax.set_title(f"{env}", fontsize=10)
+        ax.set_xlabel(f"env steps (x {dt} s)")
+        ax.set_ylabel("test return (mean of tasks)")
+        ax.legend(fontsize=7)
+    fig.suptitle("Fig. 3: test return against data used (95% t over seeds)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def fig4(results: dict, path: str) -> bool:
+    """Return per test task, random = 0 and MB oracle = 1, mean over seeds with 95% intervals."""
+    rows = []
+    for env in ENV_ORDER:
+        for letter in tasks_of(results, env):
+            vals = {a: normalised(results, env, letter, results[(env, a)]) for a in ALGOS if (env, a) in results}
+            vals = {a: v for a, v in vals.items() if v is not None and len(v)}
+            if vals:
+                rows.append((env, letter, vals))
+    if not rows:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 3.6))
+    width = 0.8 / len(ALGOS)
+    for j, algo in enumerate(ALGOS):
+        xs, ms, hs = [], [], []
+        for i, (_, _, vals) in enumerate(rows):
+            if algo in vals:
+                m, h = mean_ci(vals[algo])
+                xs.append(i + (j - 1.5) * width)
+                ms.append(m)
+                hs.append(0 if math.isnan(h) else h)
+        ax.bar(xs, ms, width, yerr=hs, color=COLORS[algo], label=LABELS[algo], capsize=2)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xticks(range(len(rows)))
+    ax.set_xticklabels([f"({letter})\n{env}" for env, letter, _ in rows], fontsize=7)
+    ax.set_ylabel("return, random 0, MB oracle 1")
+    ax.set_title("Fig. 4: normalised return per test task (mean over seeds, 95% t)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def _grbal_like(results):
+    return [(env, a) for env in ENV_ORDER for a in ("grbal", "rebal") if (env, a) in results]
+
+
+def fig8(results: dict, path: str, edges) -> bool:
+    """Histograms of the K-step error before and after adaptation, per task, GrBAL and ReBAL."""
+    cells = _grbal_like(results)
+    panels = [(env, a, letter) for env, a in cells for letter in tasks_of(results, env)
+              if letter in results[(env, a)]["per_seed"][0]["tasks"]]
+    if not panels:
+        return False
+    plt = _plt()
+    cols = 6
+    rows_ = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(2.6 * cols, 2.1 * rows_), squeeze=False)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    for ax, (env, a, letter) in zip(axes.flat, panels, strict=False):
+        r = results[(env, a)]
+        pre = np.sum([s["tasks"][letter]["hist_pre"] for s in r["per_seed"]], axis=0)
+        post = np.sum([s["tasks"][letter]["hist_post"] for s in r["per_seed"]], axis=0)
+        ax.step(centers, pre / max(pre.sum(), 1), where="mid", color="0.5", label="pre")
+        ax.step(centers, post / max(post.sum(), 1), where="mid", color=COLORS[a], label="post")
+        ax.set_title(f"({letter}) {LABELS[a]} {env}", fontsize=7)
+        ax.set_xlabel("log10 K-step error", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6)
+    fig.suptitle("Fig. 8: K-step normalised error before (pre) and after (post) adaptation, all seeds' episodes",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return True
+
+
+def fig9(results: dict, path: str) -> bool:
+    """The K-step error at each time step, pre vs post adaptation, per task (mean over seeds)."""
+    cells = _grbal_like(results)
+    panels = [(env, a, letter) for env, a in cells for letter in tasks_of(results, env)
+              if letter in results[(env, a)]["per_seed"][0]["tasks"]]
+    if not panels:
+        return False
+    plt = _plt()
+    cols = 6
+    rows_ = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(2.6 * cols, 2.1 * rows_), squeeze=False)
+    for ax, (env, a, letter) in zip(axes.flat, panels, strict=False):
+        r = results[(env, a)]
+        for key, color, label in (("err_pre_t", "0.5", "pre"), ("err_post_t", COLORS[a], "post")):
+            curves = np.asarray([[np.nan if v is None else v for v in s["tasks"][letter][key]] for s in r["per_seed"]])
+            with warnings.catch_warnings():  # steps before the first full window have no error: NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ax.plot(np.nanmean(curves, axis=0), color=color, lw=0.8, label=label)
+        ax.set_yscale("log")
+        ax.set_title(f"({letter}) {LABELS[a]} {env}", fontsize=7)
+        ax.set_xlabel("time step", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6)
+    fig.suptitle("Fig. 9: K-step error at each step of an episode, pre vs post adaptation (mean over seeds)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return True
+
+
+def fig7(results: dict, path: str) -> bool:
+    """The arm trained with GrBAL on forces from different ranges, tested on (k), (l), (m)."""
+    cells = [(r, results[("arm_force", f"fig7_{r}")]) for r in FIG7_RANGES if ("arm_force", f"fig7_{r}") in results]
+    if not cells:
+        return False
+    plt = _plt()
+    letters = ("k", "l", "m")
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    width = 0.8 / len(cells)
+    for j, (name, r) in enumerate(cells):
+        ms, hs = zip(*[mean_ci(seed_values(r, letter)) for letter in letters], strict=True)
+        ax.bar(np.arange(3) + (j - (len(cells) - 1) / 2) * width, ms, width, yerr=np.nan_to_num(hs), capsize=2,
+               label=f"{name}: g ~ U{tuple(r['train_force_range'])}")
+    ax.set_xticks(range(3))
+    ax.set_xticklabels([f"({x})" for x in letters])
+    ax.set_ylabel("return (mean over seeds, 95% t)")
+    ax.set_title("Fig. 7: GrBAL on the arm, training forces from different ranges", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+# ---- the README ----------------------------------------------------------------------------------
+
+def _fmt(m, h, nd=1):
+    if math.isnan(m):
+        return "-"
+    return f"{m:.{nd}f}" + ("" if math.isnan(h) else f" ± {h:.{nd}f}")
+
+
+def _diff(d, lo, hi, nd=1):
+    return f"{d:+.{nd}f}" + ("" if math.isnan(lo) else f" [{lo:+.{nd}f}, {hi:+.{nd}f}]")
+
+
+def table(results: dict) -> list[str]:
+    lines = ["| task | random | MB oracle | GrBAL | ReBAL | MB | MB+DE | GrBAL normalised | GrBAL - MB | GrBAL - MB+DE |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for env in ENV_ORDER:
+        for letter in tasks_of(results, env):
+            cell = {}
+            for name, key in (("random", (env, "random")), ("oracle", (env, f"mb_oracle_{letter}")),
+                              *((a, (env, a)) for a in ALGOS)):
+                r = results.get(key)
+                cell[name] = seed_values(r, letter) if r is not None else np.zeros(0)
+            norm = normalised(results, env, letter, results[(env, "grbal")]) if (env, "grbal") in results else None
+            row = [f"({letter}) {env}"] + [_fmt(*mean_ci(cell[n])) if len(cell[n]) else "-" for n in
+                                           ("random", "oracle", *ALGOS)]
+            row.append(_fmt(*mean_ci(norm), nd=2) if norm is not None else "-")
+            for other in ("mb", "mbde"):
+                row.append(_diff(*welch_ci(cell["grbal"], cell[other])) if len(cell["grbal"]) and len(cell[other])
+                           else "-")
+            lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def claims(results: dict) -> list[str]:
+    """The paper's claims, one line each, per task, with a verdict."""
+    rows = ["| claim | task | measured | verdict |", "| --- | --- | --- | --- |"]
+    overall = {}
+    for env in ENV_ORDER:
+        for letter in tasks_of(results, env):
+            g = results.get((env, "grbal"))
+            for other, claim in (("mb", "GrBAL above MB"), ("mbde", "GrBAL above MB+DE")):
+                o = results.get((env, other))
+                if g is None or o is None:
+                    v, text = "not yet measured", "-"
+                else:
+                    d, lo, hi = welch_ci(seed_values(g, letter), seed_values(o, letter))
+                    v, text = verdict(lo, hi), _diff(d, lo, hi)
+                rows.append(f"| {claim} on every task | ({letter}) {env} | {text} | {v} |")
+                overall.setdefault(f"{claim} on every task", []).append(v)
+            if letter in ABOVE_ORACLE:
+                o = oracle_of(results, env, letter)
+                if g is None or o is None:
+                    v, text = "not yet measured", "-"
+                else:
+                    d, lo, hi = welch_ci(seed_values(g, letter), seed_values(o, letter))
+                    v, text = verdict(lo, hi), _diff(d, lo, hi)
+                rows.append(f"| GrBAL above the MB oracle on (g) and (j) | ({letter}) {env} | {text} | {v} |")
+                overall.setdefault("GrBAL above the MB oracle on (g) and (j)", []).append(v)
+            if g is None:
+                v, text = "not yet measured", "-"
+            else:
+                # Paired per seed: pre and post are the same episodes' windows; medians, since a few
+                # windows far from the data dominate a mean.
+                d = seed_values(g, letter, "err_post_median") - seed_values(g, letter, "err_pre_median")
+                m, h = mean_ci(d)
+                lo, hi = (m - h, m + h) if not math.isnan(h) else (math.nan, math.nan)
+                v = verdict(-hi, -lo) if not math.isnan(lo) else "not shown (one seed)"
+                text = f"median post - pre {_diff(m, lo, hi, 4)}"
+            rows.append(f"| GrBAL's post-update error below pre-update on every task | ({letter}) {env} | {text} | {v} |")
+            overall.setdefault("GrBAL's post-update error below pre-update on every task", []).append(v)
+    summary = ["| claim | verdict over the measured tasks |", "| --- | --- |"]
+    for claim, vs in overall.items():
+        if all(v == "holds" for v in vs):
+            s = f"holds on all {len(vs)} measured tasks"
+        elif any(v == "does not hold" for v in vs):
+            s = f"does not hold on {sum(v == 'does not hold' for v in vs)} of {len(vs)} tasks"
+        else:
+            s = f"holds on {sum(v == 'holds' for v in vs)} of {len(vs)}; not shown or not measured on the rest"
+        summary.append(f"| {claim} | {s} |")
+    return summary + [""] + rows
+
+
+def missing(results: dict, preset: str, seeds: int) -> list[str]:
+    """Cells of the grid with no results file, and the command that fills them."""
+    out = []
+    for env in GRID_ENVS:
+        for cell in cells_of(env, ALGO_CELLS):
+            for f in cell_files(cell):
+                if (env, f) not in results:
+                    out.append(f"{env}__{f}")
+    return out
+
+
+def wall_table(results: dict) -> list[str]:
+    lines = ["| cell | seeds | card | compile s | collection s | meta-training s | per-iteration eval s | final eval s | process s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (env, cell), r in sorted(results.items()):
+        w = r.get("wall_s", {})
+        vals = [w.get(k) for k in ("compile", "collection", "meta_training", "per_iteration_eval", "final_eval", "process")]
+        lines.append(f"| {env}__{cell} | {len(r['seeds'])} | {r['card']} | " +
+                     " | ".join("-" if v is None else f"{v:.0f}" for v in vals) + " |")
+    return lines
+
+
+def readme(results: dict, folder: str, figures: list[str]) -> str:
+    any_r = next(iter(results.values()))
+    preset, seeds = any_r["preset"], len(any_r["seeds"])
+    cfg = any_r["config"]
+    miss = missing(results, preset, seeds)
+    out_arg = os.path.relpath(folder)
+    lines = [f"# Results: the `{preset}` grid", "",
+             f"What holds now in `{out_arg}`, generated by `python -m experiments.figures {out_arg}` from the "
+             f"results files beside this README (one per cell). {seeds} training seeds per cell, trained in one "
+             "program; statistics over seeds (each seed's episodes averaged first), 95% Student-t intervals.", ""]
+    if preset == "small":
+        lines += ["**`small` is a CPU size, not the paper's.** It trains a 2 x 64 model for 8 iterations of 16 "
+                  "rollouts of 150 steps (2400 env steps per iteration, MB oracles 7200), plans with 128-256 "
+                  "candidates over 8-10 steps, and evaluates 150-step episodes. Returns at this size are not the "
+                  "paper's and say little about its claims at paper size; they are the first complete answer this "
+                  "code can give on a CPU, and a check that every part of the pipeline runs. The paper-size cells "
+                  "are `python -m experiments.reproduce --preset paper --seeds 5` on a GPU.", ""]
+    lines += ["Reproduce: `" + f"python -m experiments.reproduce --preset {preset} --seeds {seeds} "
+              f"--eval-episodes {any_r.get('eval_episodes', cfg['eval_episodes'])} --out {out_arg}` (skips the cells "
+              f"that exist), then `python -m experiments.figures {out_arg}`.", "",
+              "Cells: `random` (uniform random actions: Fig. 4's 0), `grbal`, `rebal`, `mb`, `mbde` (the mb cell's "
+              "models with the test-time gradient step), `mb_oracle_<task>` (MB trained on that test task alone, "
+              "its switching schedule included, with 3x MB's data per iteration: Fig. 4's 1), `fig7_<range>` (GrBAL "
+              "on the arm with training forces from a range). Fig. 3's curves come from an evaluation on the test "
+              "tasks after every iteration (the driver's hook, on the state just checkpointed); the model-free "
+              "baselines (TRPO, MAML-RL, PPO) do not exist yet, so Fig. 3 has no dotted lines.", ""]
+    lines += ["## The paper's claims", ""] + claims(results) + [""]
+    lines += ["## Fig. 4 numbers: return per test task", "",
+              "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1), and the "
+              "differences GrBAL - MB and GrBAL - MB+DE with their 95% Welch intervals.", ""] + table(results) + [""]
+    lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    lines += ["## Wall time per cell", "", "Seconds on the card named; compile apart from the rest.", ""] + \
+        wall_table(results) + [""]
+    lines += ["## Missing cells", ""]
+    if miss:
+        lines += [f"{len(miss)} cells have no results yet: " + ", ".join(f"`{m}`" for m in miss) + ".", "",
+                  f"Fill them with `python -m experiments.reproduce --preset {preset} --seeds {seeds} --out {out_arg}` "
+                  "(add `--envs ENV` / `--algos KIND` to choose).", ""]
+    else:
+        lines += ["None.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.figures", description=__doc__.splitlines()[0])
+    p.add_argument("folder", help="a results folder of experiments.reproduce")
+    args = p.parse_args(argv)
+    results = load(args.folder)
+    if not results:
+        print(f"error: no results files (*__*.json) in {args.folder}", file=sys.stderr)
+        raise SystemExit(2)
+    runtime.quiet()
+    made = []
+    for name, fn in (("fig3.png", fig3), ("fig4.png", fig4), ("fig7.png", fig7), ("fig8.png", fig8), ("fig9.png", fig9)):
+        path = os.path.join(args.folder, name)
+        ok = fn(results, path, HIST_EDGES) if fn is fig8 else fn(results, path)
+        if ok:
+            made.append(name)
+    with open(os.path.join(args.folder, "README.md"), "w") as f:
+        f.write(readme(results, args.folder, made))
+    print(f"wrote {', '.join(made)} and README.md in {args.folder} from {len(results)} cells")
+
+
+if __name__ == "__main__":
+    main()

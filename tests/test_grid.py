@@ -1,0 +1,54 @@
+"""The experiment grid at tiny size: cells write their results files with every seed, the MB+DE cell comes
+from the MB cell, an existing cell is skipped, and the figures and README come from whatever cells exist."""
+
+import json
+import os
+
+import numpy as np
+
+from experiments import figures, reproduce
+
+
+def test_grid_cells_results_and_figures(tmp_path):
+    out = str(tmp_path / "grid")
+    ran = reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb"], out, progress=False, log=lambda *_: None)
+    assert ran == ["hc_disabled__random", "hc_disabled__mb"]
+    assert reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb", "mbde"], out, progress=False,
+                              log=lambda *_: None) == []  # every file exists: nothing runs again
+    reproduce.run_trained("hc_disabled", "mb_oracle_a", "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
+    files = sorted(f for f in os.listdir(out) if f.endswith(".json"))
+    assert files == ["hc_disabled__mb.json", "hc_disabled__mb_oracle_a.json", "hc_disabled__mbde.json",
+                     "hc_disabled__random.json"]
+    mb = json.load(open(os.path.join(out, "hc_disabled__mb.json")))
+    mbde = json.load(open(os.path.join(out, "hc_disabled__mbde.json")))
+    oracle = json.load(open(os.path.join(out, "hc_disabled__mb_oracle_a.json")))
+    assert mb["seeds"] == [0, 1] and len(mb["per_seed"]) == 2 and mbde["algo"] == "mbde"
+    assert [c["iteration"] for c in mb["curve"]] == [0, 1] and len(mb["curve"][1]["test_return"]["c"]) == 2
+    for key in ("compile", "collection", "meta_training", "per_iteration_eval", "final_eval"):
+        assert mb["wall_s"][key] >= 0
+    assert set(mb["per_seed"][0]["tasks"]) == {"a", "b", "c"} and set(oracle["per_seed"][1]["tasks"]) == {"a"}
+    assert oracle["oracle_task"] == "a" and oracle["config"]["num_envs"] == 3 * mb["config"]["num_envs"]
+    # The same models, evaluated with and without the test-time step: the same training curve.
+    assert [c["return"] for c in mb["curve"]] == [c["return"] for c in mbde["curve"]]
+    assert mb["versions"]["jax"] and mb["card"]
+
+    figures.main([out])
+    readme = open(os.path.join(out, "README.md")).read()
+    assert os.path.exists(os.path.join(out, "fig4.png")) and os.path.exists(os.path.join(out, "fig3.png"))
+    assert "| GrBAL above MB on every task | (a) hc_disabled | - | not yet measured |" in readme
+    assert "`hc_disabled__grbal`" in readme  # listed among the missing cells
+    # Fig. 4's normalisation by hand: random 0, oracle 1 on task a.
+    rnd, orc = (np.mean([s["tasks"]["a"]["return_mean"] for s in r["per_seed"]])
+                for r in (json.load(open(os.path.join(out, "hc_disabled__random.json"))), oracle))
+    want = (np.asarray([s["tasks"]["a"]["return_mean"] for s in mb["per_seed"]]) - rnd) / (orc - rnd)
+    res = figures.load(out)
+    np.testing.assert_allclose(figures.normalised(res, "hc_disabled", "a", res[("hc_disabled", "mb")]), want)
+
+
+def test_statistics_against_closed_forms():
+    m, h = figures.mean_ci([1.0, 2.0, 3.0])
+    assert m == 2.0 and abs(h - 4.302652729911275 * 1.0 / np.sqrt(3)) < 1e-9  # t(0.975, 2) * sd / sqrt(n)
+    d, lo, hi = figures.welch_ci([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
+    assert d == 0.0 and lo < 0 < hi and abs(hi + lo) < 1e-12
+    assert figures.verdict(0.1, 0.5) == "holds" and figures.verdict(-0.5, -0.1) == "does not hold"
+    assert figures.verdict(-0.1, 0.5).startswith("not shown")
