@@ -363,14 +363,15 @@ def bench_c_mujoco(env_name, env, rows):
         rows.append({"bench": "physics_c_mujoco_rollout", "env": env_name, "error": f"{type(e).__name__}: {e}"})
 
 
-def timed_iterations(trainer, n: int):
+def timed_iterations(trainer, n: int, key=None):
     """Compile collection and meta-training apart (ahead of time), then run n iterations of Alg. 1.
 
+    key: the init key (default PRNGKey(0); a seed batch takes one key per seed).
     Returns (compile_s, [(collect_s, meta_train_s, train_steps)] per iteration, {"collect": compiled,
     "meta_train": compiled, "state": final state}). A compiled program raises on any change of shape
     or sharding, so finishing means nothing recompiled.
     """
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = trainer.init(jax.random.PRNGKey(0) if key is None else key)
     t0 = time.perf_counter()
     opts = runtime.compiler_options(False)
     collect = jax.jit(trainer.collect).lower(state).compile(compiler_options=opts)
@@ -385,7 +386,7 @@ def timed_iterations(trainer, n: int):
         t1 = time.perf_counter()
         state, m = train(state)
         jax.block_until_ready(state)
-        times.append((t1 - t, time.perf_counter() - t1, int(m["train_steps"])))
+        times.append((t1 - t, time.perf_counter() - t1, int(np.max(np.asarray(m["train_steps"])))))
     return compile_s, times, {"collect": collect, "meta_train": train, "state": state}
 
 

@@ -240,6 +240,8 @@ def fig9(results: dict, path: str) -> bool:
             with warnings.catch_warnings():  # steps before the first full window have no error: NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 ax.plot(np.nanmean(curves, axis=0), color=color, lw=0.8, label=label)
+        for t in r["per_seed"][0]["tasks"][letter].get("switch_steps", []):
+            ax.axvline(t, color="k", lw=0.6, ls=":")  # the task switches here
         ax.set_yscale("log")
         ax.set_title(f"({letter}) {LABELS[a]} {env}", fontsize=7)
         ax.set_xlabel("time step", fontsize=7)

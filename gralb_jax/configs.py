@@ -204,11 +204,12 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
 def windows_per_batch(transitions: int, M: int, K: int) -> int:
     """Windows of M + K transitions per meta-gradient step that hold about `transitions` transitions.
 
-    The paper's tables give one "batch size" for every algorithm (500 for half-cheetah and ant);
-    for MB it counts transitions, and the reference code's GrBAL meta-batch is 20 windows of 2 x 16
-    transitions (640), so the presets read it as transitions per step for GrBAL and ReBAL too:
-    half-cheetah 500 / 64 -> 8 windows, ant 500 / 26 -> 19 (rounded to an even count, 20, so that
-    two devices can share it). Read as 500 windows, an epoch over 64k transitions is 2 steps and the
+    The paper's tables give one "batch size" for every algorithm (500 for half-cheetah and ant); for MB
+    it counts transitions, so the presets read it as transitions per step for GrBAL and ReBAL too:
+    half-cheetah 500 / 64 -> 8 windows, ant 500 / 26 -> 19 (rounded to an even count, 20, so that two
+    devices can share it). The reference code's meta-batch default is 20 windows of 2 x 16 transitions,
+    but its run script passes 10 windows and it stops meta-training early on a validation loss, so it
+    settles neither reading. Read as 500 windows, an epoch over 64k transitions is 2 steps and the
     meta-model stays far under-trained (a measured training loss 4x MB's at the same data).
     A `batch_size=` override is taken as windows.
     """

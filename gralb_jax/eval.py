@@ -21,6 +21,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m gralb_jax.eval", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="training workdir (or its checkpoints/ or checkpoints/N)")
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
+    p.add_argument("--validation", type=int, default=0,
+                   help="evaluate on N validation tasks (held-out draws from the training distribution) instead")
     p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: config's eval_episodes)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
@@ -46,7 +48,10 @@ def main(argv=None):
     T = args.episode_length or experiment.eval_episode_length(cfg)
     if T < cfg.M + cfg.K + 1:
         raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
-    letters = evaluation.resolve_tasks(exp.env, args.tasks, T)
+    if args.validation < 0 or (args.validation and args.tasks):
+        raise GralbError("--validation takes a count >= 1 and replaces --tasks: choose one")
+    letters = evaluation.validation_tasks(exp.env, args.validation) if args.validation else \
+        evaluation.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval_episodes
     keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)]) \
         if exp.seed_axis else jax.random.PRNGKey(args.seed)

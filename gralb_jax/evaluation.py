@@ -25,6 +25,26 @@ def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
     return letters
 
 
+# Validation tasks are training-distribution draws from this root key, folded with their index; runs draw
+# their training tasks from splits of PRNGKey(seed), so no run trains on them.
+VALIDATION_ROOT = 20191
+
+
+def validation_tasks(env: envs.Env, num_tasks: int) -> dict:
+    """{"v0": (description, Task), ...}: `num_tasks` tasks of the training distribution, the same for every
+    run and never a test task, on which choices (step sizes, planners, presets) are made."""
+    root = jax.random.PRNGKey(VALIDATION_ROOT)
+    return {f"v{i}": (f"validation draw {i} from the training distribution",
+                      env.sample_train_task(jax.random.fold_in(root, i))) for i in range(num_tasks)}
+
+
+def task_table(env: envs.Env, letters: list[str], episode_length: int, validation: int = 0) -> dict:
+    """{name: (description, Task)}: the test tasks `letters`, then `validation` validation tasks."""
+    table = {letter: (env.test_tasks(episode_length)[letter][0], envs.test_task(env, letter, episode_length))
+             for letter in letters}
+    return {**table, **validation_tasks(env, validation)}
+
+
 def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, tasks: list,
                   episode_length: int, seed_axis: bool = False, compiler_options: dict | None = None):
     """`run(key, params, norm, explore) -> Rollout` of Algorithm 2 on every task of `tasks` (one episode
@@ -66,17 +86,19 @@ def make_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, 
     """`evaluate_fn(key, params, norm, explore=False)`: the results of `evaluate` (or, with `seed_axis`, of
     `evaluate_seeds`) from one program compiled once, for evaluating a run after every iteration."""
     T = episode_length
-    tasks = [envs.test_task(env, letter, T) for letter in letters for _ in range(episodes)]
+    table = letters if isinstance(letters, dict) else task_table(env, letters, T)
+    tasks = [task for _, task in table.values() for _ in range(episodes)]
     run = make_rollouts(env, learner, planner_cfg, M, K, tasks, T, seed_axis, compiler_options)
 
     def evaluate_fn(key, params, norm, explore: bool = False):
         t0 = time.perf_counter()
         roll = run(key, params, norm, explore)
         seconds = time.perf_counter() - t0
+        stats = lambda r: summarise(env, r, table, episodes, T, detail, M, K, planner_cfg.horizon)  # noqa: E731
         if not seed_axis:
-            return {**summarise(env, roll, letters, episodes, T, detail), "_seconds": seconds}
-        return [{**summarise(env, jax.tree.map(lambda x, s=s: x[s], roll), letters, episodes, T, detail),
-                 "_seconds": seconds} for s in range(roll.reward.shape[0])]
+            return {**stats(roll), "_seconds": seconds}
+        return [{**stats(jax.tree.map(lambda x, s=s: x[s], roll)), "_seconds": seconds}
+                for s in range(roll.reward.shape[0])]
 
     return evaluate_fn
 
@@ -101,12 +123,31 @@ def _histogram(e, w):
     return np.histogram(np.clip(np.log10(v), HIST_EDGES[0], HIST_EDGES[-1]), HIST_EDGES)[0].astype(int).tolist()
 
 
-def summarise(env: envs.Env, roll, letters: list[str], episodes: int, episode_length: int,
-              detail: bool = False) -> dict:
-    """{letter: stats} of a host Rollout [len(letters) * episodes, T] in (task, episode) order. detail adds
+def _plan_returns(pred, reward, horizon: int):
+    """(predicted, obtained) over the planner's horizon from every step t <= T - H with a finite prediction:
+    the top candidate's predicted return and the rewards the env then gave over the same H steps."""
+    T = reward.shape[-1]
+    if horizon is None or horizon > T:
+        return np.zeros(0), np.zeros(0)
+    csum = np.concatenate([np.zeros(reward.shape[:-1] + (1,)), np.cumsum(reward, axis=-1)], axis=-1)
+    obtained = csum[..., horizon:] - csum[..., :-horizon]  # [E, T - H + 1]
+    predicted = pred[..., : T - horizon + 1]
+    ok = np.isfinite(predicted)
+    return predicted[ok], obtained[ok]
+
+
+def summarise(env: envs.Env, roll, tasks: dict, episodes: int, episode_length: int,
+              detail: bool = False, M: int | None = None, K: int | None = None, horizon: int | None = None) -> dict:
+    """{name: stats} of a host Rollout [len(tasks) * episodes, T] in (task, episode) order; tasks is
+    {name: (description, Task)} (`task_table`).
+
+    With M and K: the K-step errors also where the adaptation window is partial (K < t < M + K: the
+    model adapted on 1 to M - 1 transitions), which the full-window statistics leave out. With the
+    planner's horizon: its top predicted return against the return then obtained over the same steps.
+    Always: episodes in which the env reports the robot flipped or fallen (`Env.failed`). detail adds
     the per-episode returns, the per-step errors (Fig. 9) and their histograms (Fig. 8)."""
     out = {}
-    for i, letter in enumerate(letters):
+    for i, letter in enumerate(tasks):
         sl = slice(i * episodes, (i + 1) * episodes)
         ret = roll.reward[sl].sum(axis=-1)
         pre, pre_median = online.masked_mean_median(roll.err_pre[sl], roll.err_valid[sl])
@@ -120,20 +161,39 @@ def summarise(env: envs.Env, roll, letters: list[str], episodes: int, episode_le
             "err_post_median": float(post_median),
             "episodes": episodes,
             "episode_length": episode_length,
-            "description": env.test_tasks(episode_length)[letter][0],
+            "description": tasks[letter][0],
+            "failed_episodes": int(np.asarray(env.failed(roll.obs[sl])).any(axis=-1).sum()),
         }
+        if M is not None and K is not None:
+            T = roll.err_post.shape[-1]
+            t = np.arange(T)[None, :]
+            partial = np.broadcast_to(((t > K) & (t < M + K)).astype(np.float32), roll.err_post[sl].shape)
+            pre_p, pre_pm = online.masked_mean_median(roll.err_pre[sl], partial)
+            post_p, post_pm = online.masked_mean_median(roll.err_post[sl], partial)
+            out[letter].update(err_pre_partial=float(pre_p), err_post_partial=float(post_p),
+                               err_pre_partial_median=float(pre_pm), err_post_partial_median=float(post_pm))
+        if horizon is not None:
+            predicted, obtained = _plan_returns(np.asarray(roll.pred_return[sl], np.float64),
+                                                np.asarray(roll.reward[sl], np.float64), horizon)
+            if predicted.size:
+                out[letter].update(plan_return_predicted=float(predicted.mean()),
+                                   plan_return_obtained=float(obtained.mean()),
+                                   plan_return_gap_median=float(np.median(predicted - obtained)))
         if detail:
+            starts = np.asarray(tasks[letter][1].start_step)
             e_pre, e_post, w = (np.asarray(x[sl], np.float64) for x in (roll.err_pre, roll.err_post, roll.err_valid))
             out[letter].update(returns=[float(r) for r in ret], err_pre_t=_masked_per_step(e_pre, w),
                                err_post_t=_masked_per_step(e_post, w), hist_pre=_histogram(e_pre, w),
-                               hist_post=_histogram(e_post, w))
+                               hist_post=_histogram(e_post, w),
+                               switch_steps=[int(t) for t in starts if 0 < t < episode_length])
     return out
 
 
 def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
-             letters: list[str], episodes: int, key, episode_length: int, compiler_options: dict | None = None,
+             letters, episodes: int, key, episode_length: int, compiler_options: dict | None = None,
              detail: bool = False, explore: bool = False) -> dict:
-    """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds"."""
+    """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds". letters: test task
+    letters, or a `task_table` (validation tasks, say)."""
     return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, False, compiler_options,
                           detail)(key, params, norm, explore)
 
@@ -159,5 +219,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["HIST_EDGES", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
+__all__ = ["HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
            "resolve_tasks", "rollouts", "run_tasks", "summarise"]

@@ -22,6 +22,9 @@ from gralb_jax import online, planners
 from gralb_jax import sharding as shd
 from gralb_jax.models.normalizer import Normalizer
 
+# Windows of the data drawn after each meta-training phase to measure the adaptation step (metrics).
+DIAGNOSTIC_WINDOWS = 256
+
 try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
     from jax.core import Tracer as _Tracer
 except ImportError:  # pragma: no cover
@@ -159,10 +162,18 @@ class Trainer:
             (_, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, state.norm, windows)
             updates, opt_state = opt.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
-            sums = jax.tree.map(jnp.add, sums, aux)
+            # The meta-gradient's norms before clipping (theta and psi share one global-norm clip).
+            g_theta = optax.global_norm(grads["theta"])
+            g_psi = optax.global_norm(grads["psi"]) if "psi" in grads else jnp.float32(0.0)
+            total = jnp.sqrt(jnp.square(g_theta) + jnp.square(g_psi))
+            step = {**aux, "grad_norm_theta": g_theta, "grad_norm_psi": g_psi,
+                    "clipped": (total > cfg.max_grad_norm).astype(jnp.float32)}
+            sums = {k: (v + step[k] if not k.endswith("_max") else jnp.maximum(v, step[k[:-4]]))
+                    for k, v in sums.items()}
             return params, opt_state, sums
 
-        zero = {"loss_pre": jnp.float32(0.0), "loss_post": jnp.float32(0.0)}
+        zero = {k: jnp.float32(0.0) for k in ("loss_pre", "loss_post", "grad_norm_theta", "grad_norm_psi", "clipped",
+                                               "grad_norm_theta_max", "grad_norm_psi_max")}
         carry, k, done = (state.params, state.opt_state, zero), cfg.train_chunk, 0
         if k > 1:
             # Trips of k steps (an inner loop of static length), then the remainder one by one.
@@ -176,9 +187,25 @@ class Trainer:
             "train_steps": num_steps,
             "skipped_nonfinite": opt_state.total_notfinite.astype(jnp.float32),
             "data_size": state.data.num_transitions(),
+            "grad_norm_theta_mean": sums["grad_norm_theta"] / n,
+            "grad_norm_theta_max": sums["grad_norm_theta_max"],
+            "clipped_share": sums["clipped"] / n,
         }
         if "psi" in params:
-            metrics["psi_mean"] = jnp.mean(jnp.stack(jax.tree.leaves(params["psi"])))
+            psi = jnp.stack(jax.tree.leaves(params["psi"]))  # one step size per weight tensor
+            metrics.update(psi_mean=jnp.mean(psi), psi_min=jnp.min(psi), psi_median=jnp.median(psi), psi_max=jnp.max(psi),
+                           grad_norm_psi_mean=sums["grad_norm_psi"] / n, grad_norm_psi_max=sums["grad_norm_psi_max"])
+        if L > 1:
+            # The adaptation step on fresh windows of the data (a key of its own: training draws no fewer
+            # windows): how often it helps, and how far its worst cases go.
+            w = ds_lib.sample_windows(state.data, jax.random.fold_in(key_train, 2**31 - 1), DIAGNOSTIC_WINDOWS, L)
+            _, aux = jax.vmap(learner.train_loss, in_axes=(None, None, 0))(params, state.norm, w)
+            ratio = aux["loss_post"] / jnp.maximum(aux["loss_pre"], 1e-12)
+            metrics.update(window_ratio_median=jnp.median(ratio), window_ratio_p90=jnp.percentile(ratio, 90),
+                           window_ratio_p99=jnp.percentile(ratio, 99), window_worse_share=jnp.mean(ratio > 1.0))
+            if learner.inner_grad_norm is not None:
+                g = jax.vmap(learner.inner_grad_norm, in_axes=(None, None, 0))(params, state.norm, w)
+                metrics.update(inner_grad_norm_median=jnp.median(g), inner_grad_norm_max=jnp.max(g))
         new = state.replace(params=params, opt_state=opt_state, key=key, iteration=state.iteration + 1)
         return new, metrics
 

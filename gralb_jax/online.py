@@ -62,6 +62,7 @@ class Rollout:
     err_pre: jax.Array  # K-step error of the unadapted model
     err_post: jax.Array  # K-step error after adaptation on the M before
     err_valid: jax.Array  # 1 where a full M + K history existed
+    pred_return: jax.Array  # the planner's top predicted return over its horizon (NaN under random actions)
 
 
 def masked_mean_median(e, w):
@@ -84,7 +85,8 @@ def planner_rollout_fn(learner, planner_cfg: planners.PlannerConfig, theta, norm
 def make_control_step(learner, planner_cfg: planners.PlannerConfig):
     """The adapt-and-plan step of Algorithm 2, for the simulated envs and the robot alike:
 
-    step(key, params, norm, window, obs, carry_mean, reward_fn) -> (action [A], next warm-start mean [H, A])
+    step(key, params, norm, window, obs, mean, reward_fn) -> (action [A], next warm-start mean [H, A],
+                                                             predicted return of the top candidate over H)
 
     window: the newest M transitions (Transitions [M, ...], masked where fewer exist) the model adapts
     on (theta' = u_psi(window, theta), or the unadapted model where the step is not finite); obs [O]:
@@ -99,9 +101,7 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
             return learner.predict(adapted.theta, norm, c, o, a)
 
         fused = planner_rollout_fn(learner, planner_cfg, adapted.theta, norm, reward_fn)
-        action, mean, _ = planners.plan(key, planner_cfg, step_fn, reward_fn, obs, adapted.carry, mean,
-                                        rollout_fn=fused)
-        return action, mean
+        return planners.plan(key, planner_cfg, step_fn, reward_fn, obs, adapted.carry, mean, rollout_fn=fused)
 
     return step
 
@@ -133,9 +133,9 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
                 return control_step(key_plan, params, norm, hist.window(t - M, t), state.obs, mean, env.reward)
 
             def do_random(mean):
-                return jax.random.uniform(key_rand, (A,), minval=-1.0, maxval=1.0), mean
+                return jax.random.uniform(key_rand, (A,), minval=-1.0, maxval=1.0), mean, jnp.float32(jnp.nan)
 
-            action, mean = jax.lax.cond(explore, do_random, do_plan, mean)
+            action, mean, pred = jax.lax.cond(explore, do_random, do_plan, mean)
             # K-step errors of the meta-objective on the most recent K transitions.
             future = hist.window(t - K, t)
             lagged = adapt_or_keep(learner, params, norm, hist.window(t - K - M, t - K))
@@ -143,7 +143,8 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
             err_pre = learner.loss(pre_model, norm, future)
             nxt = env.step(state, action)
             hist = hist.push(state.obs, action, nxt.obs, t)
-            out = (state.obs, action, nxt.obs, nxt.reward, err_pre, err_post, (t >= W).astype(jnp.float32))
+            out = (state.obs, action, nxt.obs, nxt.reward, err_pre, err_post, (t >= W).astype(jnp.float32),
+                   pred.astype(jnp.float32))
             return (nxt, hist, mean), out
 
         _, outs = jax.lax.scan(body, (state, hist, mean), jax.random.split(key_steps, episode_length))

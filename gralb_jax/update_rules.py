@@ -53,6 +53,8 @@ class Learner(NamedTuple):
     # MLP learners: (theta, norm, reward_fn) -> rollout_fn for `planners.plan`, the horizon as one
     # Pallas kernel (gralb_jax.models.fused_rollout); None for recurrent models.
     fused_rollout: Callable | None = None
+    # GrBAL: (params, norm, window[M+K]) -> the norm of the inner gradient on the window's first M.
+    inner_grad_norm: Callable | None = None
 
 
 def _fused_rollout(dtype):
@@ -128,7 +130,12 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
         pre = jax.lax.stop_gradient(loss(unadapted(params), norm, future))
         return post, {"loss_pre": pre, "loss_post": post}
 
-    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype))
+    def inner_grad_norm(params, norm, window: Transitions):
+        grads = jax.grad(lambda th: loss(Adapted(th, ()), norm, window[:M]))(params["theta"])
+        return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+
+    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype),
+                   inner_grad_norm)
 
 
 def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:

@@ -95,6 +95,10 @@ class AntEnv(base.MJXEnv):
     def _ctrl_mask(self, params):
         return params.action_mask
 
+    def failed(self, obs):
+        """Upside down: the torso's z axis points down (the zz entry of its rotation matrix, obs[37])."""
+        return obs[..., 37] < 0.0
+
     def highlight_geoms(self, m, params):
         """The crippled leg."""
         return base.masked_actuator_geoms(m, params.action_mask)

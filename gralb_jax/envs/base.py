@@ -146,6 +146,10 @@ class Env(EnvSpec):
     def highlight_geoms(self, m: mujoco.MjModel, params: Any) -> np.ndarray:
         """Geom ids [n] a render draws in red under task parameters `params` (one segment's)."""
 
+    def failed(self, obs: jax.Array) -> jax.Array:
+        """Whether observations obs [..., O] show the robot flipped or fallen ([...] bool); never, by default."""
+        return jnp.zeros(jnp.shape(obs)[:-1], bool)
+
 
 def masked_actuator_geoms(m: mujoco.MjModel, action_mask) -> np.ndarray:
     """Geoms of the bodies moved by the actuators that `action_mask` [nu] zeroes, with their children's."""

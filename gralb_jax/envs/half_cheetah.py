@@ -55,6 +55,10 @@ class HalfCheetahEnv(base.MJXEnv):
     def _ctrl_mask(self, params):
         return params.action_mask
 
+    def failed(self, obs):
+        """Flipped: the torso pitched past vertical (obs[1] is the root's pitch angle)."""
+        return jnp.abs(obs[..., 1]) > jnp.pi / 2
+
     def highlight_geoms(self, m, params):
         """The disabled joint's body (and the body below it)."""
         return base.masked_actuator_geoms(m, params.action_mask)

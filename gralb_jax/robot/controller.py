@@ -40,7 +40,9 @@ class ModelPolicy:
         control_step = make_control_step(learner, planner_cfg)
 
         def step(params, norm, window, obs, path, mean, key):
-            return control_step(key, params, norm, window, obs, mean, lambda o, a, n: paths.path_reward(path, o, a, n))
+            action, mean, _ = control_step(key, params, norm, window, obs, mean,
+                                           lambda o, a, n: paths.path_reward(path, o, a, n))
+            return action, mean
 
         window = self._window()
         mean = planners.init_plan(planner_cfg, mr.ACTION_SIZE)
