@@ -59,6 +59,11 @@ class Config:
     max_grad_norm: float = _field("algorithm", 10.0)
     first_order: bool = _field("algorithm", False)
     learn_psi: bool = _field("algorithm", True)
+    psi_param: str = _field("algorithm", "free", "GrBAL's step size: 'free' psi, or psi_max * sigmoid(psi)")
+    psi_max: float = _field("algorithm", 1.0, "the bound of psi_param=sigmoid")
+    psi_shape: str = _field("algorithm", "tensor", "a step size per weight 'tensor' or per 'parameter'")
+    clip_apart: bool = _field("algorithm", False, "clip theta's and psi's meta-gradients apart, not jointly")
+    partial_windows: bool = _field("algorithm", False, "meta-train on past windows with a random prefix masked")
     hidden_sizes: tuple = _field("algorithm", (64, 64))
     rnn_hidden: int = _field("algorithm", 64)
     rnn_cell: str = _field("algorithm", "gru")
@@ -70,6 +75,9 @@ class Config:
     M: int = _field("adaptation", 16)
     K: int = _field("adaptation", 16)
     inner_lr: float = _field("adaptation", 0.01, "initial psi (GrBAL) or fixed DE step size (MB+DE)")
+    adapt_min: int = _field("adaptation", 0, "online: keep the unadapted model on windows of fewer transitions")
+    adapt_guard: bool = _field("adaptation", False, "online: keep the unadapted model where the step raises "
+                               "the window's own loss")
     # planning
     planner: str = _field("planner", "mppi")
     train_num_samples: int = _field("planner", 64)
@@ -287,6 +295,13 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"train_force_range={cfg.train_force_range}: arm_force only, as g_min,g_max with 0 <= g_min <= g_max")
     if cfg.train_task and cfg.train_force_range:
         raise GralbError("train_task and train_force_range both choose the training tasks: set one")
+    if cfg.psi_param not in ("free", "sigmoid") or cfg.psi_shape not in ("tensor", "parameter"):
+        raise GralbError(f"psi_param must be free or sigmoid and psi_shape tensor or parameter, got "
+                         f"{cfg.psi_param!r}, {cfg.psi_shape!r}")
+    if cfg.psi_param == "sigmoid" and not 0 < cfg.inner_lr < cfg.psi_max:
+        raise GralbError(f"psi_param=sigmoid needs 0 < inner_lr ({cfg.inner_lr}) < psi_max ({cfg.psi_max})")
+    if not 0 <= cfg.adapt_min <= cfg.M:
+        raise GralbError(f"adapt_min={cfg.adapt_min} must be between 0 and M = {cfg.M}")
     if cfg.num_seeds < 1:
         raise GralbError(f"num_seeds must be at least 1, got {cfg.num_seeds}")
     if cfg.planner not in ("mppi", "rs"):

@@ -49,7 +49,9 @@ class Experiment:
 def learner_config(cfg: Config) -> LearnerConfig:
     return LearnerConfig(algo=cfg.algo, hidden_sizes=tuple(cfg.hidden_sizes), M=cfg.M, K=cfg.K, inner_lr=cfg.inner_lr,
                          first_order=cfg.first_order, learn_psi=cfg.learn_psi, rnn_hidden=cfg.rnn_hidden,
-                         rnn_cell=cfg.rnn_cell, model_dtype=cfg.model_dtype)
+                         rnn_cell=cfg.rnn_cell, model_dtype=cfg.model_dtype, psi_param=cfg.psi_param,
+                         psi_max=cfg.psi_max, psi_shape=cfg.psi_shape, adapt_min=cfg.adapt_min,
+                         adapt_guard=cfg.adapt_guard)
 
 
 def make_learner(cfg: Config, obs_size: int, action_size: int) -> Learner:
@@ -76,7 +78,8 @@ def trainer_config(cfg: Config) -> TrainerConfig:
     return TrainerConfig(num_iterations=cfg.num_iterations, episode_length=cfg.episode_length, num_envs=cfg.num_envs,
                          num_tasks=cfg.num_tasks, epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr,
                          psi_lr=cfg.psi_lr, max_grad_norm=cfg.max_grad_norm, M=cfg.M, K=cfg.K,
-                         train_chunk=cfg.train_chunk, planner=planner_config(cfg, test=False))
+                         train_chunk=cfg.train_chunk, planner=planner_config(cfg, test=False),
+                         clip_apart=cfg.clip_apart, partial_windows=cfg.partial_windows)
 
 
 def compiler_options(cfg: Config) -> dict:

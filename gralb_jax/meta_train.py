@@ -63,6 +63,8 @@ class TrainerConfig:
     K: int = 16
     train_chunk: int = 1
     planner: planners.PlannerConfig = planners.PlannerConfig()
+    clip_apart: bool = False  # clip theta's and psi's meta-gradients each to max_grad_norm, not jointly
+    partial_windows: bool = False  # mask a random prefix (0 to M - 1) of each window's past M: train short windows
 
     @property
     def capacity(self) -> int:
@@ -70,13 +72,20 @@ class TrainerConfig:
         return self.num_iterations * self.num_envs
 
 
-def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float) -> optax.GradientTransformation:
-    """Adam with lr on theta and psi_lr on psi, global-norm clipping, and a skip of non-finite steps."""
+def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float,
+                   clip_apart: bool = False) -> optax.GradientTransformation:
+    """Adam with lr on theta and psi_lr on psi, global-norm clipping (of both together, or each apart), and a
+    skip of non-finite steps."""
     labels = {k: k for k in params}
-    inner = optax.chain(
-        optax.clip_by_global_norm(max_grad_norm),
-        optax.multi_transform({"theta": optax.adam(lr), "psi": optax.adam(psi_lr)}, labels),
-    )
+    if clip_apart:
+        clip = lambda: optax.clip_by_global_norm(max_grad_norm)  # noqa: E731
+        inner = optax.multi_transform({"theta": optax.chain(clip(), optax.adam(lr)),
+                                       "psi": optax.chain(clip(), optax.adam(psi_lr))}, labels)
+    else:
+        inner = optax.chain(
+            optax.clip_by_global_norm(max_grad_norm),
+            optax.multi_transform({"theta": optax.adam(lr), "psi": optax.adam(psi_lr)}, labels),
+        )
     # NaN guard (the reference's ReBAL loss went to NaN): non-finite updates are dropped.
     return optax.apply_if_finite(inner, max_consecutive_errors=1_000_000)
 
@@ -101,7 +110,7 @@ class Trainer:
         self.rollout = online.make_batched_rollout(env, learner, cfg.planner, cfg.M, cfg.K, cfg.episode_length)
 
     def _optimizer(self, params) -> optax.GradientTransformation:
-        return make_optimizer(params, self.cfg.lr, self.cfg.psi_lr, self.cfg.max_grad_norm)
+        return make_optimizer(params, self.cfg.lr, self.cfg.psi_lr, self.cfg.max_grad_norm, self.cfg.clip_apart)
 
     def init(self, key) -> TrainState:
         cfg, env = self.cfg, self.env
@@ -157,7 +166,12 @@ class Trainer:
 
         def body(i, carry):
             params, opt_state, sums = carry
-            windows = ds_lib.sample_windows(state.data, jax.random.fold_in(key_train, i), cfg.batch_size, L)
+            key_i = jax.random.fold_in(key_train, i)
+            windows = ds_lib.sample_windows(state.data, key_i, cfg.batch_size, L)
+            if cfg.partial_windows and L > 1:
+                # Start-up windows, as an episode's first M steps present them to online adaptation.
+                cut = jax.random.randint(jax.random.fold_in(key_i, 1), (cfg.batch_size, 1), 0, cfg.M)
+                windows = windows.with_mask(jnp.where(jnp.arange(L)[None] < cut, 0.0, windows.mask))
             windows = shd.shard_leading(windows, self.mesh)
             (_, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, state.norm, windows)
             updates, opt_state = opt.update(grads, opt_state, params)
@@ -165,9 +179,11 @@ class Trainer:
             # The meta-gradient's norms before clipping (theta and psi share one global-norm clip).
             g_theta = optax.global_norm(grads["theta"])
             g_psi = optax.global_norm(grads["psi"]) if "psi" in grads else jnp.float32(0.0)
-            total = jnp.sqrt(jnp.square(g_theta) + jnp.square(g_psi))
-            step = {**aux, "grad_norm_theta": g_theta, "grad_norm_psi": g_psi,
-                    "clipped": (total > cfg.max_grad_norm).astype(jnp.float32)}
+            if cfg.clip_apart:
+                clipped = (g_theta > cfg.max_grad_norm) | (g_psi > cfg.max_grad_norm)
+            else:
+                clipped = jnp.sqrt(jnp.square(g_theta) + jnp.square(g_psi)) > cfg.max_grad_norm
+            step = {**aux, "grad_norm_theta": g_theta, "grad_norm_psi": g_psi, "clipped": clipped.astype(jnp.float32)}
             sums = {k: (v + step[k] if not k.endswith("_max") else jnp.maximum(v, step[k[:-4]]))
                     for k, v in sums.items()}
             return params, opt_state, sums
@@ -192,7 +208,9 @@ class Trainer:
             "clipped_share": sums["clipped"] / n,
         }
         if "psi" in params:
-            psi = jnp.stack(jax.tree.leaves(params["psi"]))  # one step size per weight tensor
+            # The step sizes the inner step uses, one per weight tensor (or per parameter).
+            sizes = learner.step_sizes(params) if learner.step_sizes is not None else params["psi"]
+            psi = jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(sizes)])
             metrics.update(psi_mean=jnp.mean(psi), psi_min=jnp.min(psi), psi_median=jnp.median(psi), psi_max=jnp.max(psi),
                            grad_norm_psi_mean=sums["grad_norm_psi"] / n, grad_norm_psi_max=sums["grad_norm_psi_max"])
         if L > 1:

@@ -55,6 +55,12 @@ class Learner(NamedTuple):
     fused_rollout: Callable | None = None
     # GrBAL: (params, norm, window[M+K]) -> the norm of the inner gradient on the window's first M.
     inner_grad_norm: Callable | None = None
+    # GrBAL: params -> the step sizes the inner step uses (psi through its parameterisation).
+    step_sizes: Callable | None = None
+    # Online adaptation (`adapt_or_keep`) keeps the unadapted model on a window of fewer than
+    # `adapt_min` transitions, and with `adapt_guard` where the step raises the window's own loss.
+    adapt_min: int = 0
+    adapt_guard: bool = False
 
 
 def _fused_rollout(dtype):
@@ -67,10 +73,16 @@ def _fused_rollout(dtype):
 def adapt_or_keep(learner: "Learner", params, norm, tr) -> Adapted:
     """Online adaptation that never makes things worse than NaN: the adapted model where every
     adapted weight and state is finite, else the unadapted one (a test-time window far from the
-    training data can make one gradient step diverge)."""
+    training data can make one gradient step diverge). Also the unadapted one where the window holds
+    fewer than `learner.adapt_min` transitions, and (`learner.adapt_guard`) where the step raises the
+    loss on the window it adapted on."""
     adapted = learner.adapt(params, norm, tr)
     ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(adapted)] or [jnp.bool_(True)]))
     keep = learner.unadapted(params)
+    if learner.adapt_min > 0:
+        ok = ok & (jnp.sum(tr.mask) >= learner.adapt_min)
+    if learner.adapt_guard:
+        ok = ok & (learner.loss(adapted, norm, tr) <= learner.loss(keep, norm, tr))
     return jax.tree.map(lambda a, b: jnp.where(ok, a, b), adapted, keep)
 
 
@@ -102,20 +114,35 @@ def gradient_step(loss_fn, theta, step_sizes, norm, tr, first_order: bool):
     return jax.tree.map(lambda p, g, s: p - s * g, theta, grads, step_sizes)
 
 
+PSI_PARAMS = ("free", "sigmoid")
+PSI_SHAPES = ("tensor", "parameter")
+
+
 def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True,
-               dtype=None) -> Learner:
-    """GrBAL: MAML-style one-step adaptation with learned step sizes psi (dtype: the model's compute dtype)."""
+               dtype=None, psi_param: str = "free", psi_max: float = 1.0, psi_shape: str = "tensor") -> Learner:
+    """GrBAL: MAML-style one-step adaptation with learned step sizes psi (dtype: the model's compute dtype).
+
+    psi_param: 'free' (psi is the step size, any sign, unbounded) or 'sigmoid' (the step size is
+    psi_max * sigmoid(psi): positive and below psi_max). psi_shape: one step size per weight 'tensor'
+    (Algorithm 1's default here) or per 'parameter' (Li et al.'s Meta-SGD).
+    """
+    if psi_param not in PSI_PARAMS or psi_shape not in PSI_SHAPES:
+        raise GralbError(f"psi_param must be one of {list(PSI_PARAMS)} and psi_shape one of {list(PSI_SHAPES)}")
+    if psi_param == "sigmoid" and not 0 < inner_lr < psi_max:
+        raise GralbError(f"psi_param=sigmoid needs 0 < inner_lr ({inner_lr}) < psi_max ({psi_max})")
     model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
     loss, predict = _mlp_fns(model)
+    raw0 = inner_lr if psi_param == "free" else float(jnp.log(inner_lr / (psi_max - inner_lr)))
 
     def init(key):
         _, theta = init_mlp(key, obs_size, action_size, hidden_sizes)
-        psi = jax.tree.map(lambda _: jnp.asarray(inner_lr, jnp.float32), theta)
+        shape = (lambda w: ()) if psi_shape == "tensor" else (lambda w: w.shape)
+        psi = jax.tree.map(lambda w: jnp.full(shape(w), raw0, jnp.float32), theta)
         return {"theta": theta, "psi": psi}
 
     def step_sizes(params):
-        psi = params["psi"]
-        return psi if learn_psi else jax.lax.stop_gradient(psi)
+        psi = params["psi"] if learn_psi else jax.lax.stop_gradient(params["psi"])
+        return psi if psi_param == "free" else jax.tree.map(lambda p: psi_max * jax.nn.sigmoid(p), psi)
 
     def adapt(params, norm, tr):
         theta = gradient_step(loss, params["theta"], step_sizes(params), norm, tr, first_order)
@@ -135,7 +162,7 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
         return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
 
     return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype),
-                   inner_grad_norm)
+                   inner_grad_norm, step_sizes)
 
 
 def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:
@@ -230,19 +257,25 @@ class LearnerConfig:
     rnn_hidden: int = 256
     rnn_cell: str = "gru"
     model_dtype: str = "float32"
+    psi_param: str = "free"
+    psi_max: float = 1.0
+    psi_shape: str = "tensor"
+    adapt_min: int = 0
+    adapt_guard: bool = False
 
 
 def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int) -> Learner:
     """The learner of cfg.algo (grbal, rebal, mb, mbde) for observations [obs_size], actions [action_size]."""
     dtype = None if cfg.model_dtype == "float32" else jnp.dtype(cfg.model_dtype)  # None: the inputs' dtype
+    online = dict(adapt_min=cfg.adapt_min, adapt_guard=cfg.adapt_guard)
     if cfg.algo == "grbal":
         return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
-                          cfg.learn_psi, dtype)
+                          cfg.learn_psi, dtype, cfg.psi_param, cfg.psi_max, cfg.psi_shape)._replace(**online)
     if cfg.algo == "rebal":
-        return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K)
+        return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K)._replace(**online)
     if cfg.algo == "mb":
         return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype)
     if cfg.algo == "mbde":
         return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
-                       dtype=dtype)
+                       dtype=dtype)._replace(**online)
     raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")
