@@ -1,0 +1,182 @@
+"""Ablations of GrBAL's adaptation on the validation tasks (the half-cheetah diagnosis), seeds batched.
+
+    python -m experiments.ablate --env hc_disabled --preset small --seeds 3 [--only a,b] [--out DIR] [field=value ...]
+
+Each ablation is a set of config overrides on the base (env, preset, overrides): `train` ablations train
+their own run (resumable, `DIR/runs/<name>`), `eval` ablations evaluate another ablation's checkpoint with
+test-time changes. Every one is evaluated on `--validation` tasks drawn from the training distribution
+(never the test tasks) with `--episodes` episodes each per seed, and writes `DIR/<name>.json` with the
+validation return and K-step errors per seed and the last iteration's instruments (psi, the per-window
+post/pre ratio, gradient norms and clipping). `DIR/README.md` tabulates them with 95% t intervals over
+seeds; a choice is made on these numbers, never on the test tasks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import jax
+import numpy as np
+
+from experiments.figures import mean_ci
+from gralb_jax import evaluation, experiment, runtime
+from gralb_jax.configs import apply_overrides, get_config, parse_overrides
+from gralb_jax.driver import train
+from gralb_jax.errors import GralbError
+
+# name -> (kind, algorithm, overrides, the run an eval ablation loads, what it tests). M-relative values
+# are filled in from the base config.
+ABLATIONS = {
+    "grbal": ("train", "grbal", {}, None, "the base: learned free psi per tensor, second order, joint clip"),
+    "adapt_full_window": ("eval", "grbal", {"adapt_min": "M"}, "grbal", "adapt online only once M transitions exist"),
+    "partial_windows": ("train", "grbal", {"partial_windows": True}, None, "meta-train on partial past windows too"),
+    "fixed_psi_1e-3": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-3}, None, "psi fixed at 1e-3"),
+    "fixed_psi_1e-2": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-2}, None, "psi fixed at 1e-2"),
+    "fixed_psi_1e-1": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-1}, None, "psi fixed at 1e-1"),
+    "psi_sigmoid": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0}, None, "psi in (0, 1) by a sigmoid"),
+    "clip_apart": ("train", "grbal", {"clip_apart": True}, None, "theta and psi clipped apart"),
+    "adapt_guard": ("eval", "grbal", {"adapt_guard": True}, "grbal", "keep the prior where the step raises its window's loss"),
+    "psi_per_parameter": ("train", "grbal", {"psi_shape": "parameter"}, None, "a step size per parameter"),
+    "first_order": ("train", "grbal", {"first_order": True}, None, "first-order meta-gradient"),
+    "meta_batch_10": ("train", "grbal", {"batch_size": 10}, None, "10 windows per meta-step (the reference run script)"),
+    "meta_batch_32": ("train", "grbal", {"batch_size": 32}, None, "32 windows per meta-step"),
+    "training_planner": ("eval", "grbal", {"test_num_samples": "train_num_samples", "test_horizon": "train_horizon"},
+                         "grbal", "evaluate with the training planner"),
+    "mb": ("train", "mb", {}, None, "MB"),
+    "mbde_1e-2": ("eval", "mbde", {"inner_lr": 1e-2}, "mb", "MB+DE, test-time step 1e-2"),
+    "mbde_1e-3": ("eval", "mbde", {"inner_lr": 1e-3}, "mb", "MB+DE, test-time step 1e-3"),
+    "mbde_1e-4": ("eval", "mbde", {"inner_lr": 1e-4}, "mb", "MB+DE, test-time step 1e-4"),
+}
+INSTRUMENTS = ("psi_min", "psi_median", "psi_max", "window_ratio_median", "window_ratio_p99", "window_worse_share",
+               "clipped_share", "grad_norm_psi_max", "inner_grad_norm_max", "train_loss_pre", "train_loss_post")
+
+
+def _resolve(overrides: dict, cfg) -> dict:
+    """Overrides with field names as values (e.g. "M") replaced by the base config's value."""
+    return {k: getattr(cfg, v) if isinstance(v, str) and hasattr(cfg, v) else v for k, v in overrides.items()}
+
+
+def _train_config(env: str, preset: str, seeds: int, base: dict, name: str):
+    _, algo, over, _, _ = ABLATIONS[name]
+    cfg = get_config(env, algo, preset, num_seeds=seeds, **base)
+    return apply_overrides(cfg, _resolve(over, cfg))
+
+
+def run_ablation(name: str, env: str, preset: str, seeds: int, base: dict, out: str, validation: int, episodes: int,
+                 progress: bool = False, log=print) -> dict:
+    kind, algo, over, source, what = ABLATIONS[name]
+    t0 = time.perf_counter()
+    run = name if kind == "train" else source
+    cfg = _train_config(env, preset, seeds, base, run)
+    workdir = os.path.join(out, "runs", run)
+    if kind == "train" or not os.path.isdir(os.path.join(workdir, "checkpoints")):
+        resume = os.path.isdir(os.path.join(workdir, "checkpoints"))
+        train(cfg, workdir, resume=resume, progress=progress)
+    exp, state = experiment.load(workdir)
+    if kind == "eval":
+        exp = experiment.for_test_time(exp, algo if algo != exp.cfg.algo else None,
+                                       {k: str(v) for k, v in _resolve(over, exp.cfg).items()})
+    table = evaluation.validation_tasks(exp.env, validation)
+    res = experiment.evaluate(exp, state, table, episodes, experiment.init_keys(exp.cfg, offset=7), None)
+    res = res if exp.seed_axis else [res]
+    rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl")) if line.strip()]
+    last = rows[-1]
+
+    def per_seed(key):
+        return [float(np.mean([r[v][key] for v in table])) for r in res]
+
+    result = {"name": name, "kind": kind, "what": what, "env": env, "preset": preset, "seeds": list(exp.seeds),
+              "config": exp.cfg.to_dict(), "card": jax.devices()[0].device_kind, "validation_tasks": validation,
+              "episodes": episodes, "seconds": time.perf_counter() - t0,
+              "validation_return": per_seed("return_mean"), "err_pre_median": per_seed("err_pre_median"),
+              "err_post_median": per_seed("err_post_median"), "err_post_partial_median":
+              per_seed("err_post_partial_median"), "plan_return_gap_median": per_seed("plan_return_gap_median"),
+              "failed_episodes": [int(sum(r[v]["failed_episodes"] for v in table)) for r in res],
+              "instruments": {k: last[k] for k in INSTRUMENTS if k in last},
+              "psi_max_by_iteration": [r.get("psi_max") for r in rows]}
+    with open(os.path.join(out, f"{name}.json"), "w") as f:
+        json.dump(result, f)
+    m, h = mean_ci(result["validation_return"])
+    log(f"{name}: validation return {m:.1f} +- {h:.1f}, post-update error {np.mean(result['err_post_median']):.4f} "
+        f"({result['seconds']:.0f} s)")
+    return result
+
+
+def _cell(values, nd=1):
+    m, h = mean_ci(values)
+    return f"{m:.{nd}f}" + ("" if math.isnan(h) else f" ± {h:.{nd}f}")
+
+
+def _instrument(v):
+    if v is None:
+        return "-"
+    v = np.asarray(v, np.float64)
+    return f"{v.mean():.3g}" if v.ndim == 0 or v.size == 1 else f"{v.mean():.3g} ({v.min():.3g}..{v.max():.3g})"
+
+
+def readme(out: str) -> str:
+    results = [json.load(open(os.path.join(out, f"{n}.json"))) for n in ABLATIONS if os.path.exists(os.path.join(out, f"{n}.json"))]
+    if not results:
+        return ""
+    r0 = results[0]
+    lines = [f"# Ablations: {r0['env']} at `{r0['preset']}`, {len(r0['seeds'])} seeds", "",
+             f"Validation: {r0['validation_tasks']} tasks drawn from the training distribution (never the test tasks), "
+             f"{r0['episodes']} episodes each per seed. Mean over seeds ± 95% t half-width. Errors are per-seed "
+             "medians of the K-step normalised error (partial: adapted on fewer than M transitions). Instruments: the "
+             "last iteration's, mean over seeds (min..max).", "",
+             f"Reproduce: `python -m experiments.ablate --env {r0['env']} --preset {r0['preset']} --seeds "
+             f"{len(r0['seeds'])} --out {os.path.relpath(out)}`.", "",
+             "| ablation | what | validation return | err pre | err post | err post, partial windows | plan gap | "
+             "failed episodes | psi min / median / max | window post/pre median, p99, worse share | clipped share | s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        ins = r["instruments"]
+        psi = " / ".join(_instrument(ins.get(k)) for k in ("psi_min", "psi_median", "psi_max")) if "psi_max" in ins else "-"
+        win = ", ".join(_instrument(ins.get(k)) for k in ("window_ratio_median", "window_ratio_p99", "window_worse_share")) \
+            if "window_ratio_median" in ins else "-"
+        lines.append(f"| {r['name']} | {r['what']} | {_cell(r['validation_return'])} | {_cell(r['err_pre_median'], 4)} | "
+                     f"{_cell(r['err_post_median'], 4)} | {_cell(r['err_post_partial_median'], 4)} | "
+                     f"{_cell(r['plan_return_gap_median'])} | {sum(r['failed_episodes'])} | {psi} | {win} | "
+                     f"{_instrument(ins.get('clipped_share'))} | {r['seconds']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.ablate", description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="hc_disabled")
+    p.add_argument("--preset", default="small")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--only", default="", help=f"comma-separated ablations (default: all of {list(ABLATIONS)})")
+    p.add_argument("--out", default=None, help="default: results/ablations_<env>_<preset>")
+    p.add_argument("--validation", type=int, default=8, help="validation tasks")
+    p.add_argument("--episodes", type=int, default=2, help="episodes per validation task and seed")
+    p.add_argument("--force", action="store_true", help="rerun ablations whose results file exists")
+    p.add_argument("overrides", nargs="*", help="base config overrides, field=value")
+    args = p.parse_args(argv)
+    names = [n.strip() for n in args.only.split(",") if n.strip()] or list(ABLATIONS)
+    bad = [n for n in names if n not in ABLATIONS]
+    if bad:
+        raise GralbError(f"unknown ablations {bad}; choose from {list(ABLATIONS)}")
+    if args.seeds < 1 or args.validation < 1 or args.episodes < 1:
+        raise GralbError("--seeds, --validation and --episodes must be at least 1")
+    base = parse_overrides(args.overrides)
+    apply_overrides(get_config(args.env, "grbal", args.preset), base)  # a bad base override fails here, once
+    runtime.setup()
+    out = args.out or os.path.join("results", f"ablations_{args.env}_{args.preset}")
+    os.makedirs(out, exist_ok=True)
+    for name in names:
+        if not args.force and os.path.exists(os.path.join(out, f"{name}.json")):
+            continue
+        run_ablation(name, args.env, args.preset, args.seeds, base, out, args.validation, args.episodes,
+                     progress=False)
+        with open(os.path.join(out, "README.md"), "w") as f:
+            f.write(readme(out))
+    print(readme(out))
+
+
+if __name__ == "__main__":
+    runtime.run_cli(main)
