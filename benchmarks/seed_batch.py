@@ -11,7 +11,6 @@ for the last iteration, the one with the most meta-training steps.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import time
 
@@ -63,7 +62,7 @@ def table(result: dict) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.seed_batch", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m benchmarks.seed_batch", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--algo", default="grbal")
     p.add_argument("--preset", default="small")

@@ -13,7 +13,6 @@ seeds; a choice is made on these numbers, never on the test tasks.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -146,7 +145,7 @@ def readme(out: str) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.ablate", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.ablate", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--preset", default="small")
     p.add_argument("--seeds", type=int, default=3)

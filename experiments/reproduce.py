@@ -20,7 +20,6 @@ episodes per task and seed; their time is counted apart from training.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import os
@@ -237,7 +236,7 @@ def _names(spec: str, known, what: str) -> list[str]:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="small", help=f"one of {list(PRESETS)}")
     p.add_argument("--seeds", type=int, default=3, help="seeds per cell, trained in one program")
     p.add_argument("--seed", type=int, default=0, help="first seed")

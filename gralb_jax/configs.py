@@ -10,6 +10,8 @@ real-world experience" of section 4.1 (HC: 10 x 64000 steps x 0.01 s = 1.8 h; an
 from __future__ import annotations
 
 import dataclasses
+import math
+import sys
 from typing import Any
 
 from gralb_jax.envs.registry import ENV_NAMES
@@ -257,17 +259,25 @@ def apply_overrides(cfg: Config, overrides: dict) -> Config:
         out[k] = _coerce(k, v, names[k])
     cfg = cfg.replace(**out)
     validate(cfg)
+    for k in out:
+        if k in APPLIES_TO and cfg.algo not in APPLIES_TO[k]:
+            print(f"warning: {k} does not apply to {cfg.algo} (used by {', '.join(APPLIES_TO[k])}); ignored",
+                  file=sys.stderr)
     return cfg
 
 
 def parse_overrides(items) -> dict:
-    """['a=1', 'b=x'] -> {'a': '1', 'b': 'x'}."""
+    """['a=1', 'b=x'] -> {'a': '1', 'b': 'x'}. env, algo and preset choose the defaults the overrides change,
+    so they come from the command line's own options (--env, --algo, --preset), never as fields."""
     out = {}
     for item in items or ():
         if "=" not in item:
             raise GralbError(f"override {item!r} must look like field=value")
         k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
+        k = k.strip()
+        if k in ("env", "algo", "preset"):
+            raise GralbError(f"{k} is chosen with --{k}, not as an override {item!r}")
+        out[k] = v.strip()
     return out
 
 
@@ -285,9 +295,84 @@ RESUME_FIELDS = fields_of("execution")
 EVAL_FIELDS = fields_of("adaptation", "planner", "evaluation", "numerics", "execution")
 
 
+# What each field may hold, checked by `validate` before anything compiles: ("int", lo) an int >= lo;
+# ("float", lo) a finite float >= lo; ("float>", lo) a finite float > lo; ("choice", values); ("bool",);
+# ("sizes",) a tuple of ints >= 1; ("letter",) "" or one test task letter; ("letters",) comma-separated
+# letters; ("range",) empty or two floats; ("path",) any string. tests/test_configs.py derives bad values
+# of every field from this table, and fails for a field that has no entry.
+TEST_LETTERS = "abcdefghijklm"
+RULES: dict[str, tuple] = {
+    "env": ("choice", ENVS), "algo": ("choice", ALGOS), "preset": ("choice", PRESETS), "seed": ("int", 0),
+    "num_seeds": ("int", 1), "num_iterations": ("int", 1), "episode_length": ("int", 2), "num_envs": ("int", 1),
+    "num_tasks": ("int", 1), "epochs": ("int", 1), "batch_size": ("int", 1), "lr": ("float>", 0.0),
+    "psi_lr": ("float", 0.0), "max_grad_norm": ("float>", 0.0), "first_order": ("bool",), "learn_psi": ("bool",),
+    "psi_param": ("choice", ("free", "sigmoid")), "psi_max": ("float>", 0.0), "psi_shape": ("choice", ("tensor", "parameter")),
+    "clip_apart": ("bool",), "partial_windows": ("bool",), "hidden_sizes": ("sizes",), "rnn_hidden": ("int", 1),
+    "rnn_cell": ("choice", ("gru", "lstm")), "train_task": ("letter",), "train_force_range": ("range",),
+    "dataset": ("path",), "dataset_minutes": ("float", 0.0), "M": ("int", 1), "K": ("int", 1),
+    "inner_lr": ("float>", 0.0), "adapt_min": ("int", 0), "adapt_guard": ("bool",), "planner": ("choice", ("mppi", "rs")),
+    "train_num_samples": ("int", 1), "train_horizon": ("int", 1), "test_num_samples": ("int", 1),
+    "test_horizon": ("int", 1), "mppi_temperature": ("float>", 0.0),
+    "mppi_temperature_scale": ("choice", ("absolute", "std")), "mppi_noise_std": ("float>", 0.0),
+    "mppi_iterations": ("int", 1), "planner_unroll": ("int", 1), "planner_rollout": ("choice", ("scan", "fused")),
+    "eval_tasks": ("letters",), "eval_episodes": ("int", 1), "eval_episode_length": ("int", 0),
+    "matmul_precision": ("choice", ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32")),
+    "model_dtype": ("choice", MODEL_DTYPES), "split_timing": ("bool",), "cuda_graph_loops": ("bool",),
+    "train_chunk": ("int", 1),
+}
+# Fields that only some algorithms use; a user override of one elsewhere gets a one-line warning.
+APPLIES_TO = {
+    "psi_lr": ("grbal",), "learn_psi": ("grbal",), "first_order": ("grbal",), "psi_param": ("grbal",),
+    "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"),
+    "rnn_hidden": ("rebal",), "rnn_cell": ("rebal",), "hidden_sizes": ("grbal", "mb", "mbde"),
+    "inner_lr": ("grbal", "mb", "mbde"), "adapt_min": ("grbal", "rebal", "mbde"), "adapt_guard": ("grbal", "rebal", "mbde"),
+}
+
+
+def _check_field(name: str, value: Any, rule: tuple) -> None:
+    kind = rule[0]
+
+    def bad(want: str):
+        raise GralbError(f"config field {name}={value!r}: {want}")
+
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int) or value < rule[1]:
+            bad(f"must be an integer >= {rule[1]}")
+    elif kind in ("float", "float>"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            bad("must be a finite number")
+        if (kind == "float" and value < rule[1]) or (kind == "float>" and value <= rule[1]):
+            bad(f"must be {'>=' if kind == 'float' else '>'} {rule[1]}")
+    elif kind == "choice":
+        if value not in rule[1]:
+            bad(f"choose from {list(rule[1])}{did_you_mean(str(value), rule[1])}")
+    elif kind == "bool":
+        if not isinstance(value, bool):
+            bad("must be true or false")
+    elif kind == "sizes":
+        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
+            bad("must be layer widths >= 1, e.g. 64,64")
+    elif kind == "letter":
+        if value and (not isinstance(value, str) or len(value) != 1 or value not in TEST_LETTERS):
+            bad(f"must be one test task letter of {TEST_LETTERS}")
+    elif kind == "letters":
+        parts = [p.strip() for p in value.split(",")] if isinstance(value, str) else [None]
+        if value and (not all(parts) or any(p not in TEST_LETTERS or len(p) != 1 for p in parts)):
+            bad(f"must be comma-separated test task letters of {TEST_LETTERS}")
+    elif kind == "range":
+        if not isinstance(value, tuple) or (value and (len(value) != 2 or not all(map(math.isfinite, value)))):
+            bad("must be two numbers g_min,g_max")
+    elif kind == "path" and not isinstance(value, str):
+        bad("must be a path")
+
+
 def validate(cfg: Config) -> None:
+    for f in dataclasses.fields(cfg):
+        _check_field(f.name, getattr(cfg, f.name), RULES[f.name])
     if cfg.episode_length < cfg.M + cfg.K + 1:
         raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
+    if cfg.eval_episode_length and cfg.eval_episode_length < cfg.M + cfg.K + 1:
+        raise GralbError(f"eval_episode_length={cfg.eval_episode_length} must be 0 (= T) or exceed M + K = {cfg.M + cfg.K}")
     if cfg.num_tasks < 1 or cfg.num_envs < 1 or cfg.num_iterations < 1:
         raise GralbError("num_tasks, num_envs and num_iterations must be at least 1")
     if cfg.train_force_range and (cfg.env != "arm_force" or len(cfg.train_force_range) != 2

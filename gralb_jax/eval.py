@@ -6,19 +6,18 @@ per task and the K-step model error before and after adaptation, and writes it a
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 
 import jax
 
 from gralb_jax import evaluation, experiment, runtime
-from gralb_jax.configs import EVAL_FIELDS, parse_overrides
+from gralb_jax.configs import EVAL_FIELDS, apply_overrides, parse_overrides
 from gralb_jax.errors import GralbError
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.eval", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.eval", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="training workdir (or its checkpoints/ or checkpoints/N)")
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
     p.add_argument("--validation", type=int, default=0,
@@ -37,6 +36,10 @@ def main(argv=None):
     bad = sorted(set(overrides) - set(EVAL_FIELDS))
     if bad:
         raise GralbError(f"eval cannot override {bad}: only test-time fields {sorted(EVAL_FIELDS)}")
+    if not os.path.exists(os.path.abspath(args.checkpoint)):
+        raise GralbError(f"checkpoint {args.checkpoint!r} does not exist")
+    workdir, step = experiment.workdir_of(args.checkpoint)
+    apply_overrides(experiment.saved_config(workdir, step)[2], overrides)  # bad values fail before anything loads
     exp, state = experiment.load(args.checkpoint)
     if exp.env.offline:
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate "

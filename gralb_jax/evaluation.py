@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gralb_jax import envs, online, planners
+from gralb_jax.errors import GralbError
 
 # log10 bin edges of the K-step error histograms (Fig. 8): 1e-4 .. 1e4; values outside go to the ends.
 HIST_EDGES = np.linspace(-4.0, 4.0, 41)
@@ -20,6 +21,8 @@ def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
     """Test task letters of `spec` ("b,c"; empty: every test task of the env), each checked."""
     available = env.test_tasks(episode_length)
     letters = [s.strip() for s in spec.split(",") if s.strip()] if spec else sorted(available)
+    if not letters:
+        raise GralbError(f"no test task in {spec!r}: give letters such as {','.join(sorted(available))}")
     for letter in letters:
         envs.test_task(env, letter, episode_length)  # raises a clear error for unknown letters
     return letters

@@ -8,7 +8,6 @@ in the frames where that task segment is active; the arm's object turns red unde
 
 from __future__ import annotations
 
-import argparse
 import os
 
 # An entry point: MuJoCo picks its OpenGL backend when `mujoco` is first imported, so the headless
@@ -82,7 +81,7 @@ def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.render", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.render", description=__doc__.splitlines()[0])
     p.add_argument("--env", required=True)
     p.add_argument("--task", required=True, help="test task letter")
     p.add_argument("--checkpoint", default=None, help="trained workdir (default: random actions)")

@@ -3,6 +3,7 @@ XLA compile options of the training and evaluation programs. Nothing here runs o
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import sys
@@ -82,6 +83,13 @@ def quiet() -> None:
     logging.getLogger("absl").setLevel(logging.ERROR)
     for name in ("mujoco", "mujoco.mjx", "jax._src.xla_bridge"):
         logging.getLogger(name).setLevel(logging.ERROR)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose usage errors are a GralbError: one `error:` line and exit status 2 through `run_cli`."""
+
+    def error(self, message):
+        raise GralbError(f"{self.prog}: {message}")
 
 
 def run_cli(main_fn) -> None:

@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 
@@ -17,7 +16,7 @@ from gralb_jax.driver import train
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="hc_disabled", help=f"one of {list(ENVS)}")
     p.add_argument("--algo", default="grbal", help=f"one of {list(ALGOS)}")
     p.add_argument("--preset", default="small", help=f"one of {list(PRESETS)}")

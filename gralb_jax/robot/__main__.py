@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 from gralb_jax import experiment, runtime
@@ -30,14 +31,34 @@ def _doc(module) -> str:
     return module.__doc__.strip().splitlines()[0]
 
 
+def _positive(kind=float):
+    """An argparse type: a finite number > 0 (a one-line error otherwise)."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not value > 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+        return value
+
+    return parse
+
+
+def _port(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"port {text!r} must be a number from 1 to 65535")
+    return int(text)
+
+
 def _sim_parser(sub):
     p = sub.add_parser("sim", help=_doc(sim), description=_doc(sim))
-    p.add_argument("--port", type=int, default=9000)
+    p.add_argument("--port", type=_port, default=9000)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--condition", default="carpet", help=f"one of {list(sim.CONDITIONS)}")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall-clock second")
-    p.add_argument("--state-hz", type=float, default=50.0)
-    p.add_argument("--duration", type=float, default=None, help="exit after this many wall-clock seconds")
+    p.add_argument("--speed", type=_positive(), default=1.0, help="simulated seconds per wall-clock second")
+    p.add_argument("--state-hz", type=_positive(), default=50.0)
+    p.add_argument("--duration", type=_positive(), default=None, help="exit after this many wall-clock seconds")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -52,8 +73,8 @@ def run_sim(args):
 def _collect_parser(sub):
     p = sub.add_parser("collect", help=_doc(collect_lib), description=_doc(collect_lib))
     p.add_argument("--out", default="data/millirobot")
-    p.add_argument("--minutes", type=float, default=30.0, help="per terrain (simulated) or in total (--robot)")
-    p.add_argument("--episode-s", type=float, default=60.0)
+    p.add_argument("--minutes", type=_positive(), default=30.0, help="per terrain (simulated) or in total (--robot)")
+    p.add_argument("--episode-s", type=_positive(), default=60.0)
     p.add_argument("--terrains", default=",".join(sim.TRAIN_TERRAINS), help="simulated terrains to collect on")
     p.add_argument("--robot", default=None, help="udp://HOST:PORT or serial://PORT of a robot speaking the protocol")
     p.add_argument("--condition", default="unknown", help="label of the recorded data (with --robot)")
@@ -74,22 +95,29 @@ def _bridge_parser(sub):
     p.add_argument("--robot", required=True, help="udp://HOST:PORT or serial://PORT[?baud=N]")
     p.add_argument("--checkpoint", default=None, help="training workdir; without it, the random+safety policy runs")
     p.add_argument("--algo", default=None, help="run an MB checkpoint as mbde (dynamic evaluation)")
-    p.add_argument("--trajectory", default="straight", help=f"one of {list(paths.PATHS)}")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: the trajectory's length)")
+    p.add_argument("--trajectory", default=None, help=f"one of {list(paths.PATHS)} (default straight; with --checkpoint)")
+    p.add_argument("--duration", type=_positive(), default=None, help="seconds (default: the trajectory's length)")
     p.add_argument("--record", default=None, help="folder for the run's record")
     p.add_argument("--condition", default="unknown", help="label stored with the recorded episode")
-    p.add_argument("--state-timeout", type=float, default=bridge_lib.BridgeConfig.state_timeout)
+    p.add_argument("--state-timeout", type=_positive(), default=bridge_lib.BridgeConfig.state_timeout)
     p.add_argument("--seed", type=int, default=0)
 
 
 def run_bridge(args):
     bridge_lib.stop_on_signals()
+    if args.trajectory is not None:
+        paths.path_in_world(args.trajectory, 0, 0, 0)  # a clear error for an unknown name
+    if not args.checkpoint:
+        for flag, value in (("--trajectory", args.trajectory), ("--algo", args.algo)):
+            if value is not None:
+                print(f"warning: {flag} applies to a checkpoint's policy; the random+safety policy ignores it",
+                      file=sys.stderr)
     if args.checkpoint:
-        policy = experiment.load_policy(args.checkpoint, args.trajectory, args.algo, args.seed)
+        policy = experiment.load_policy(args.checkpoint, args.trajectory or "straight", args.algo, args.seed)
         print(f"compiled the control step in {policy.compile_s:.1f} s")
     else:
         policy = RandomSafePolicy(args.seed)
-    duration = args.duration or paths.PATHS.get(args.trajectory, (None, None, 100))[2] * mr.CONTROL_DT
+    duration = args.duration or paths.PATHS[args.trajectory or "straight"][2] * mr.CONTROL_DT
     link = open_transport(args.robot)
     cfg = bridge_lib.BridgeConfig(state_timeout=args.state_timeout)
     bridge = bridge_lib.Bridge(link, policy, cfg, args.record, args.condition)
@@ -106,7 +134,7 @@ def _evaluate_parser(sub):
     p.add_argument("--grbal", required=True, help="GrBAL training workdir")
     p.add_argument("--mb", required=True, help="MB training workdir (also run as MB+DE)")
     p.add_argument("--out", default="results/millirobot")
-    p.add_argument("--episodes", type=int, default=2, help="seeds per (condition, trajectory, algo)")
+    p.add_argument("--episodes", type=_positive(int), default=2, help="seeds per (condition, trajectory, algo)")
     p.add_argument("--trajectories", default=",".join(paths.PATHS))
     p.add_argument("--seed", type=int, default=0)
 
@@ -143,8 +171,8 @@ COMMANDS = {"sim": (_sim_parser, run_sim, False), "collect": (_collect_parser, r
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m gralb_jax.robot", description=__doc__.strip().splitlines()[0])
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", help=" | ".join(COMMANDS))
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.robot", description=__doc__.strip().splitlines()[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", help=" | ".join(COMMANDS), parser_class=runtime.ArgumentParser)
     for make_parser, _, _ in COMMANDS.values():
         make_parser(sub)
     args = p.parse_args(argv)

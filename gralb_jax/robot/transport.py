@@ -136,19 +136,27 @@ def open_transport(url: str, listen: bool = False):
     parsed = urllib.parse.urlsplit(url)
     query = dict(urllib.parse.parse_qsl(parsed.query))
     if parsed.scheme == "udp":
-        host, port = parsed.hostname or "", parsed.port
-        if port is None:
-            raise GralbError(f"UDP address {url!r} needs a port: udp://HOST:PORT")
+        try:
+            host, port = parsed.hostname or "", parsed.port
+        except ValueError:  # urllib's "Port out of range 0-65535" or a non-numeric port
+            raise GralbError(f"UDP address {url!r}: the port must be a number from 1 to 65535") from None
+        if port is None or not 1 <= port <= 65535:
+            raise GralbError(f"UDP address {url!r} needs a port from 1 to 65535: udp://HOST:PORT")
         if listen:
             return UDPTransport(bind=(host or "0.0.0.0", port), peer=None)
         bind = ("0.0.0.0", 0)
         if "bind" in query:
             bhost, _, bport = query["bind"].rpartition(":")
+            if not bport.isdigit() or not 0 <= int(bport) <= 65535:
+                raise GralbError(f"UDP address {url!r}: bind=HOST:PORT needs a port from 0 to 65535")
             bind = (bhost or "0.0.0.0", int(bport))
         return UDPTransport(bind=bind, peer=(host or "127.0.0.1", port))
     if parsed.scheme == "serial":
         port = url[len("serial://"):].split("?")[0]
-        return SerialTransport(port, int(query.get("baud", 115200)))
+        baud = query.get("baud", "115200")
+        if not baud.isdigit() or int(baud) < 1:
+            raise GralbError(f"serial address {url!r}: baud must be a positive integer")
+        return SerialTransport(port, int(baud))
     raise GralbError(f"unknown transport {url!r}: use udp://HOST:PORT or serial://PORT")
 
 
