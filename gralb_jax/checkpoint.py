@@ -1,14 +1,21 @@
-"""Orbax checkpoints of the whole training state (params, optimiser, normaliser, dataset, key)
-with the config as JSON, one per iteration, so `--resume` loses nothing that was checkpointed."""
+"""Orbax checkpoints of the whole training state (params, optimiser, normaliser, dataset, key) with the config
+as JSON, one per iteration, so `--resume` loses nothing that was checkpointed. Each checkpoint carries the
+SHA-256 of its files, checked on load, and a restored state must be finite: a damaged checkpoint is refused
+with a one-line error naming the file, and `good_steps` lists the ones a resume may fall back to."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from gralb_jax.errors import GralbError
+
+CHECKSUM_FILE = "gralb_sha256.json"
 
 
 def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
@@ -16,10 +23,69 @@ def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: dict | None = None) -> None:
+def _step_dir(workdir: str, step: int) -> str:
+    return os.path.join(os.path.abspath(workdir), "checkpoints", str(step))
+
+
+def _digests(step_dir: str) -> dict:
+    """{relative path: sha256} of every file of a checkpoint step (the checksum file itself aside)."""
+    out = {}
+    for root, _, files in os.walk(step_dir):
+        for name in files:
+            path = os.path.join(root, name)
+            rel = os.path.relpath(path, step_dir)
+            if rel.startswith(CHECKSUM_FILE):  # the checksums themselves, and their temporary file
+                continue
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            out[rel] = h.hexdigest()
+    return out
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: dict | None = None,
+         after_commit=None) -> None:
+    """Save `state` as `step` with the config and `extra` as metadata, then its checksums. after_commit():
+    called between orbax's commit and the checksums (the fault tests stop a process there)."""
     meta = {"config": cfg_dict, **(extra or {})}
     mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
     mngr.wait_until_finished()
+    if after_commit is not None:
+        after_commit()
+    step_dir = os.path.join(str(mngr.directory), str(step))
+    digests = _digests(step_dir)
+    tmp = os.path.join(step_dir, CHECKSUM_FILE + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(digests, f)
+    os.replace(tmp, os.path.join(step_dir, CHECKSUM_FILE))
+
+
+def verify(workdir: str, step: int) -> bool:
+    """Check a checkpoint's files against its checksums: True if they match, False if it has none (a run
+    stopped between the commit and the checksum); a GralbError naming the first file that differs."""
+    step_dir = _step_dir(workdir, step)
+    path = os.path.join(step_dir, CHECKSUM_FILE)
+    if not os.path.exists(path):
+        return False
+    try:
+        with open(path) as f:
+            want = json.load(f)
+    except (OSError, ValueError):
+        raise GralbError(f"corrupt checkpoint {step_dir}: its checksum file {CHECKSUM_FILE} is unreadable") from None
+    got = _digests(step_dir)
+    for rel in sorted(set(want) | set(got)):
+        if want.get(rel) != got.get(rel):
+            what = "is missing" if rel not in got else "is new" if rel not in want else "fails its checksum"
+            raise GralbError(f"corrupt checkpoint: {os.path.join(step_dir, rel)} {what}")
+    return True
+
+
+def all_steps(workdir: str) -> list[int]:
+    ckdir = os.path.join(workdir, "checkpoints")
+    if not os.path.isdir(ckdir):
+        return []
+    return sorted(manager(workdir).all_steps())
 
 
 def read_meta(workdir: str, step: int | None = None) -> tuple[int, dict]:
@@ -51,10 +117,19 @@ def _target(leaf):
     return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
 
 
+def _check_finite(state, where: str) -> None:
+    for path, leaf in jax.tree_util.tree_leaves_with_path(state):
+        x = np.asarray(leaf)
+        if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+            raise GralbError(f"corrupt checkpoint {where}: {jax.tree_util.keystr(path)} holds non-finite values")
+
+
 def restore(workdir: str, abstract_state, step: int | None = None):
     """Restore the state saved at `step` (latest if None) into the structure of `abstract_state`
-    (arrays or ShapeDtypeStructs), placed as those leaves are."""
+    (arrays or ShapeDtypeStructs), placed as those leaves are, after checking its checksums and that
+    every array is finite."""
     step, meta = read_meta(workdir, step)
+    verify(workdir, step)
     mngr = manager(workdir)
     target = jax.tree.map(_target, abstract_state)
     try:
@@ -64,7 +139,8 @@ def restore(workdir: str, abstract_state, step: int | None = None):
             f"corrupt checkpoint {workdir}/checkpoints/{step}: cannot restore its state ({type(e).__name__}: "
             f"{str(e).splitlines()[0][:200] if str(e) else ''})"
         ) from None
+    _check_finite(out["state"], _step_dir(workdir, step))
     return step, out["state"], meta
 
 
-__all__ = ["manager", "read_meta", "restore", "save"]
+__all__ = ["all_steps", "manager", "read_meta", "restore", "save", "verify"]

@@ -46,17 +46,25 @@ class Dataset:
         return jnp.minimum(self.num_paths, self.capacity) * self.episode_length
 
 
+# A physics state beyond this (an observation of 1e6 m or m/s) has diverged even where it is still finite:
+# MJX has no C-engine reset of a diverged simulation, and one such path would dominate the statistics.
+MAX_ABS_OBS = 1e6
+
+
 def finite_paths(obs, act, next_obs) -> jax.Array:
-    """[N] True where every value of the path ([N, T, ...]) is finite."""
-    return jnp.all(jnp.isfinite(obs), axis=(1, 2)) & jnp.all(jnp.isfinite(act), axis=(1, 2)) & \
-        jnp.all(jnp.isfinite(next_obs), axis=(1, 2))
+    """[N] True where every value of the path ([N, T, ...]) is finite and no observation exceeds MAX_ABS_OBS."""
+    def ok(x, bound):
+        return jnp.all(jnp.isfinite(x) & (jnp.abs(x) <= bound), axis=(1, 2))
+
+    return ok(obs, MAX_ABS_OBS) & ok(act, jnp.inf) & ok(next_obs, MAX_ABS_OBS)
 
 
 def add_paths(ds: Dataset, obs, act, next_obs) -> Dataset:
     """Append the finite ones of N paths ([N, T, ...]); once full, the oldest paths are overwritten.
 
-    A path with a NaN or inf anywhere (a diverged simulation) is left out: one such path would
-    poison the normalisation statistics and every gradient step after it.
+    A path with a NaN or inf anywhere, or an observation beyond MAX_ABS_OBS (a diverged simulation), is
+    left out and counted by the caller: one such path would poison the normalisation statistics and
+    every gradient step after it.
     """
     ok = finite_paths(obs, act, next_obs)
     rank = jnp.cumsum(ok) - 1

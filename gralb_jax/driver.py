@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import jax
@@ -38,6 +39,42 @@ def _compile(fn, state, options: dict):
     return compiled, time.perf_counter() - t0
 
 
+# GRALB_JAX_FAULT="ITERATION:POINT" ends the process (exit status 137, as a kill -9) at POINT of that
+# iteration's save: before_save, after_commit (orbax committed, no checksums yet), after_save, mid_row (half
+# the metrics row written), after_row. The fault tests use it to stop a real training process there.
+FAULT_POINTS = ("before_save", "after_commit", "after_save", "mid_row", "after_row")
+
+
+def _fault(point: str, iteration: int) -> None:
+    spec = os.environ.get("GRALB_JAX_FAULT", "")
+    if spec and spec == f"{iteration}:{point}":
+        sys.stdout.flush()
+        os._exit(137)
+
+
+def _reconcile_metrics(path: str, start: int, restored_row: dict | None) -> None:
+    """Make metrics.jsonl hold one row per checkpointed iteration before `start`: rows of later iterations
+    (a run stopped after them but whose checkpoint did not survive) and a half-written last line go; the
+    row of the restored checkpoint's iteration, if a stop lost it, comes back from the checkpoint."""
+    rows = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue  # a line the stop cut short
+                if isinstance(row, dict) and isinstance(row.get("iteration"), int) and row["iteration"] < start:
+                    rows[row["iteration"]] = row
+    if restored_row is not None and start - 1 not in rows:
+        rows[start - 1] = restored_row
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        for it in sorted(rows):
+            f.write(json.dumps(rows[it]) + "\n")
+    os.replace(tmp, path)
+
+
 def _restore_extended(workdir, step, saved: Config, state):
     """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
     started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
@@ -53,14 +90,14 @@ def _restore_extended(workdir, step, saved: Config, state):
         d = state.data
         target = state.replace(data=d.replace(obs=saved_shape(d.obs), act=saved_shape(d.act),
                                               next_obs=saved_shape(d.next_obs)))
-    start, restored, _ = ckpt.restore(workdir, target, step)
+    start, restored, meta = ckpt.restore(workdir, target, step)
     if grow:
         new, got = state.data, restored.data
         idx = (slice(None),) * axis + (slice(0, old_cap),)
         data = new.replace(obs=new.obs.at[idx].set(got.obs), act=new.act.at[idx].set(got.act),
                            next_obs=new.next_obs.at[idx].set(got.next_obs), num_paths=got.num_paths)
         restored = restored.replace(data=data)
-    return start, restored
+    return start, restored, meta
 
 
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
@@ -82,18 +119,13 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     mngr = ckpt.manager(workdir)
     state = trainer.init(experiment.init_keys(cfg))
     start = 0
+    metrics_path = os.path.join(workdir, "metrics.jsonl")
     if resume:
-        step, _, saved = experiment.saved_config(workdir)
-        keep = dict(num_iterations=cfg.num_iterations, **{f: getattr(cfg, f) for f in RESUME_FIELDS})
-        if saved.replace(**keep) != cfg:
-            diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
-            raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
-        if cfg.num_iterations < step:
-            raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
-                             f"already run {step} iterations")
-        start, state = _restore_extended(workdir, step, saved, state)
+        start, state = _resume(cfg, workdir, mngr, state, metrics_path)
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
+    else:
+        _reconcile_metrics(metrics_path, 0, None)  # rows a run stopped before its first checkpoint left
 
     options = experiment.compiler_options(cfg)
     split = cfg.split_timing and not exp.env.offline  # offline envs have no collection to time apart
@@ -133,13 +165,25 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 timing = {"iteration_s": time.perf_counter() - t0}
             row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
                    **(compile_s if it == start else {})}
-            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra})
+            if not all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(state.params)):
+                raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
+                                 f"checkpoint in {workdir} is the one after {it} iterations")
             if on_iteration is not None:
                 t_hook = time.perf_counter()
                 row.update(on_iteration(it, state, exp) or {})
                 row["hook_s"] = time.perf_counter() - t_hook
-            log.write(json.dumps(row) + "\n")
+            _fault("before_save", it)
+            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra},
+                      after_commit=lambda it=it: _fault("after_commit", it))
+            _fault("after_save", it)
+            line = json.dumps(row) + "\n"
+            if os.environ.get("GRALB_JAX_FAULT") == f"{it}:mid_row":
+                log.write(line[: len(line) // 2])
+                log.flush()
+                _fault("mid_row", it)
+            log.write(line)
             log.flush()
+            _fault("after_row", it)
             for k, v in row.items():
                 if isinstance(v, list) and k != "seeds":
                     for s, x in zip(exp.seeds, v, strict=True):
@@ -154,6 +198,40 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 log_fn(row)
     writer.close()
     return state, history, exp
+
+
+def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):
+    """(start iteration, state) from the newest checkpoint in workdir that passes its checks; a damaged
+    newer one is reported, deleted and left behind; metrics.jsonl is reconciled with the checkpoint."""
+    steps = sorted(mngr.all_steps(), reverse=True)
+    if not steps:
+        raise GralbError(f"--resume: no checkpoint in {workdir}")
+    for i, step in enumerate(steps):
+        try:
+            _, _, saved = experiment.saved_config(workdir, step)
+        except GralbError as e:
+            print(f"{e}; trying an older checkpoint" if i + 1 < len(steps) else str(e), file=sys.stderr)
+            continue
+        keep = dict(num_iterations=cfg.num_iterations, **{f: getattr(cfg, f) for f in RESUME_FIELDS})
+        if saved.replace(**keep) != cfg:
+            diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
+            raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
+        if cfg.num_iterations < step:
+            raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
+                             f"already run {step} iterations")
+        try:
+            start, restored, meta = _restore_extended(workdir, step, saved, state)
+        except GralbError as e:
+            print(f"{e}; trying an older checkpoint" if i + 1 < len(steps) else str(e), file=sys.stderr)
+            continue
+        for bad in steps[:i]:
+            mngr.delete(bad)
+        if i:
+            print(f"resuming from the checkpoint of iteration {step} in {workdir}, the newest that passes its checks",
+                  file=sys.stderr)
+        _reconcile_metrics(metrics_path, start, meta.get("metrics"))
+        return start, restored
+    raise GralbError(f"--resume: no checkpoint in {workdir} passes its checks")
 
 
 __all__ = ["train"]

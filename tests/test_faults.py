@@ -1,0 +1,107 @@
+"""Faults: a real training process stopped at every point of its save loses neither a metrics row nor a
+checkpoint's consistency; a damaged or non-finite checkpoint is refused by name and resume falls back to an
+older one; a diverged simulation's path stays out of the dataset."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gralb_jax import checkpoint as ckpt
+from gralb_jax import dataset as ds_lib
+from gralb_jax import experiment
+from gralb_jax.configs import get_config
+from gralb_jax.driver import train
+from gralb_jax.errors import GralbError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "num_iterations=3"]
+
+
+def _train_cli(workdir, *extra, fault=None):
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    env.pop("GRALB_JAX_FAULT", None)
+    if fault:
+        env["GRALB_JAX_FAULT"] = fault
+    return subprocess.run([sys.executable, "-m", "gralb_jax.train", *ARGS, "--workdir", workdir, *extra],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+
+
+def _rows(workdir):
+    return [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    wd = str(tmp_path_factory.mktemp("straight"))
+    r = _train_cli(wd)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return wd
+
+
+@pytest.mark.parametrize("point", ["before_save", "after_commit", "mid_row", "after_row"])
+def test_a_stop_at_any_point_of_the_save_loses_nothing(point, straight, tmp_path):
+    wd = str(tmp_path / point)
+    r = _train_cli(wd, fault=f"1:{point}")
+    assert r.returncode == 137, (r.returncode, r.stderr[-2000:])
+    r = _train_cli(wd, "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = _rows(wd)
+    assert [row["iteration"] for row in rows] == [0, 1, 2], [row["iteration"] for row in rows]
+    assert all(np.isfinite(row["train_loss_post"]) for row in rows)
+    got, want = (experiment.load(d)[1].params for d in (wd, straight))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6), got, want)
+
+
+def _flip_bytes(path, n=400):
+    data = bytearray(open(path, "rb").read())
+    for i in np.random.default_rng(0).choice(len(data), size=min(n, len(data)), replace=False):
+        data[i] ^= 0xFF
+    open(path, "wb").write(bytes(data))
+
+
+def test_a_damaged_checkpoint_is_refused_and_resume_falls_back(straight, tmp_path, capsys):
+    wd = str(tmp_path / "damaged")
+    shutil.copytree(straight, wd)
+    step_dir = os.path.join(wd, "checkpoints", "3")
+    data_files = [os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
+                  if os.path.getsize(os.path.join(root, f)) > 1000]
+    _flip_bytes(max(data_files, key=os.path.getsize))
+    with pytest.raises(GralbError, match=r"corrupt checkpoint: .*checkpoints/3/state/.* fails its checksum"):
+        experiment.load(wd)
+    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=3)
+    state, history, _ = train(cfg, wd, resume=True, progress=False)
+    err = capsys.readouterr().err
+    assert "fails its checksum; trying an older checkpoint" in err and "the newest that passes its checks" in err
+    assert [h["iteration"] for h in history] == [2]
+    assert [row["iteration"] for row in _rows(wd)] == [0, 1, 2]
+    want = experiment.load(straight)[1].params
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6),
+                 state.params, want)
+
+
+def test_a_non_finite_checkpoint_is_refused(straight, tmp_path):
+    wd = str(tmp_path / "nan")
+    shutil.copytree(straight, wd)
+    exp, state = experiment.load(wd)
+    poisoned = state.replace(params=jax.tree.map(lambda x: x.at[0].set(jnp.nan), state.params))
+    mngr = ckpt.manager(wd, max_to_keep=5)
+    _, meta = ckpt.read_meta(wd)
+    ckpt.save(mngr, 4, poisoned, meta["config"], {"metrics": meta["metrics"]})  # valid checksums, NaN inside
+    with pytest.raises(GralbError, match="checkpoints/4: .*params.* holds non-finite values"):
+        experiment.load(wd)
+
+
+def test_a_diverged_path_stays_out_of_the_dataset():
+    ds = ds_lib.Dataset.create(4, 5, 3, 2)
+    obs = jnp.zeros((3, 5, 3)).at[1, 2, 0].set(1e173).at[2, 4, 1].set(jnp.nan)
+    act = jnp.zeros((3, 5, 2))
+    out = ds_lib.add_paths(ds, obs, act, obs + 0.1)
+    assert int(out.num_paths) == 1
+    np.testing.assert_array_equal(np.asarray(ds_lib.finite_paths(obs, act, obs)), [True, False, False])
