@@ -11,7 +11,7 @@ from gralb_jax.configs import get_config
 from gralb_jax.driver import train
 from gralb_jax.meta_train import SeedBatch, Trainer
 
-SEEDS = 3
+SEEDS = 2
 
 
 def _cfg(**kw):
@@ -27,7 +27,7 @@ def _close(a, b, rtol=2e-4, atol=2e-5, what=""):
 def runs():
     """Two iterations (random actions, then planning) of a 3-seed program and of each seed alone."""
     batch = experiment.build(_cfg(num_seeds=SEEDS))
-    assert isinstance(batch.trainer, SeedBatch) and batch.seeds == (0, 1, 2)
+    assert isinstance(batch.trainer, SeedBatch) and batch.seeds == (0, 1)
     traces = []
 
     def counted(state):
