@@ -31,6 +31,8 @@ from gralb_jax.envs import millirobot as mr
 from gralb_jax.errors import GralbError
 from gralb_jax.robot import protocol as P
 
+POLL_S = 0.01  # the longest the loop waits on the link between two looks at the state's age
+
 
 class RobotStopped(GralbError):
     """The run ended in a safe stop (no fresh state, robot gone); the record is complete."""
@@ -104,13 +106,32 @@ class Bridge:
         self.stop_sent += 1
 
     def _drain(self, latest, wait: float = 0.0):
-        """Read every pending frame; returns the newest accepted (STATE, receive time) or `latest`."""
+        """Read every pending frame; returns the newest accepted (STATE, receive time) or `latest`. Frames
+        from another address than the robot's are recorded and counted as `foreign_sender`."""
         for frame, t in self.link.recv(wait):
             msg, status = self.filter.accept(frame, t)
             self.rec.packet(t, "rx", frame, status, msg)
             if msg is not None:
                 latest = (msg, t)
+        foreign = getattr(self.link, "foreign", None)
+        while foreign:
+            frame, t, _ = foreign.pop(0)
+            self.filter.reject("foreign_sender")
+            self.rec.packet(t, "rx", frame, "foreign_sender")
         return latest
+
+    def _wait_for_tick(self, latest, next_t: float):
+        """Drain the link until the tick at next_t, in slices of at most POLL_S, so that a robot gone quiet
+        is noticed within `state_timeout` + POLL_S whatever the control rate; returns (latest, stale age
+        or None)."""
+        while True:
+            remaining = next_t - time.monotonic()
+            latest = self._drain(latest, wait=max(0.0, min(remaining, POLL_S)))
+            age = time.monotonic() - latest[1]
+            if age > self.cfg.state_timeout:
+                return latest, age
+            if remaining <= POLL_S:
+                return latest, None
 
     def run(self, duration_s: float | None = None, ticks: int | None = None) -> dict:
         """Run until `ticks` ticks, `duration_s` seconds, a safe stop or Ctrl-C; returns the summary.
@@ -122,7 +143,9 @@ class Bridge:
         reason, latest, error = "completed", None, None
         start = time.monotonic()
         try:
-            # The first frame tells the robot where we are; STOP is the safe one to send.
+            # The first frames tell the robot where we are and that our sequence numbers start here; STOP
+            # is the safe command to begin with.
+            self._send(P.HELLO)
             self._send(P.STOP)
             while latest is None:
                 latest = self._drain(None, wait=0.02)
@@ -134,11 +157,10 @@ class Bridge:
             tick, next_t, last_t = 0, time.monotonic(), None
             run_start = time.monotonic()
             while (ticks is None or tick < ticks) and (duration_s is None or time.monotonic() - run_start < duration_s):
-                time.sleep(max(0.0, next_t - time.monotonic()))
+                latest, stale = self._wait_for_tick(latest, next_t)
                 now = time.monotonic()
-                latest = self._drain(latest)
                 msg, recv_t = latest
-                age = now - recv_t
+                age = stale if stale is not None else now - recv_t
                 if age > cfg.state_timeout:
                     reason = f"safe stop: no fresh STATE for {age:.2f} s (timeout {cfg.state_timeout:.2f} s)"
                     break

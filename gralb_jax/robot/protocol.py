@@ -1,22 +1,30 @@
-"""Wire format between the host bridge and a legged robot (version 1), and the receive-side filter.
+"""Wire format between the host bridge and a legged robot (version 2), and the receive-side filter.
 
 Every message is one little-endian frame:
 
     offset size field
     0      2    magic     b"GJ"
-    2      1    version   1
-    3      1    type      1 STATE (robot -> host), 2 SETPOINT (host -> robot), 3 STOP (host -> robot)
+    2      1    version   2 (1 is read too: it has no HELLO)
+    3      1    type      1 STATE (robot -> host), 2 SETPOINT (host -> robot), 3 STOP (host -> robot),
+                          4 HELLO (either way: "my sequence numbers start again here")
     4      4    seq       uint32, increases by at least 1 per message from each sender
     8      8    stamp     float64, sender's clock in seconds (any epoch; only differences are used)
     16     4*n  payload   float32 x n: STATE n=24 (`STATE_FIELDS`), SETPOINT n=2 (left, right leg
-                          velocity setpoints in rad/s), STOP n=0
+                          velocity setpoints in rad/s), STOP n=0, HELLO n=0
     16+4n  4    crc32     zlib.crc32 of bytes [0, 16+4n)
 
-So a STATE frame is 116 bytes, SETPOINT 28, STOP 20. Over UDP one datagram is one frame; over a
-serial line frames are COBS-encoded and terminated by a zero byte (`cobs_encode`).
+So a STATE frame is 116 bytes, SETPOINT 28, STOP and HELLO 20. Over UDP one datagram is one frame; over
+a serial line frames are COBS-encoded and terminated by a zero byte (`cobs_encode`).
 
-The robot's side must: apply the newest SETPOINT (by seq), stop its motors on STOP, and stop on its
-own if no SETPOINT arrives for its watchdog period (the simulated robot uses 0.5 s).
+The receiver takes a stream's sequence numbers as they rise, within a window: a number more than
+`Filter.max_jump` ahead of the last one is refused (a forged or corrupted frame must not become the new
+normal and lock the genuine stream out), and so is any number at or below the last one. A sender that
+restarts its counter (a rebooted robot) sends HELLO first; the HELLO resets the stream, its own seq
+becoming the last one seen. Over UDP the bridge also takes frames only from the robot's address.
+
+The robot's side must: send from the address the bridge sends to, send HELLO when its counter starts,
+apply the newest SETPOINT (by seq), stop its motors on STOP, and stop on its own if no SETPOINT arrives
+for its watchdog period (the simulated robot uses 0.5 s).
 """
 
 from __future__ import annotations
@@ -29,11 +37,12 @@ import numpy as np
 
 from gralb_jax.envs.millirobot import STATE_FIELDS
 
-VERSION = 1
+VERSION = 2
+VERSIONS_READ = (1, 2)
 MAGIC = b"GJ"
-STATE, SETPOINT, STOP = 1, 2, 3
-TYPE_NAMES = {STATE: "STATE", SETPOINT: "SETPOINT", STOP: "STOP"}
-PAYLOAD_LEN = {STATE: 24, SETPOINT: 2, STOP: 0}
+STATE, SETPOINT, STOP, HELLO = 1, 2, 3, 4
+TYPE_NAMES = {STATE: "STATE", SETPOINT: "SETPOINT", STOP: "STOP", HELLO: "HELLO"}
+PAYLOAD_LEN = {STATE: 24, SETPOINT: 2, STOP: 0, HELLO: 0}
 _HEADER = struct.Struct("<2sBBId")
 _CRC = struct.Struct("<I")
 
@@ -78,10 +87,10 @@ def decode(frame: bytes) -> Message:
     magic, version, kind, seq, stamp = _HEADER.unpack_from(frame)
     if magic != MAGIC:
         raise ProtocolError("bad_magic", f"frame starts with {magic!r}, not {MAGIC!r}")
-    if version != VERSION:
-        raise ProtocolError("bad_version", f"protocol version {version}, this side speaks {VERSION}")
-    if kind not in PAYLOAD_LEN:
-        raise ProtocolError("bad_type", f"unknown message type {kind}")
+    if version not in VERSIONS_READ:
+        raise ProtocolError("bad_version", f"protocol version {version}, this side reads {list(VERSIONS_READ)}")
+    if kind not in PAYLOAD_LEN or (kind == HELLO and version < 2):
+        raise ProtocolError("bad_type", f"unknown message type {kind} in version {version}")
     want = _HEADER.size + 4 * PAYLOAD_LEN[kind] + _CRC.size
     if len(frame) != want:
         raise ProtocolError("bad_length", f"{TYPE_NAMES[kind]} frame is {len(frame)} bytes, expected {want}")
@@ -95,16 +104,19 @@ def decode(frame: bytes) -> Message:
 
 
 class Filter:
-    """Receive-side checks for one sender's stream: rejects malformed, duplicated, out-of-order and
-    stale messages and counts each reason.
+    """Receive-side checks for one sender's stream: rejects malformed, duplicated, out-of-order, too far
+    ahead (`seq_jump`) and stale messages and counts each reason; a HELLO restarts the stream.
 
     Staleness compares clocks without assuming they agree: the smallest (receive - send) time seen
     estimates the clock offset plus the best-case latency; a message whose (receive - send) exceeds
     it by more than `max_age` seconds arrived late and is rejected.
+    max_jump: how far ahead of the last accepted sequence number a message may be (1000 frames: 20 s of
+    a 50 Hz stream with every frame between them lost).
     """
 
-    def __init__(self, kind: int, max_age: float = 0.05):
-        self.kind, self.max_age = kind, max_age
+    def __init__(self, kind: int, max_age: float = 0.05, max_jump: int = 1000):
+        self.kind, self.max_age, self.max_jump = kind, max_age, max_jump
+        self.restarts = 0
         self.last_seq: int | None = None
         self.min_offset: float | None = None
         self.counts: dict[str, int] = {"accepted": 0}
@@ -123,7 +135,12 @@ class Filter:
         return self.check(msg, recv_time)
 
     def check(self, msg: Message, recv_time: float):
-        """accept() for a frame already decoded."""
+        """accept() for a frame already decoded; a HELLO returns (None, "hello") after restarting the stream."""
+        if msg.kind == HELLO:
+            self.last_seq, self.min_offset = msg.seq, None
+            self.restarts += 1
+            self.counts["hello"] = self.counts.get("hello", 0) + 1
+            return None, "hello"
         if msg.kind != self.kind:
             return self.reject("wrong_type")
         if self.last_seq is not None:
@@ -131,6 +148,8 @@ class Filter:
                 return self.reject("duplicate")
             if msg.seq < self.last_seq:
                 return self.reject("out_of_order")
+            if msg.seq - self.last_seq > self.max_jump:
+                return self.reject("seq_jump")
         offset = recv_time - msg.stamp
         if self.min_offset is None or offset < self.min_offset:
             self.min_offset = offset
@@ -143,7 +162,7 @@ class Filter:
 
     @property
     def rejected(self) -> int:
-        return sum(v for k, v in self.counts.items() if k != "accepted")
+        return sum(v for k, v in self.counts.items() if k not in ("accepted", "hello"))
 
 
 def cobs_encode(data: bytes) -> bytes:
@@ -183,5 +202,5 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
-__all__ = ["Filter", "Message", "ProtocolError", "STATE", "SETPOINT", "STOP", "STATE_FIELDS", "VERSION",
+__all__ = ["Filter", "HELLO", "Message", "ProtocolError", "STATE", "SETPOINT", "STOP", "STATE_FIELDS", "VERSION",
            "cobs_decode", "cobs_encode", "decode", "encode"]

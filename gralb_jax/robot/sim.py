@@ -232,7 +232,7 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
     """
     link = open_transport(url, listen=True)
     incoming = P.Filter(P.SETPOINT, max_age=1.0)
-    seq, period = 0, 1.0 / state_hz
+    seq, period, hello_sent = 0, 1.0 / state_hz, False
     last_cmd = -np.inf
     start = next_t = time.monotonic()
     log(f"millirobot sim ({sim.name}) listening on {link.address[0]}:{link.address[1]}, speed x{speed}")
@@ -255,6 +255,9 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
             if time.monotonic() - last_cmd > WATCHDOG_S:
                 sim.set_setpoint((0.0, 0.0))
             sim.advance(period * speed)
+            if not hello_sent and link.peer is not None:  # our counter starts here: say so once we know to whom
+                seq += 1
+                hello_sent = link.send(P.encode(P.HELLO, seq, time.monotonic()))
             seq += 1
             link.send(P.encode(P.STATE, seq, time.monotonic(), sim.state()))
             next_t += period

@@ -18,14 +18,16 @@ import time
 import urllib.parse
 
 from gralb_jax.errors import GralbError
-from gralb_jax.robot.protocol import ProtocolError, cobs_decode, cobs_encode
+from gralb_jax.robot.protocol import ProtocolError, cobs_decode, cobs_encode, decode
 
 # Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS); the socket module does not export it.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 class UDPTransport:
-    """One UDP socket. `peer` is where frames go; with peer=None it is learnt from the first datagram."""
+    """One UDP socket locked onto one peer: `peer` is where frames go and the only address frames are taken
+    from; with peer=None it is the sender of the first datagram that parses as a protocol frame. Datagrams
+    from any other address are kept aside in `foreign` [(frame, time, address)] for the caller to count."""
 
     max_frame = 2048
 
@@ -43,8 +45,13 @@ class UDPTransport:
             self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         except OSError:  # not Linux: receive time is when we read the frame
             pass
+        if peer is not None:
+            try:
+                peer = (socket.gethostbyname(peer[0]), int(peer[1]))  # compare as the kernel reports senders
+            except OSError as e:
+                raise GralbError(f"cannot resolve the robot's host {peer[0]!r}: {e}") from None
         self.peer = peer
-        self.learn_peer = peer is None
+        self.foreign: list[tuple[bytes, float, tuple]] = []
 
     @property
     def address(self) -> tuple[str, int]:
@@ -72,13 +79,20 @@ class UDPTransport:
                 break
             except OSError:  # ICMP port unreachable surfaces here on Linux; nothing to read
                 continue
-            if self.learn_peer:
-                self.peer = addr
             t = time.monotonic()
             for level, kind, raw in anc:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
                     sec, nsec = struct.unpack("qq", raw[:16])
                     t = min(t, sec + nsec * 1e-9 + to_mono)
+            if self.peer is None:
+                try:
+                    decode(data)
+                    self.peer = addr  # the first valid sender
+                except ProtocolError:
+                    pass
+            if self.peer is not None and addr != self.peer:
+                self.foreign.append((data, t, addr))
+                continue
             out.append((data, t))
         return out
 
