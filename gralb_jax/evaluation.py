@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gralb_jax import dataset as ds_lib
 from gralb_jax import envs, online, planners
 from gralb_jax.errors import GralbError
 
@@ -166,6 +167,9 @@ def summarise(env: envs.Env, roll, tasks: dict, episodes: int, episode_length: i
             "episode_length": episode_length,
             "description": tasks[letter][0],
             "failed_episodes": int(np.asarray(env.failed(roll.obs[sl])).any(axis=-1).sum()),
+            # a simulation that diverged (non-finite or beyond dataset.MAX_ABS_OBS): its return means nothing
+            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(roll.obs[sl], roll.act[sl],
+                                                                       roll.next_obs[sl]))).sum()),
         }
         if M is not None and K is not None:
             T = roll.err_post.shape[-1]

@@ -32,7 +32,7 @@ def test_evaluation_reports_partial_windows_plan_gap_and_failures(hc, ant):
     cfg = exp.cfg
     res = experiment.evaluate(exp, state, ["a"], 2, jax.random.PRNGKey(1), 24)["a"]
     for key in ("err_pre_partial", "err_post_partial", "plan_return_predicted", "plan_return_obtained",
-                "failed_episodes"):
+                "failed_episodes", "diverged_episodes"):
         assert key in res and np.isfinite(res[key]), key
     # The obtained return over the planner's horizon, by hand.
     pred = np.array([[1.0, 2.0, np.nan, 4.0]])
