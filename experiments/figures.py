@@ -190,10 +190,9 @@ def _grbal_like(results):
     return [(env, a) for env in ENV_ORDER for a in ("grbal", "rebal") if (env, a) in results]
 
 
-def fig8(results: dict, path: str, edges) -> bool:
-    """Histograms of the K-step error before and after adaptation, per task, GrBAL and ReBAL."""
-    cells = _grbal_like(results)
-    panels = [(env, a, letter) for env, a in cells for letter in tasks_of(results, env)
+def _task_panels(results: dict, path: str, title: str, draw) -> bool:
+    """One panel per (GrBAL or ReBAL cell, test task), `draw(ax, result, algo, letter)` filling each."""
+    panels = [(env, a, letter) for env, a in _grbal_like(results) for letter in tasks_of(results, env)
               if letter in results[(env, a)]["per_seed"][0]["tasks"]]
     if not panels:
         return False
@@ -201,40 +200,38 @@ def fig8(results: dict, path: str, edges) -> bool:
     cols = 6
     rows_ = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows_, cols, figsize=(2.6 * cols, 2.1 * rows_), squeeze=False)
-    centers = 0.5 * (edges[1:] + edges[:-1])
     for ax, (env, a, letter) in zip(axes.flat, panels, strict=False):
-        r = results[(env, a)]
-        pre = np.sum([s["tasks"][letter]["hist_pre"] for s in r["per_seed"]], axis=0)
-        post = np.sum([s["tasks"][letter]["hist_post"] for s in r["per_seed"]], axis=0)
-        ax.step(centers, pre / max(pre.sum(), 1), where="mid", color="0.5", label="pre")
-        ax.step(centers, post / max(post.sum(), 1), where="mid", color=COLORS[a], label="post")
+        draw(ax, results[(env, a)], a, letter)
         ax.set_title(f"({letter}) {LABELS[a]} {env}", fontsize=7)
-        ax.set_xlabel("log10 K-step error", fontsize=7)
         ax.tick_params(labelsize=6)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=6)
-    fig.suptitle("Fig. 8: K-step normalised error before (pre) and after (post) adaptation, all seeds' episodes",
-                 fontsize=9)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return True
 
 
+def fig8(results: dict, path: str, edges) -> bool:
+    """Histograms of the K-step error before and after adaptation, per task, GrBAL and ReBAL."""
+    centers = 0.5 * (edges[1:] + edges[:-1])
+
+    def draw(ax, r, a, letter):
+        pre = np.sum([s["tasks"][letter]["hist_pre"] for s in r["per_seed"]], axis=0)
+        post = np.sum([s["tasks"][letter]["hist_post"] for s in r["per_seed"]], axis=0)
+        ax.step(centers, pre / max(pre.sum(), 1), where="mid", color="0.5", label="pre")
+        ax.step(centers, post / max(post.sum(), 1), where="mid", color=COLORS[a], label="post")
+        ax.set_xlabel("log10 K-step error", fontsize=7)
+
+    return _task_panels(results, path, "Fig. 8: K-step normalised error before (pre) and after (post) adaptation, "
+                        "all seeds' episodes", draw)
+
+
 def fig9(results: dict, path: str) -> bool:
     """The K-step error at each time step, pre vs post adaptation, per task (mean over seeds)."""
-    cells = _grbal_like(results)
-    panels = [(env, a, letter) for env, a in cells for letter in tasks_of(results, env)
-              if letter in results[(env, a)]["per_seed"][0]["tasks"]]
-    if not panels:
-        return False
-    plt = _plt()
-    cols = 6
-    rows_ = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows_, cols, figsize=(2.6 * cols, 2.1 * rows_), squeeze=False)
-    for ax, (env, a, letter) in zip(axes.flat, panels, strict=False):
-        r = results[(env, a)]
+    def draw(ax, r, a, letter):
         for key, color, label in (("err_pre_t", "0.5", "pre"), ("err_post_t", COLORS[a], "post")):
             curves = np.asarray([[np.nan if v is None else v for v in s["tasks"][letter][key]] for s in r["per_seed"]])
             with warnings.catch_warnings():  # steps before the first full window have no error: NaN
@@ -243,18 +240,10 @@ def fig9(results: dict, path: str) -> bool:
         for t in r["per_seed"][0]["tasks"][letter].get("switch_steps", []):
             ax.axvline(t, color="k", lw=0.6, ls=":")  # the task switches here
         ax.set_yscale("log")
-        ax.set_title(f"({letter}) {LABELS[a]} {env}", fontsize=7)
         ax.set_xlabel("time step", fontsize=7)
-        ax.tick_params(labelsize=6)
-    for ax in list(axes.flat)[len(panels):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=6)
-    fig.suptitle("Fig. 9: K-step error at each step of an episode, pre vs post adaptation (mean over seeds)",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return True
+
+    return _task_panels(results, path, "Fig. 9: K-step error at each step of an episode, pre vs post adaptation "
+                        "(mean over seeds)", draw)
 
 
 def fig7(results: dict, path: str) -> bool:
