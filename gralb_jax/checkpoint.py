@@ -85,7 +85,11 @@ def all_steps(workdir: str) -> list[int]:
     ckdir = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(ckdir):
         return []
-    return sorted(manager(workdir).all_steps())
+    mngr = manager(workdir)
+    try:
+        return sorted(mngr.all_steps())
+    finally:
+        mngr.close()
 
 
 def read_meta(workdir: str, step: int | None = None) -> tuple[int, dict]:
@@ -94,14 +98,17 @@ def read_meta(workdir: str, step: int | None = None) -> tuple[int, dict]:
     if not os.path.isdir(ckdir):
         raise GralbError(f"no checkpoint found: {ckdir} does not exist")
     mngr = manager(workdir)
-    steps = mngr.all_steps()
-    if not steps:
-        raise GralbError(f"no checkpoint found in {ckdir}")
-    step = max(steps) if step is None else step
     try:
-        meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    except Exception as e:  # orbax raises many types for damaged files
-        raise GralbError(f"corrupt checkpoint {ckdir}/{step}: cannot read its metadata ({type(e).__name__})") from None
+        steps = mngr.all_steps()
+        if not steps:
+            raise GralbError(f"no checkpoint found in {ckdir}")
+        step = max(steps) if step is None else step
+        try:
+            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # orbax raises many types for damaged files
+            raise GralbError(f"corrupt checkpoint {ckdir}/{step}: cannot read its metadata ({type(e).__name__})") from None
+    finally:
+        mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
     if not isinstance(meta, dict) or "config" not in meta:
         raise GralbError(f"corrupt checkpoint {ckdir}/{step}: metadata has no config")
     return step, meta
@@ -139,6 +146,8 @@ def restore(workdir: str, abstract_state, step: int | None = None):
             f"corrupt checkpoint {workdir}/checkpoints/{step}: cannot restore its state ({type(e).__name__}: "
             f"{str(e).splitlines()[0][:200] if str(e) else ''})"
         ) from None
+    finally:
+        mngr.close()
     _check_finite(out["state"], _step_dir(workdir, step))
     return step, out["state"], meta
 

@@ -140,63 +140,66 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
 
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))
-    end = cfg.num_iterations if stop_after is None else min(cfg.num_iterations, start + stop_after)
-    bar = tqdm(range(start, end), initial=start, total=cfg.num_iterations, disable=not progress,
-               desc=f"{cfg.env}/{cfg.algo}")
-    loop_start = time.perf_counter()
-    with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
-        for it in bar:
-            t0 = time.perf_counter()
-            if time_budget_s is not None and history:
-                if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
-                    print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
-                    break
-            if split:
-                state, m1 = collect(state)
-                jax.block_until_ready(state)
-                t1 = time.perf_counter()
-                state, m2 = meta_train(state)
-                metrics = _host({**m1, **m2})
-                t2 = time.perf_counter()
-                timing = {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
-            else:
-                state, metrics = iteration(state)
-                metrics = _host(metrics)
-                timing = {"iteration_s": time.perf_counter() - t0}
-            row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
-                   **(compile_s if it == start else {})}
-            if not all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(state.params)):
-                raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
-                                 f"checkpoint in {workdir} is the one after {it} iterations")
-            if on_iteration is not None:
-                t_hook = time.perf_counter()
-                row.update(on_iteration(it, state, exp) or {})
-                row["hook_s"] = time.perf_counter() - t_hook
-            _fault("before_save", it)
-            ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra},
-                      after_commit=lambda it=it: _fault("after_commit", it))
-            _fault("after_save", it)
-            line = json.dumps(row) + "\n"
-            if os.environ.get("GRALB_JAX_FAULT") == f"{it}:mid_row":
-                log.write(line[: len(line) // 2])
+    try:
+        end = cfg.num_iterations if stop_after is None else min(cfg.num_iterations, start + stop_after)
+        bar = tqdm(range(start, end), initial=start, total=cfg.num_iterations, disable=not progress,
+                   desc=f"{cfg.env}/{cfg.algo}")
+        loop_start = time.perf_counter()
+        with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
+            for it in bar:
+                t0 = time.perf_counter()
+                if time_budget_s is not None and history:
+                    if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
+                        print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
+                        break
+                if split:
+                    state, m1 = collect(state)
+                    jax.block_until_ready(state)
+                    t1 = time.perf_counter()
+                    state, m2 = meta_train(state)
+                    metrics = _host({**m1, **m2})
+                    t2 = time.perf_counter()
+                    timing = {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
+                else:
+                    state, metrics = iteration(state)
+                    metrics = _host(metrics)
+                    timing = {"iteration_s": time.perf_counter() - t0}
+                row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
+                       **(compile_s if it == start else {})}
+                if not all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(state.params)):
+                    raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
+                                     f"checkpoint in {workdir} is the one after {it} iterations")
+                if on_iteration is not None:
+                    t_hook = time.perf_counter()
+                    row.update(on_iteration(it, state, exp) or {})
+                    row["hook_s"] = time.perf_counter() - t_hook
+                _fault("before_save", it)
+                ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra},
+                          after_commit=lambda it=it: _fault("after_commit", it))
+                _fault("after_save", it)
+                line = json.dumps(row) + "\n"
+                if os.environ.get("GRALB_JAX_FAULT") == f"{it}:mid_row":
+                    log.write(line[: len(line) // 2])
+                    log.flush()
+                    _fault("mid_row", it)
+                log.write(line)
                 log.flush()
-                _fault("mid_row", it)
-            log.write(line)
-            log.flush()
-            _fault("after_row", it)
-            for k, v in row.items():
-                if isinstance(v, list) and k != "seeds":
-                    for s, x in zip(exp.seeds, v, strict=True):
-                        writer.add_scalar(f"{k}/seed{s}", x, it)
-                elif isinstance(v, (int, float)):
-                    writer.add_scalar(k, v, it)
-            writer.flush()
-            history.append(row)
-            bar.set_postfix(ret=f"{_mean(metrics.get('return', float('nan'))):.1f}",
-                            pre=f"{_mean(metrics['train_loss_pre']):.3f}", post=f"{_mean(metrics['train_loss_post']):.3f}")
-            if log_fn:
-                log_fn(row)
-    writer.close()
+                _fault("after_row", it)
+                for k, v in row.items():
+                    if isinstance(v, list) and k != "seeds":
+                        for s, x in zip(exp.seeds, v, strict=True):
+                            writer.add_scalar(f"{k}/seed{s}", x, it)
+                    elif isinstance(v, (int, float)):
+                        writer.add_scalar(k, v, it)
+                writer.flush()
+                history.append(row)
+                bar.set_postfix(ret=f"{_mean(metrics.get('return', float('nan'))):.1f}",
+                                pre=f"{_mean(metrics['train_loss_pre']):.3f}", post=f"{_mean(metrics['train_loss_post']):.3f}")
+                if log_fn:
+                    log_fn(row)
+    finally:
+        writer.close()
+        mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
     return state, history, exp
 
 

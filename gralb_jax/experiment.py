@@ -240,6 +240,8 @@ def format_tables(exp: Experiment, results) -> str:
 def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0) -> ModelPolicy:
     """The robot controller of a millirobot checkpoint (GrBAL, MB, or MB as MB+DE with algo='mbde')."""
     exp, state = load(checkpoint)
+    if not exp.env.offline or exp.env.name != "millirobot":
+        raise GralbError(f"{checkpoint} was trained on {exp.cfg.env}; the bridge runs millirobot checkpoints")
     if exp.seed_axis:
         raise GralbError(f"{checkpoint} holds {exp.cfg.num_seeds} seeds; a robot runs one: train it with num_seeds=1")
     exp = for_test_time(exp, algo)

@@ -105,3 +105,20 @@ def test_a_diverged_path_stays_out_of_the_dataset():
     out = ds_lib.add_paths(ds, obs, act, obs + 0.1)
     assert int(out.num_paths) == 1
     np.testing.assert_array_equal(np.asarray(ds_lib.finite_paths(obs, act, obs)), [True, False, False])
+
+
+def test_a_bridge_refuses_a_checkpoint_of_another_env(straight):
+    with pytest.raises(GralbError, match="trained on hc_disabled; the bridge runs millirobot checkpoints"):
+        experiment.load_policy(straight)
+
+
+def test_a_malformed_dataset_schema_is_refused(tmp_path):
+    from gralb_jax.envs import millirobot as mr
+
+    mr.write_episode(str(tmp_path), 0, np.zeros((31, 24), np.float32), np.zeros((30, 2), np.float32), "carpet")
+    schema = tmp_path / "schema.json"
+    for text, pattern in (("{not json", "not valid JSON"), ('{"setpoint_limits": "fast"}', "setpoint_limits"),
+                          ("[1, 2]", "schema")):
+        schema.write_text(text)
+        with pytest.raises(GralbError, match=pattern):
+            mr.read_dataset(str(tmp_path), 10)

@@ -95,9 +95,16 @@ def read_dataset(folder: str, chunk: int):
     schema_path = os.path.join(folder, "schema.json")
     if not os.path.exists(schema_path):
         raise GralbError(f"no millirobot dataset at {folder!r} (schema.json missing); collect one with "
-                         f"python -m gralb_jax.robot.collect --out {folder}")
+                         f"python -m gralb_jax.robot collect --out {folder}")
     with open(schema_path) as f:
-        schema = json.load(f)
+        try:
+            schema = json.load(f)
+        except ValueError as e:
+            raise GralbError(f"{schema_path}: not valid JSON ({e})") from None
+    limits = schema.get("setpoint_limits") if isinstance(schema, dict) else None
+    if not isinstance(limits, list) or len(limits) != 2 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in limits) or not limits[0] < limits[1]:
+        raise GralbError(f"{schema_path}: not a {SCHEMA} schema (an object with setpoint_limits [lo, hi])")
     if schema.get("format") != SCHEMA or schema.get("state_fields") != list(STATE_FIELDS):
         raise GralbError(f"{schema_path}: format {schema.get('format')!r} is not {SCHEMA!r} with the 24 state fields")
     limits = tuple(schema["setpoint_limits"])
