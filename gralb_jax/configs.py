@@ -345,7 +345,7 @@ def _check_field(name: str, value: Any, rule: tuple) -> None:
             bad(f"must be {'>=' if kind == 'float' else '>'} {rule[1]}")
     elif kind == "choice":
         if value not in rule[1]:
-            bad(f"choose from {list(rule[1])}{did_you_mean(str(value), rule[1])}")
+            raise GralbError(f"unknown {name} {value!r}{did_you_mean(str(value), rule[1])}; choose from {list(rule[1])}")
     elif kind == "bool":
         if not isinstance(value, bool):
             bad("must be true or false")

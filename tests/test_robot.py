@@ -155,7 +155,9 @@ class FaultyLink(threading.Thread):
     """A UDP relay between bridge and robot that damages the robot's STATE stream:
     drops a fraction, duplicates some, injects garbage and bit flips, and delays a burst."""
 
-    def __init__(self, robot_port, drop=0.2, dup=0.1, garbage=0.1, delay_window=(1.5, 1.75), cut_after=None):
+    # The delayed burst is 0.2 s long, so that with drops at its edges the fresh-state gap stays under the
+    # bridge's 0.3 s timeout, which it now notices between ticks too.
+    def __init__(self, robot_port, drop=0.2, dup=0.1, garbage=0.1, delay_window=(1.5, 1.7), cut_after=None):
         super().__init__(daemon=True)
         self.robot = ("127.0.0.1", robot_port)
         self.host_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
