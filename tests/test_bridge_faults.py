@@ -64,12 +64,13 @@ class FakeRobot:
     """A robot on 127.0.0.1 streaming STATE at `hz` until `quiet_at` s; restarts its counter (with HELLO
     if `hello`) at `restart_at` s; records when STOP frames arrive."""
 
-    def __init__(self, hz=50.0, quiet_at=None, restart_at=None, hello=True, duration=6.0):
+    def __init__(self, hz=50.0, quiet_at=None, restart_at=None, hello=True, duration=6.0, flood=0):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.002)
         self.port = self.sock.getsockname()[1]
         self.hz, self.quiet_at, self.restart_at, self.hello, self.duration = hz, quiet_at, restart_at, hello, duration
+        self.flood, self.flooded = flood, 0  # garbage datagrams sent after each STATE
         self.peer, self.last_sent, self.stop_times = None, None, []
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -97,6 +98,9 @@ class FakeRobot:
                 seq += 1
                 self.sock.sendto(P.encode(P.STATE, seq, time.monotonic(), np.zeros(24, np.float32)), self.peer)
                 self.last_sent = time.monotonic()
+                for k in range(self.flood):
+                    self.sock.sendto(bytes([k % 256]) * (8 + k % 120), self.peer)
+                    self.flooded += 1
                 next_t += 1.0 / self.hz
 
     def close(self):
@@ -156,3 +160,21 @@ def test_a_quiet_robot_is_stopped_within_its_bound():
     robot.close()
     latency = robot.stop_times[-1] - robot.last_sent
     assert cfg.state_timeout < latency < cfg.state_timeout + POLL_S + 0.1, latency
+
+
+def test_a_flood_of_garbage_keeps_the_rate_and_is_recorded(tmp_path):
+    """20 garbage datagrams after every STATE (1000 a second) from the robot's own address."""
+    import json
+    import os
+
+    robot = FakeRobot(duration=4.0, flood=20)
+    rec = str(tmp_path / "rec")
+    link, bridge = _bridge(robot, record=rec)
+    summary = bridge.run(duration_s=2.0)
+    link.close()
+    robot.close()
+    got = summary["received"]
+    assert summary["reason"] == "completed" and summary["ticks"] >= 18, summary
+    assert abs(summary["period_median_s"] - 0.1) < 0.01 and got.get("bad_length", 0) + got.get("bad_magic", 0) > 1000
+    rx = [json.loads(line) for line in open(os.path.join(rec, "packets.jsonl"))]
+    assert sum(p["dir"] == "rx" for p in rx) == sum(got.values())  # every frame recorded with its verdict
