@@ -21,7 +21,7 @@ import time
 import jax
 import numpy as np
 
-from experiments.figures import mean_ci
+from experiments.figures import mean_ci, welch_ci
 from gralb_jax import evaluation, experiment, runtime
 from gralb_jax.configs import apply_overrides, get_config, parse_overrides
 from gralb_jax.driver import train
@@ -141,7 +141,44 @@ def readme(out: str) -> str:
                      f"{_cell(r['err_post_median'], 4)} | {_cell(r['err_post_partial_median'], 4)} | "
                      f"{_cell(r['plan_return_gap_median'])} | {sum(r['failed_episodes'])} | {psi} | {win} | "
                      f"{_instrument(ins.get('clipped_share'))} | {r['seconds']:.0f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + [""] + findings(results)) + "\n"
+
+
+# What the paper-size half-cheetah run showed (one seed, H200): the learned psi grew to a mean of 3.39,
+# windows' post-update loss reached 5.7e16 (pre 1.36), and gradients were clipped.
+PAPER_SYMPTOMS = {"psi_max": 3.39, "window_ratio_p99": 1e3}
+
+
+def findings(results: list[dict]) -> list[str]:
+    """Whether this size shows the paper-size symptoms, and which ablations differ from their base."""
+    by = {r["name"]: r for r in results}
+    grbal_like = [r for r in results if r["config"]["algo"] == "grbal" and r["kind"] == "train" and r["config"]["learn_psi"]]
+    psi = [p for r in grbal_like for row in r["psi_max_by_iteration"] if row for p in np.ravel(row)]
+    p99 = [v for r in grbal_like for v in np.ravel(r["instruments"].get("window_ratio_p99", []))]
+    clip = [v for r in grbal_like for v in np.ravel(r["instruments"].get("clipped_share", []))]
+    shown = bool(psi and p99) and (max(psi) >= PAPER_SYMPTOMS["psi_max"] or max(p99) >= PAPER_SYMPTOMS["window_ratio_p99"])
+    out = ["## Findings", ""]
+    if psi and p99:
+        out.append(f"- The paper-size symptoms at this size: the learned psi's largest step size over every iteration "
+                   f"of every learned-psi run is {max(psi):.3g} (paper size: a mean of 3.39), the worst last-iteration "
+                   f"p99 of the per-window post/pre ratio {max(p99):.3g} (paper size: windows at 1e16), clipping on at "
+                   f"most {100 * max(clip):.2g}% of the steps: {'shown' if shown else 'not shown'}.")
+    for base, names in (("grbal", [n for n in by if by[n]["config"]["algo"] == "grbal" and n != "grbal"]),
+                        ("mb", [n for n in by if n.startswith("mbde")])):
+        if base not in by:
+            continue
+        differ = []
+        for n in names:
+            d, lo, hi = welch_ci(by[n]["validation_return"], by[base]["validation_return"])
+            if not math.isnan(lo) and (lo > 0 or hi < 0):
+                differ.append(f"{n} ({d:+.1f} [{lo:+.1f}, {hi:+.1f}])")
+        out.append(f"- Validation return against `{base}` (Welch 95%): " +
+                   (", ".join(differ) if differ else f"no ablation of {len(names)} differs beyond its interval") + ".")
+    out.append("- A default changes only on a difference shown here and at paper size; "
+               + ("this size shows the symptoms, so its differences can decide." if shown else
+                  "this size does not show the paper-size symptoms, so the decision waits for the paper-size "
+                  "ablations on a GPU (the same command with `--preset paper`)."))
+    return out
 
 
 def main(argv=None):
@@ -154,6 +191,7 @@ def main(argv=None):
     p.add_argument("--validation", type=int, default=8, help="validation tasks")
     p.add_argument("--episodes", type=int, default=2, help="episodes per validation task and seed")
     p.add_argument("--force", action="store_true", help="rerun ablations whose results file exists")
+    p.add_argument("--readme", action="store_true", help="only rewrite DIR/README.md from the results files there")
     p.add_argument("overrides", nargs="*", help="base config overrides, field=value")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(ABLATIONS)
@@ -167,6 +205,11 @@ def main(argv=None):
     runtime.setup()
     out = args.out or os.path.join("results", f"ablations_{args.env}_{args.preset}")
     os.makedirs(out, exist_ok=True)
+    if args.readme:
+        with open(os.path.join(out, "README.md"), "w") as f:
+            f.write(readme(out))
+        print(readme(out))
+        return
     for name in names:
         if not args.force and os.path.exists(os.path.join(out, f"{name}.json")):
             continue
