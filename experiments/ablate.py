@@ -132,6 +132,9 @@ def readme(out: str) -> str:
              "| ablation | what | validation return | err pre | err post | err post, partial windows | plan gap | "
              "failed episodes | psi min / median / max | window post/pre median, p99, worse share | clipped share | s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    # {"name": text}: runs whose clock was disturbed (a process paused, a machine shared)
+    remarks_path = os.path.join(out, "remarks.json")
+    remarks = json.load(open(remarks_path)) if os.path.exists(remarks_path) else {}
     for r in results:
         ins = r["instruments"]
         psi = " / ".join(_instrument(ins.get(k)) for k in ("psi_min", "psi_median", "psi_max")) if "psi_max" in ins else "-"
@@ -140,7 +143,8 @@ def readme(out: str) -> str:
         lines.append(f"| {r['name']} | {r['what']} | {_cell(r['validation_return'])} | {_cell(r['err_pre_median'], 4)} | "
                      f"{_cell(r['err_post_median'], 4)} | {_cell(r['err_post_partial_median'], 4)} | "
                      f"{_cell(r['plan_return_gap_median'])} | {sum(r['failed_episodes'])} | {psi} | {win} | "
-                     f"{_instrument(ins.get('clipped_share'))} | {r['seconds']:.0f} |")
+                     f"{_instrument(ins.get('clipped_share'))} | {r['seconds']:.0f}"
+                     f"{' (' + remarks[r['name']] + ')' if r['name'] in remarks else ''} |")
     return "\n".join(lines + [""] + findings(results)) + "\n"
 
 

@@ -363,15 +363,23 @@ def missing(results: dict, preset: str, seeds: int) -> list[str]:
     return out
 
 
-def wall_table(results: dict) -> list[str]:
-    lines = ["| cell | seeds | card | compile s | collection s | meta-training s | per-iteration eval s | final eval s | process s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def wall_table(results: dict, remarks: dict | None = None) -> list[str]:
+    """Seconds per cell; `remarks` ({"env__cell": text}, from the folder's remarks.json) notes runs whose
+    clock was disturbed (a process paused, a machine shared)."""
+    remarks = remarks or {}
+    lines = ["| cell | seeds | card | compile s | collection s | meta-training s | per-iteration eval s | final eval s | process s | remark |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (env, cell), r in sorted(results.items()):
         w = r.get("wall_s", {})
         vals = [w.get(k) for k in ("compile", "collection", "meta_training", "per_iteration_eval", "final_eval", "process")]
         lines.append(f"| {env}__{cell} | {len(r['seeds'])} | {r['card']} | " +
-                     " | ".join("-" if v is None else f"{v:.0f}" for v in vals) + " |")
+                     " | ".join("-" if v is None else f"{v:.0f}" for v in vals) + f" | {remarks.get(f'{env}__{cell}', '')} |")
     return lines
+
+
+def _remarks(folder: str) -> dict:
+    path = os.path.join(folder, "remarks.json")
+    return json.load(open(path)) if os.path.exists(path) else {}
 
 
 def readme(results: dict, folder: str, figures: list[str]) -> str:
@@ -406,7 +414,7 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
               "differences GrBAL - MB and GrBAL - MB+DE with their 95% Welch intervals.", ""] + table(results) + [""]
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     lines += ["## Wall time per cell", "", "Seconds on the card named; compile apart from the rest.", ""] + \
-        wall_table(results) + [""]
+        wall_table(results, _remarks(folder)) + [""]
     lines += ["## Missing cells", ""]
     if miss:
         lines += [f"{len(miss)} cells have no results yet: " + ", ".join(f"`{m}`" for m in miss) + ".", "",
