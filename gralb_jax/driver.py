@@ -166,7 +166,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                     timing = {"iteration_s": time.perf_counter() - t0}
                 row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
                        **(compile_s if it == start else {})}
-                if not all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(state.params)):
+                if "params_finite" in metrics and min(np.ravel(metrics["params_finite"])) < 1.0:
                     raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
                                      f"checkpoint in {workdir} is the one after {it} iterations")
                 if on_iteration is not None:

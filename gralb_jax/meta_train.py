@@ -206,6 +206,9 @@ class Trainer:
             "grad_norm_theta_mean": sums["grad_norm_theta"] / n,
             "grad_norm_theta_max": sums["grad_norm_theta_max"],
             "clipped_share": sums["clipped"] / n,
+            # 1 where every weight (and psi) is finite: the driver refuses to checkpoint anything else
+            "params_finite": jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+            .astype(jnp.float32),
         }
         if "psi" in params:
             # The step sizes the inner step uses, one per weight tensor (or per parameter).

@@ -122,3 +122,4 @@ def test_a_malformed_dataset_schema_is_refused(tmp_path):
         schema.write_text(text)
         with pytest.raises(GralbError, match=pattern):
             mr.read_dataset(str(tmp_path), 10)
+
