@@ -119,6 +119,15 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, ax, title: str, path: str) -> bool:
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
 def fig3(results: dict, path: str) -> bool:
     """Return on the test tasks (mean over the env's tasks) against the data used, per env."""
     envs_ = [e for e in ENV_ORDER if any((e, a) in results and results[(e, a)]["curve"] for a in ALGOS)]
@@ -178,12 +187,7 @@ def fig4(results: dict, path: str) -> bool:
     ax.set_xticks(range(len(rows)))
     ax.set_xticklabels([f"({letter})\n{env}" for env, letter, _ in rows], fontsize=7)
     ax.set_ylabel("return, random 0, MB oracle 1")
-    ax.set_title("Fig. 4: normalised return per test task (mean over seeds, 95% t)", fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return True
+    return _save(plt, fig, ax, "Fig. 4: normalised return per test task (mean over seeds, 95% t)", path)
 
 
 def _grbal_like(results):
@@ -262,12 +266,7 @@ def fig7(results: dict, path: str) -> bool:
     ax.set_xticks(range(3))
     ax.set_xticklabels([f"({x})" for x in letters])
     ax.set_ylabel("return (mean over seeds, 95% t)")
-    ax.set_title("Fig. 7: GrBAL on the arm, training forces from different ranges", fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return True
+    return _save(plt, fig, ax, "Fig. 7: GrBAL on the arm, training forces from different ranges", path)
 
 
 # ---- the README ----------------------------------------------------------------------------------
