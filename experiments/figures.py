@@ -302,6 +302,14 @@ def table(results: dict) -> list[str]:
     return lines
 
 
+def _compare(a, b, letter: str) -> tuple[str, str]:
+    """(verdict, measured text) of "cell a's return above cell b's" on `letter`, by a Welch interval."""
+    if a is None or b is None:
+        return "not yet measured", "-"
+    d, lo, hi = welch_ci(seed_values(a, letter), seed_values(b, letter))
+    return verdict(lo, hi), _diff(d, lo, hi)
+
+
 def claims(results: dict) -> list[str]:
     """The paper's claims, one line each, per task, with a verdict."""
     rows = ["| claim | task | measured | verdict |", "| --- | --- | --- | --- |"]
@@ -310,21 +318,11 @@ def claims(results: dict) -> list[str]:
         for letter in tasks_of(results, env):
             g = results.get((env, "grbal"))
             for other, claim in (("mb", "GrBAL above MB"), ("mbde", "GrBAL above MB+DE")):
-                o = results.get((env, other))
-                if g is None or o is None:
-                    v, text = "not yet measured", "-"
-                else:
-                    d, lo, hi = welch_ci(seed_values(g, letter), seed_values(o, letter))
-                    v, text = verdict(lo, hi), _diff(d, lo, hi)
+                v, text = _compare(g, results.get((env, other)), letter)
                 rows.append(f"| {claim} on every task | ({letter}) {env} | {text} | {v} |")
                 overall.setdefault(f"{claim} on every task", []).append(v)
             if letter in ABOVE_ORACLE:
-                o = oracle_of(results, env, letter)
-                if g is None or o is None:
-                    v, text = "not yet measured", "-"
-                else:
-                    d, lo, hi = welch_ci(seed_values(g, letter), seed_values(o, letter))
-                    v, text = verdict(lo, hi), _diff(d, lo, hi)
+                v, text = _compare(g, oracle_of(results, env, letter), letter)
                 rows.append(f"| GrBAL above the MB oracle on (g) and (j) | ({letter}) {env} | {text} | {v} |")
                 overall.setdefault("GrBAL above the MB oracle on (g) and (j)", []).append(v)
             if g is None:
