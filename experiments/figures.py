@@ -28,8 +28,14 @@ from gralb_jax import runtime
 from gralb_jax.evaluation import HIST_EDGES
 
 ALGOS = ("grbal", "rebal", "mb", "mbde")
-LABELS = {"grbal": "GrBAL", "rebal": "ReBAL", "mb": "MB", "mbde": "MB+DE", "random": "random", "oracle": "MB oracle"}
-COLORS = {"grbal": "tab:red", "rebal": "tab:orange", "mb": "tab:blue", "mbde": "tab:green"}
+# Fig. 4's bars: the model-based algorithms and TRPO with their data (the low-data regime).
+BARS = ALGOS + ("trpo",)
+# Fig. 3's dotted lines: the model-free baselines at their converged budget.
+CONVERGED = ("trpo_converged", "maml")
+LABELS = {"grbal": "GrBAL", "rebal": "ReBAL", "mb": "MB", "mbde": "MB+DE", "random": "random", "oracle": "MB oracle",
+          "trpo": "TRPO", "trpo_converged": "TRPO (converged)", "maml": "MAML-RL (converged)"}
+COLORS = {"grbal": "tab:red", "rebal": "tab:orange", "mb": "tab:blue", "mbde": "tab:green", "trpo": "tab:purple",
+          "trpo_converged": "tab:purple", "maml": "tab:brown"}
 ENV_ORDER = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
 FIG7_RANGES = ("none", "narrow", "train", "wide")
 # Test tasks whose MB oracle the paper says GrBAL beats (pier (g), fast-adapting ant (j)).
@@ -147,6 +153,13 @@ def fig3(results: dict, path: str) -> bool:
             h = np.nan_to_num(np.asarray([mean_ci(p)[1] for p in per]))
             ax.plot(x, m, color=COLORS[algo], label=LABELS[algo])
             ax.fill_between(x, m - h, m + h, color=COLORS[algo], alpha=0.15)
+        for cell in CONVERGED:  # the paper's dotted lines: the final test return, at however many steps
+            r = results.get((env, cell))
+            if r is None:
+                continue
+            per = np.mean([seed_values(r, letter) for letter in r["per_seed"][0]["tasks"]], axis=0)
+            steps = r["config"]["num_iterations"] * r["env_steps_per_iteration"]
+            ax.axhline(mean_ci(per)[0], color=COLORS[cell], ls=":", label=f"{LABELS[cell]}, {steps / 1e6:.2g}M steps")
         dt = next(results[(env, a)]["dt"] for a in ALGOS if (env, a) in results)
         ax.set_title(f"{env}", fontsize=10)
         ax.set_xlabel(f"env steps (x {dt} s)")
@@ -164,7 +177,7 @@ def fig4(results: dict, path: str) -> bool:
     rows = []
     for env in ENV_ORDER:
         for letter in tasks_of(results, env):
-            vals = {a: normalised(results, env, letter, results[(env, a)]) for a in ALGOS if (env, a) in results}
+            vals = {a: normalised(results, env, letter, results[(env, a)]) for a in BARS if (env, a) in results}
             vals = {a: v for a, v in vals.items() if v is not None and len(v)}
             if vals:
                 rows.append((env, letter, vals))
@@ -172,13 +185,13 @@ def fig4(results: dict, path: str) -> bool:
         return False
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 3.6))
-    width = 0.8 / len(ALGOS)
-    for j, algo in enumerate(ALGOS):
+    width = 0.8 / len(BARS)
+    for j, algo in enumerate(BARS):
         xs, ms, hs = [], [], []
         for i, (_, _, vals) in enumerate(rows):
             if algo in vals:
                 m, h = mean_ci(vals[algo])
-                xs.append(i + (j - 1.5) * width)
+                xs.append(i + (j - (len(BARS) - 1) / 2) * width)
                 ms.append(m)
                 hs.append(0 if math.isnan(h) else h)
         ax.bar(xs, ms, width, yerr=hs, color=COLORS[algo], label=LABELS[algo], capsize=2)
@@ -282,18 +295,18 @@ def _diff(d, lo, hi, nd=1):
 
 
 def table(results: dict) -> list[str]:
-    lines = ["| task | random | MB oracle | GrBAL | ReBAL | MB | MB+DE | GrBAL normalised | GrBAL - MB | GrBAL - MB+DE |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| task | random | MB oracle | GrBAL | ReBAL | MB | MB+DE | TRPO | GrBAL normalised | GrBAL - MB | GrBAL - MB+DE |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for env in ENV_ORDER:
         for letter in tasks_of(results, env):
             cell = {}
             for name, key in (("random", (env, "random")), ("oracle", (env, f"mb_oracle_{letter}")),
-                              *((a, (env, a)) for a in ALGOS)):
+                              *((a, (env, a)) for a in BARS)):
                 r = results.get(key)
                 cell[name] = seed_values(r, letter) if r is not None else np.zeros(0)
             norm = normalised(results, env, letter, results[(env, "grbal")]) if (env, "grbal") in results else None
             row = [f"({letter}) {env}"] + [_fmt(*mean_ci(cell[n])) if len(cell[n]) else "-" for n in
-                                           ("random", "oracle", *ALGOS)]
+                                           ("random", "oracle", *BARS)]
             row.append(_fmt(*mean_ci(norm), nd=2) if norm is not None else "-")
             for other in ("mb", "mbde"):
                 row.append(_diff(*welch_ci(cell["grbal"], cell[other])) if len(cell["grbal"]) and len(cell[other])
@@ -317,7 +330,8 @@ def claims(results: dict) -> list[str]:
     for env in ENV_ORDER:
         for letter in tasks_of(results, env):
             g = results.get((env, "grbal"))
-            for other, claim in (("mb", "GrBAL above MB"), ("mbde", "GrBAL above MB+DE")):
+            for other, claim in (("mb", "GrBAL above MB"), ("mbde", "GrBAL above MB+DE"),
+                                 ("trpo", "GrBAL above TRPO with the same data")):
                 v, text = _compare(g, results.get((env, other)), letter)
                 rows.append(f"| {claim} on every task | ({letter}) {env} | {text} | {v} |")
                 overall.setdefault(f"{claim} on every task", []).append(v)
@@ -364,11 +378,12 @@ def wall_table(results: dict, remarks: dict | None = None) -> list[str]:
     """Seconds per cell; `remarks` ({"env__cell": text}, from the folder's remarks.json) notes runs whose
     clock was disturbed (a process paused, a machine shared)."""
     remarks = remarks or {}
-    lines = ["| cell | seeds | card | compile s | collection s | meta-training s | per-iteration eval s | final eval s | process s | remark |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| cell | seeds | card | compile s | collection s | meta-training s | model-free training s | per-iteration eval s | final eval s | process s | remark |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (env, cell), r in sorted(results.items()):
         w = r.get("wall_s", {})
-        vals = [w.get(k) for k in ("compile", "collection", "meta_training", "per_iteration_eval", "final_eval", "process")]
+        vals = [w.get(k) for k in ("compile", "collection", "meta_training", "training", "per_iteration_eval",
+                                   "final_eval", "process")]
         lines.append(f"| {env}__{cell} | {len(r['seeds'])} | {r['card']} | " +
                      " | ".join("-" if v is None else f"{v:.0f}" for v in vals) + f" | {remarks.get(f'{env}__{cell}', '')} |")
     return lines
@@ -403,8 +418,12 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
               "models with the test-time gradient step), `mb_oracle_<task>` (MB trained on that test task alone, "
               "its switching schedule included, with 3x MB's data per iteration: Fig. 4's 1), `fig7_<range>` (GrBAL "
               "on the arm with training forces from a range). Fig. 3's curves come from an evaluation on the test "
-              "tasks after every iteration (the driver's hook, on the state just checkpointed); the model-free "
-              "baselines (TRPO, MAML-RL, PPO) do not exist yet, so Fig. 3 has no dotted lines.", ""]
+              "tasks after every iteration (the driver's hook, on the state just checkpointed). The model-free "
+              "baselines: `trpo` (TRPO with MB's env steps, Fig. 4's low-data row), `trpo_converged` and `maml` "
+              "(TRPO and MAML-RL with the converged budget, Fig. 3's dotted lines at their final test return; "
+              "their curves are measured at about 10 iterations). TRPO and MAML-RL act with the policy's mean; "
+              "MAML-RL's test episode follows its inner step on one stochastic rollout of the same task (the "
+              "whole schedule of a switching task). brax's PPO is not a cell yet.", ""]
     lines += ["## The paper's claims", ""] + claims(results) + [""]
     lines += ["## Fig. 4 numbers: return per test task", "",
               "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1), and the "

@@ -11,6 +11,10 @@ Cells (one results file each, `DIR/<env>__<cell>.json`):
   mb_oracle_<task>   MB trained on that test task alone (its switching schedule included) with three times
                      MB's data per iteration (num_envs x 3): the 1 anchor of Fig. 4 for that task
   fig7_<range>       arm_force only: GrBAL with training forces g ~ U(range), the same amount of data
+  trpo               TRPO with the model-based runs' data (budget=low_data: MB's env steps; Fig. 4's row)
+  trpo_converged     TRPO with the converged budget (two days of experience at paper size; Fig. 3's dotted line)
+  maml               MAML-RL with the converged budget (Fig. 3's dotted line); its test episodes follow the
+                     inner step on one adaptation rollout per episode (evaluation.make_policy_evaluator)
 
 A cell whose results file exists is skipped; a cell whose training stopped resumes from its checkpoints
 (`DIR/runs/<env>__<cell>/`), so a grid fills piece by piece, on different machines and days. Per-iteration
@@ -30,12 +34,15 @@ from importlib import metadata
 import jax
 
 from gralb_jax import envs, evaluation, experiment, runtime
-from gralb_jax.configs import PRESETS, get_config
+from gralb_jax.configs import MODEL_FREE, PRESETS, get_config, steps_per_iteration
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
 GRID_ENVS = ("hc_disabled", "ant_crippled", "arm_force", "hc_pier", "hc_slope")
-ALGO_CELLS = ("random", "mb", "mbde", "grbal", "rebal", "oracle", "fig7")
+ALGO_CELLS = ("random", "mb", "mbde", "grbal", "rebal", "oracle", "fig7", "trpo", "trpo_converged", "maml")
+MODEL_FREE_CELLS = {"trpo": ("trpo", "low_data"), "trpo_converged": ("trpo", "converged"), "maml": ("maml", "converged")}
+# Model-free cells run many cheap iterations: their test return is measured at about this many points.
+CURVE_POINTS = 10
 # Fig. 7's training force ranges of g (the object's weight is m g): none, narrow, the training range, wide.
 FIG7_RANGES = {"none": (0.0, 0.0), "narrow": (0.5, 1.0), "train": (0.1, 2.0), "wide": (0.0, 6.0)}
 ORACLE_DATA = 3  # the oracle's data per iteration, in multiples of MB's
@@ -66,6 +73,10 @@ def cell_files(cell: str) -> list[str]:
 
 def cell_config(env_name: str, cell: str, preset: str, seeds: int, seed: int, eval_episodes: int | None):
     """The Config of a cell (the mbde and random cells train as mb)."""
+    if cell in MODEL_FREE_CELLS:
+        algo, budget = MODEL_FREE_CELLS[cell]
+        over = dict(num_seeds=seeds, seed=seed, budget=budget, **({"eval_episodes": eval_episodes} if eval_episodes else {}))
+        return get_config(env_name, algo, preset, **over)
     algo = "grbal" if cell.startswith("fig7_") else "mb" if cell in ("mbde", "random") or cell.startswith("mb_") \
         else cell
     over = dict(num_seeds=seeds, seed=seed, split_timing=True)
@@ -100,7 +111,7 @@ def _header(exp, cell: str) -> dict:
             "oracle_task": cfg.train_task or None, "train_force_range": list(cfg.train_force_range) or None,
             "seeds": list(exp.seeds), "config": cfg.to_dict(), "card": jax.devices()[0].device_kind,
             "devices": jax.device_count(), "versions": _versions(), "date": datetime.date.today().isoformat(),
-            "dt": exp.env.dt, "env_steps_per_iteration": cfg.num_envs * cfg.episode_length}
+            "dt": exp.env.dt, "env_steps_per_iteration": steps_per_iteration(cfg)}
 
 
 def _write(path: str, obj: dict) -> None:
@@ -112,16 +123,19 @@ def _write(path: str, obj: dict) -> None:
 
 def _curve(history: list[dict], key: str, env_steps: int) -> list[dict]:
     keep = ("return", "train_loss_pre", "train_loss_post", "psi_mean", "collect_err_pre_median",
-            "collect_err_post_median", "train_steps", "skipped_nonfinite", "dropped_paths")
+            "collect_err_post_median", "train_steps", "skipped_nonfinite", "dropped_paths", "return_pre", "kl")
+    # model-free cells evaluate at CURVE_POINTS iterations only: the curve keeps those
     return [{"iteration": r["iteration"], "env_steps": (r["iteration"] + 1) * env_steps,
-             **{k: r[k] for k in keep if k in r}, "test_return": r.get(key, {})} for r in history]
+             **{k: r[k] for k in keep if k in r}, "test_return": r.get(key, {})} for r in history if key in r]
 
 
 def _wall(history: list[dict]) -> dict:
     first = history[0] if history else {}
-    return {"compile": first.get("compile_collect_s", 0.0) + first.get("compile_train_s", 0.0),
+    return {"compile": first.get("compile_collect_s", 0.0) + first.get("compile_train_s", 0.0) + first.get("compile_s", 0.0),
             "collection": sum(r.get("collect_s", 0.0) for r in history),
             "meta_training": sum(r.get("train_s", 0.0) for r in history),
+            # one program per iteration (the model-free cells): no collection / training split
+            "training": sum(r.get("iteration_s", 0.0) for r in history if "collect_s" not in r),
             "per_iteration_eval": sum(r.get("hook_s", 0.0) for r in history)}
 
 
@@ -173,9 +187,12 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
     if cfg.algo == "mb" and not cfg.train_task:
         variants["mbde"] = experiment.for_test_time(base, "mbde")
     per_iter = {v: experiment.make_evaluator(e, letters, iteration_episodes, T) for v, e in variants.items()}
+    every = max(1, cfg.num_iterations // CURVE_POINTS) if cfg.algo in MODEL_FREE else 1
 
     def hook(it, state, exp):
         row = {}
+        if (it + 1) % every and it + 1 != cfg.num_iterations:
+            return row
         for v, fn in per_iter.items():
             res = fn(experiment.init_keys(cfg, offset=10_000 + it), state)
             res = res if exp.seed_axis else [res]
@@ -198,7 +215,9 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
         result = {**_header(e, file_cell), "algo": e.cfg.algo, "eval_episodes": cfg.eval_episodes,
                   "iteration_episodes": iteration_episodes,
                   "wall_s": {**_wall(history), "final_eval": time.perf_counter() - t1, "process": train_s},
-                  "curve": _curve(history, key, cfg.num_envs * cfg.episode_length), "per_seed": _per_seed(e, res)}
+                  "curve": _curve(history, key, steps_per_iteration(cfg)), "per_seed": _per_seed(e, res)}
+        if cfg.algo in MODEL_FREE:
+            result["budget"] = cfg.budget
         if v == "mbde":
             result["trained_as"] = "mb (the mb cell's models, with the test-time step)"
         path = os.path.join(out, f"{env_name}__{file_cell}.json")

@@ -23,9 +23,16 @@ ENVS, OFFLINE_ENVS = ENV_NAMES, REGISTERED_OFFLINE_ENVS
 # Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
 ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled",
          "arm_force": "arm_force", "millirobot": "millirobot"}
-ALGOS = ("grbal", "rebal", "mb", "mbde")
+# Model-based (Algorithm 1 with a dynamics model and a planner) and model-free (a policy) algorithms.
+MODEL_BASED = ("grbal", "rebal", "mb", "mbde")
+MODEL_FREE = ("trpo", "maml")
+ALGOS = MODEL_BASED + MODEL_FREE
+BUDGETS = ("converged", "low_data")
 PRESETS = ("small", "paper", "tiny")
 MODEL_DTYPES = ("float32", "bfloat16", "float16")
+
+
+TUPLE_FIELDS = ("hidden_sizes", "train_force_range", "policy_hidden_sizes")
 
 
 def _field(group: str, default, doc: str = ""):
@@ -73,6 +80,17 @@ class Config:
     train_force_range: tuple = _field("algorithm", (), "arm_force: (g_min, g_max) of the training forces (Fig. 7)")
     dataset: str = _field("algorithm", "", "offline envs: folder of the dataset (millirobot: data/millirobot)")
     dataset_minutes: float = _field("algorithm", 0.0, "offline envs: minutes per terrain collected if the folder is empty")
+    # model-free baselines (TRPO, MAML-RL): the policy and the natural-gradient step
+    budget: str = _field("algorithm", "converged", "model-free: env steps 'converged' (the paper's two days of "
+                         "experience) or 'low_data' (the model-based runs' data); sets num_iterations")
+    policy_hidden_sizes: tuple = _field("algorithm", (64, 64), "the Gaussian MLP policy's tanh layers")
+    policy_init_std: float = _field("algorithm", 1.0)
+    max_kl: float = _field("algorithm", 0.05, "TRPO's KL bound (the tables' TRPO LR)")
+    discount: float = _field("algorithm", 0.99)
+    gae_lambda: float = _field("algorithm", 0.97)
+    cg_iters: int = _field("algorithm", 10)
+    cg_damping: float = _field("algorithm", 1e-2)
+    policy_inner_lr: float = _field("algorithm", 0.1, "MAML-RL's inner policy-gradient step size")
     # update rules: M past transitions to adapt on, K future ones to score
     M: int = _field("adaptation", 16)
     K: int = _field("adaptation", 16)
@@ -116,7 +134,7 @@ class Config:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        for name in ("hidden_sizes", "train_force_range"):
+        for name in TUPLE_FIELDS:
             d[name] = list(getattr(self, name))
         return d
 
@@ -126,7 +144,7 @@ class Config:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise GralbError(f"config has unknown fields {sorted(unknown)}")
-        for name in ("hidden_sizes", "train_force_range"):
+        for name in TUPLE_FIELDS:
             if name in d:
                 d[name] = tuple(d[name])
         if "mppi_temperature" in d and "mppi_temperature_scale" not in d:
@@ -181,6 +199,41 @@ _TINY = dict(
     test_horizon=3, eval_episodes=1,
 )
 
+# The model-free baselines: Tables 3-5's TRPO rows (KL bound 0.05, 50000 steps and 50 tasks per
+# iteration at the robot's T); MAML-RL takes the same rollouts per task before and after its inner step.
+_PAPER_MODEL_FREE = {
+    "hc_disabled": dict(num_envs=50, num_tasks=50, episode_length=1000, eval_episodes=4),
+    "ant_crippled": dict(num_envs=100, num_tasks=50, episode_length=500, eval_episodes=4),
+    "arm_force": dict(num_envs=100, num_tasks=50, episode_length=500, eval_episodes=4),
+}
+_SMALL_MODEL_FREE = dict(num_envs=32, num_tasks=16)
+_TINY_MODEL_FREE = dict(num_envs=4, num_tasks=2, policy_hidden_sizes=(16,), cg_iters=4)
+# Section 4.1: the model-free methods train "until convergence, using the equivalent of about two days of
+# real-world experience": 48 h at the robot's control period (hc 17.3M steps, ant and arm 8.6M). At `small`
+# the converged budget is SMALL_CONVERGED_FACTOR x the model-based runs' data (a CPU-sized stand-in).
+CONVERGED_HOURS = 48.0
+SMALL_CONVERGED_FACTOR = 25
+DT = {"hc_disabled": 0.01, "ant_crippled": 0.02, "arm_force": 0.02}  # env.dt of each robot (tests check)
+
+
+def budget_steps(env: str, preset: str, budget: str) -> int:
+    """Env steps of a model-free run of `budget` at `preset`: 'low_data' is the MB cell's data (Fig. 4's
+    low-data regime), 'converged' two days of experience (Fig. 3's dotted lines; `small`: a multiple)."""
+    mb = get_config(env, "mb", preset)
+    low = mb.num_iterations * mb.num_envs * mb.episode_length
+    if budget == "low_data":
+        return low
+    if budget != "converged":
+        raise GralbError(f"unknown budget {budget!r}; choose from {list(BUDGETS)}")
+    if preset == "paper":
+        return int(round(CONVERGED_HOURS * 3600 / DT[ROBOT[env]]))
+    return SMALL_CONVERGED_FACTOR * low
+
+
+def steps_per_iteration(cfg: "Config") -> int:
+    """Env steps one iteration of cfg uses (MAML-RL: before and after its inner step)."""
+    return (2 if cfg.algo == "maml" else 1) * cfg.num_envs * cfg.episode_length
+
 
 def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Config:
     """Default config of (env, algo) under `preset`, with field overrides."""
@@ -191,6 +244,8 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
     if preset not in PRESETS:
         raise GralbError(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
     fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
+    if algo in MODEL_FREE:
+        return _model_free_config(env, algo, preset, overrides)
     if preset == "paper":
         # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR (unused by MB).
         robot = ROBOT[env]
@@ -209,6 +264,23 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         fields["batch_size"] = windows_per_batch(fields["batch_size"], fields["M"], fields["K"])
     cfg = Config(**fields)
     return apply_overrides(cfg, overrides)
+
+
+def _model_free_config(env: str, algo: str, preset: str, overrides: dict) -> Config:
+    if env in OFFLINE_ENVS:
+        raise GralbError(f"{algo} learns a policy by acting in a simulated env; {env} has only recorded data")
+    fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
+    if preset == "paper":
+        fields.update(_PAPER_MODEL_FREE[ROBOT[env]])
+    elif preset == "small":
+        fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]], **_SMALL_MODEL_FREE)
+    else:
+        fields.update(_TINY, **_TINY_MODEL_FREE)
+    cfg = apply_overrides(Config(**fields), overrides)
+    if preset != "tiny" and "num_iterations" not in overrides:
+        steps = budget_steps(env, preset, cfg.budget)
+        cfg = cfg.replace(num_iterations=max(1, round(steps / steps_per_iteration(cfg))))
+    return cfg
 
 
 def windows_per_batch(transitions: int, M: int, K: int) -> int:
@@ -318,7 +390,10 @@ RULES: dict[str, tuple] = {
     "eval_tasks": ("letters",), "eval_episodes": ("int", 1), "eval_episode_length": ("int", 0),
     "matmul_precision": ("choice", ("default", "high", "highest", "bfloat16", "tensorfloat32", "float32")),
     "model_dtype": ("choice", MODEL_DTYPES), "split_timing": ("bool",), "cuda_graph_loops": ("bool",),
-    "train_chunk": ("int", 1),
+    "train_chunk": ("int", 1), "budget": ("choice", BUDGETS), "policy_hidden_sizes": ("sizes",),
+    "policy_init_std": ("float>", 0.0), "max_kl": ("float>", 0.0), "discount": ("float>", 0.0),
+    "gae_lambda": ("float", 0.0), "cg_iters": ("int", 1), "cg_damping": ("float", 0.0),
+    "policy_inner_lr": ("float>", 0.0),
 }
 # Fields that only some algorithms use; a user override of one elsewhere gets a one-line warning.
 APPLIES_TO = {
@@ -326,6 +401,11 @@ APPLIES_TO = {
     "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"),
     "rnn_hidden": ("rebal",), "rnn_cell": ("rebal",), "hidden_sizes": ("grbal", "mb", "mbde"),
     "inner_lr": ("grbal", "mb", "mbde"), "adapt_min": ("grbal", "rebal", "mbde"), "adapt_guard": ("grbal", "rebal", "mbde"),
+    **{k: MODEL_FREE for k in ("budget", "policy_hidden_sizes", "policy_init_std", "max_kl", "discount", "gae_lambda",
+                               "cg_iters", "cg_damping")},
+    "policy_inner_lr": ("maml",),
+    **{k: MODEL_BASED for k in ("epochs", "batch_size", "lr", "M", "K", "train_task", "planner", "train_num_samples",
+                                "train_horizon", "test_num_samples", "test_horizon", "split_timing")},
 }
 
 
@@ -366,9 +446,28 @@ def _check_field(name: str, value: Any, rule: tuple) -> None:
         bad("must be a path")
 
 
+def _validate_model_free(cfg: Config) -> None:
+    if not cfg.discount <= 1.0:
+        raise GralbError(f"config field discount={cfg.discount!r}: must be in (0, 1]")
+    if not cfg.gae_lambda <= 1.0:
+        raise GralbError(f"config field gae_lambda={cfg.gae_lambda!r}: must be in [0, 1]")
+    if cfg.algo == "maml" and cfg.num_envs % cfg.num_tasks:
+        raise GralbError(f"maml: num_envs={cfg.num_envs} must be a multiple of num_tasks={cfg.num_tasks} "
+                         "(the same rollouts per task before and after the inner step)")
+    if cfg.num_seeds < 1:
+        raise GralbError(f"num_seeds must be at least 1, got {cfg.num_seeds}")
+    if cfg.train_force_range and cfg.env != "arm_force":
+        raise GralbError(f"train_force_range={cfg.train_force_range}: arm_force only")
+    if cfg.train_task and cfg.train_force_range:
+        raise GralbError("train_task and train_force_range both choose the training tasks: set one")
+
+
 def validate(cfg: Config) -> None:
     for f in dataclasses.fields(cfg):
         _check_field(f.name, getattr(cfg, f.name), RULES[f.name])
+    if cfg.algo in MODEL_FREE:
+        _validate_model_free(cfg)
+        return
     if cfg.episode_length < cfg.M + cfg.K + 1:
         raise GralbError(f"episode_length={cfg.episode_length} must exceed M + K = {cfg.M + cfg.K}")
     if cfg.eval_episode_length and cfg.eval_episode_length < cfg.M + cfg.K + 1:

@@ -1,5 +1,5 @@
-"""The training driver of Algorithm 1 (MB, MB+DE, GrBAL, ReBAL): a Python loop around one compiled
-iteration, with an orbax checkpoint after every iteration, `resume`, a progress bar, and metrics as
+"""The training driver of Algorithm 1 (MB, MB+DE, GrBAL, ReBAL) and of the model-free baselines (TRPO,
+MAML-RL): a Python loop around one compiled iteration, with an orbax checkpoint after every iteration, `resume`, a progress bar, and metrics as
 JSON lines and TensorBoard events. `python -m gralb_jax.train` is its command line."""
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _restore_extended(workdir, step, saved: Config, state):
     target = state
     axis = 1 if saved.num_seeds > 1 else 0  # the dataset's path axis, after the seed axis if there is one
     old_cap = experiment.trainer_config(saved).capacity
-    grow = saved.env not in OFFLINE_ENVS and old_cap != state.data.obs.shape[axis]
+    grow = saved.env not in OFFLINE_ENVS and hasattr(state, "data") and old_cap != state.data.obs.shape[axis]
     if grow:
         def saved_shape(x):
             shape = (*x.shape[:axis], old_cap, *x.shape[axis + 1:])
@@ -128,7 +128,8 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
         _reconcile_metrics(metrics_path, 0, None)  # rows a run stopped before its first checkpoint left
 
     options = experiment.compiler_options(cfg)
-    split = cfg.split_timing and not exp.env.offline  # offline envs have no collection to time apart
+    # offline envs have no collection to time apart, the model-free baselines one program per iteration
+    split = cfg.split_timing and not exp.env.offline and not exp.model_free
     if split:
         collect, c1 = _compile(trainer.collect, state, options)
         abstract = jax.eval_shape(trainer.collect, state)[0]
@@ -193,8 +194,11 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                         writer.add_scalar(k, v, it)
                 writer.flush()
                 history.append(row)
-                bar.set_postfix(ret=f"{_mean(metrics.get('return', float('nan'))):.1f}",
-                                pre=f"{_mean(metrics['train_loss_pre']):.3f}", post=f"{_mean(metrics['train_loss_post']):.3f}")
+                shown = {"ret": f"{_mean(metrics.get('return', float('nan'))):.1f}"}
+                for name, key in (("pre", "train_loss_pre"), ("post", "train_loss_post"), ("kl", "kl")):
+                    if key in metrics:
+                        shown[name] = f"{_mean(metrics[key]):.3f}"
+                bar.set_postfix(**shown)
                 if log_fn:
                     log_fn(row)
     finally:

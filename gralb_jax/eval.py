@@ -49,7 +49,7 @@ def main(argv=None):
     if cfg.matmul_precision != "default":  # the trained (or overridden) precision, before anything is traced
         jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
     T = args.episode_length or experiment.eval_episode_length(cfg)
-    if T < cfg.M + cfg.K + 1:
+    if not exp.model_free and T < cfg.M + cfg.K + 1:
         raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
     if args.validation < 0 or (args.validation and args.tasks):
         raise GralbError("--validation takes a count >= 1 and replaces --tasks: choose one")

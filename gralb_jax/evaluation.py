@@ -12,6 +12,7 @@ import numpy as np
 
 from gralb_jax import dataset as ds_lib
 from gralb_jax import envs, online, planners
+from gralb_jax import policy_gradient as pg
 from gralb_jax.errors import GralbError
 
 # log10 bin edges of the K-step error histograms (Fig. 8): 1e-4 .. 1e4; values outside go to the ends.
@@ -214,17 +215,88 @@ def evaluate_seeds(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, 
                           detail)(keys, params, norm, explore)
 
 
+# ---- the model-free baselines ------------------------------------------------------------------
+
+def make_policy_evaluator(env: envs.Env, policy: pg.Policy, letters, episodes: int, episode_length: int,
+                          adapt_rollouts: int = 0, seed_axis: bool = False, compiler_options: dict | None = None,
+                          detail: bool = False):
+    """`evaluate_fn(key, params, obs_norm)`: a policy's results on test tasks (or a `task_table`), in the form
+    of `evaluate`'s, from one program compiled once. Each episode acts with the policy's mean action.
+
+    adapt_rollouts = R > 0 (MAML-RL): each episode is preceded by R rollouts of the stochastic policy on the
+    same task (its whole schedule, switches included), the inner policy-gradient step on them, and the
+    episode then runs the adapted policy; "return_pre_mean" is the return of those adaptation rollouts."""
+    T = episode_length
+    table = letters if isinstance(letters, dict) else task_table(env, letters, T)
+    tasks = [task for _, task in table.values() for _ in range(episodes)]
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
+    rollout = pg.make_policy_rollout(env, policy, T)
+    n, R = len(tasks), adapt_rollouts
+
+    def one(key, params, obs_norm, task):
+        key_adapt, key_eval = jax.random.split(key)
+        pre = None
+        if R:
+            pre = jax.vmap(rollout, in_axes=(0, None, None, None))(jax.random.split(key_adapt, R), params, obs_norm,
+                                                                    task)
+            params = pg.adapt_on_paths(policy, params, obs_norm, pre, policy.cfg)
+        post = rollout(key_eval, params, obs_norm, task, True)
+        return post, (jnp.mean(jnp.sum(pre.reward, -1)) if R else jnp.float32(jnp.nan))
+
+    def program(key, params, obs_norm):
+        return jax.vmap(one, in_axes=(0, None, None, 0))(jax.random.split(key, n), params, obs_norm, batch)
+
+    if seed_axis:
+        program = jax.vmap(program)
+    compiled = {}
+
+    def evaluate_fn(key, params, obs_norm):
+        t0 = time.perf_counter()
+        if "fn" not in compiled:
+            compiled["fn"] = jax.jit(program).lower(key, params, obs_norm).compile(compiler_options=compiler_options or {})
+        paths, ret_pre = jax.device_get(compiled["fn"](key, params, obs_norm))
+        seconds = time.perf_counter() - t0
+        if not seed_axis:
+            return {**summarise_paths(env, paths, ret_pre, table, episodes, T, detail), "_seconds": seconds}
+        return [{**summarise_paths(env, jax.tree.map(lambda x, s=s: x[s], paths), ret_pre[s], table, episodes, T,
+                                   detail), "_seconds": seconds} for s in range(paths.reward.shape[0])]
+
+    return evaluate_fn
+
+
+def summarise_paths(env: envs.Env, paths, ret_pre, tasks: dict, episodes: int, episode_length: int,
+                    detail: bool = False) -> dict:
+    """{name: stats} of host policy Paths [len(tasks) * episodes, T] in (task, episode) order."""
+    out = {}
+    for i, letter in enumerate(tasks):
+        sl = slice(i * episodes, (i + 1) * episodes)
+        ret = paths.reward[sl].sum(axis=-1)
+        nxt = np.concatenate([paths.obs[sl][:, 1:], paths.obs[sl][:, -1:]], axis=1)
+        out[letter] = {
+            "return_mean": float(ret.mean()), "return_std": float(ret.std()), "episodes": episodes,
+            "episode_length": episode_length, "description": tasks[letter][0],
+            "failed_episodes": int(np.asarray(env.failed(paths.obs[sl])).any(axis=-1).sum()),
+            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(paths.obs[sl], paths.act[sl], nxt))).sum()),
+        }
+        pre = np.asarray(ret_pre)[sl]
+        if np.all(np.isfinite(pre)):
+            out[letter]["return_pre_mean"] = float(pre.mean())
+        if detail:
+            out[letter]["returns"] = [float(r) for r in ret]
+    return out
+
+
 def format_table(title: str, results: dict) -> str:
     """The results of `evaluate` as a text table under `title`."""
     rows = [title, f"{'task':<5}{'return':>12}{'+-':>9}{'K-err pre':>12}{'K-err post':>12}  description"]
     for letter, r in results.items():
         if letter.startswith("_"):
             continue
-        rows.append(
-            f"({letter})  {r['return_mean']:12.2f}{r['return_std']:9.2f}{r['err_pre']:12.4f}{r['err_post']:12.4f}  {r['description']}"
-        )
+        # a policy (the model-free baselines) has no model error to report
+        errs = "".join(f"{r[k]:12.4f}" if k in r else f"{'-':>12}" for k in ("err_pre", "err_post"))
+        rows.append(f"({letter})  {r['return_mean']:12.2f}{r['return_std']:9.2f}{errs}  {r['description']}")
     return "\n".join(rows)
 
 
-__all__ = ["HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
+__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
            "resolve_tasks", "rollouts", "run_tasks", "summarise"]

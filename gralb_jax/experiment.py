@@ -5,6 +5,9 @@ this is the only module that reads a `Config` into the library's small typed con
     exp = build(get_config("ant_crippled", "grbal", "small"))   # env, learner, trainer
     exp, state = load("runs/ant_crippled_grbal_small_s0")       # and the trained TrainState
     results = evaluate(exp, state, letters=["h", "j"], episodes=2, key=jax.random.PRNGKey(1))
+
+The model-free baselines (algo trpo, maml) build a `PolicyTrainer` and its `Policy` in place of the
+trainer and the learner, and evaluate their policy on the same test tasks.
 """
 
 from __future__ import annotations
@@ -16,9 +19,11 @@ import jax
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, planners, runtime
-from gralb_jax.configs import Config, apply_overrides
+from gralb_jax.configs import MODEL_FREE, Config, apply_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import OfflineTrainer, SeedBatch, Trainer, TrainerConfig, TrainState
+from gralb_jax.model_free import PolicyTrainer, PolicyTrainerConfig
+from gralb_jax.policy_gradient import Policy, PolicyConfig
 from gralb_jax.robot.collect import collect_sim
 from gralb_jax.robot.controller import ModelPolicy
 from gralb_jax.update_rules import Learner, LearnerConfig
@@ -31,12 +36,16 @@ class Experiment:
 
     cfg: Config
     env: envs.EnvSpec
-    learner: Learner
-    trainer: Trainer | SeedBatch
+    learner: Learner | Policy  # the model's update rule, or a model-free algorithm's policy
+    trainer: Trainer | PolicyTrainer | SeedBatch
 
     @property
     def seeds(self) -> tuple[int, ...]:
         return seeds_of(self.cfg)
+
+    @property
+    def model_free(self) -> bool:
+        return self.cfg.algo in MODEL_FREE
 
     @property
     def seed_axis(self) -> bool:
@@ -82,6 +91,17 @@ def trainer_config(cfg: Config) -> TrainerConfig:
                          clip_apart=cfg.clip_apart, partial_windows=cfg.partial_windows)
 
 
+def policy_config(cfg: Config) -> PolicyConfig:
+    return PolicyConfig(hidden_sizes=tuple(cfg.policy_hidden_sizes), init_std=cfg.policy_init_std, max_kl=cfg.max_kl,
+                        discount=cfg.discount, gae_lambda=cfg.gae_lambda, cg_iters=cfg.cg_iters,
+                        cg_damping=cfg.cg_damping, inner_lr=cfg.policy_inner_lr)
+
+
+def policy_trainer_config(cfg: Config) -> PolicyTrainerConfig:
+    return PolicyTrainerConfig(algo=cfg.algo, num_iterations=cfg.num_iterations, episode_length=cfg.episode_length,
+                               num_envs=cfg.num_envs, num_tasks=cfg.num_tasks, policy=policy_config(cfg))
+
+
 def compiler_options(cfg: Config) -> dict:
     """XLA compile options of cfg's training and evaluation programs."""
     return runtime.compiler_options(cfg.cuda_graph_loops)
@@ -104,6 +124,18 @@ def init_keys(cfg: Config, offset: int = 0):
 
 # ---- building and loading ------------------------------------------------------------------------
 
+def _sample_task(cfg: Config, env: envs.Env):
+    """The training tasks of cfg: one test task's schedule (train_task, the MB oracle), a force range
+    (train_force_range, Fig. 7), or None for the env's training distribution."""
+    if cfg.train_task:
+        task = envs.test_task(env, cfg.train_task, cfg.episode_length)
+        return lambda key: task
+    if cfg.train_force_range:
+        g_min, g_max = cfg.train_force_range
+        return lambda key: env.sample_force_task(key, g_min, g_max)
+    return None
+
+
 def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, arrays=None,
                  num_paths: int | None = None) -> Trainer:
     """Algorithm 1 for cfg: on-policy collection in the env, or (offline envs) meta-training on `arrays`
@@ -120,14 +152,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, ar
             raise GralbError(f"train_task={cfg.train_task!r}: {cfg.env} trains from recorded data, not on a task")
         trainer = OfflineTrainer(env, learner, tcfg, arrays=arrays, num_paths=num_paths, mesh=mesh)
     else:
-        sample_task = None
-        if cfg.train_task:  # the MB oracle: every rollout on one test task, its switching schedule included
-            task = envs.test_task(env, cfg.train_task, cfg.episode_length)
-            sample_task = lambda key: task  # noqa: E731
-        elif cfg.train_force_range:
-            g_min, g_max = cfg.train_force_range
-            sample_task = lambda key: env.sample_force_task(key, g_min, g_max)  # noqa: E731
-        trainer = Trainer(env, learner, tcfg, mesh=mesh, sample_task=sample_task)
+        trainer = Trainer(env, learner, tcfg, mesh=mesh, sample_task=_sample_task(cfg, env))
     return SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer
 
 
@@ -136,6 +161,9 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = Fa
     `num_paths` (to restore a checkpoint); collect_sim_data first fills an empty dataset folder from the
     simulated robot."""
     env = envs.make(cfg.env)
+    if cfg.algo in MODEL_FREE:
+        trainer = PolicyTrainer(env, policy_trainer_config(cfg), mesh=mesh, sample_task=_sample_task(cfg, env))
+        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)
     learner = make_learner(cfg, env.observation_size, env.action_size)
     if not env.offline:
         return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh))
@@ -193,6 +221,8 @@ def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | No
         if {algo, cfg.algo} != {"mb", "mbde"}:
             raise GralbError(f"cannot evaluate a {cfg.algo} checkpoint as {algo} (only mb <-> mbde)")
         cfg = cfg.replace(algo=algo)
+    if exp.model_free:
+        return dataclasses.replace(exp, cfg=cfg)
     learner = exp.learner if learner_config(cfg) == learner_config(exp.cfg) else \
         make_learner(cfg, exp.env.observation_size, exp.env.action_size)
     return dataclasses.replace(exp, cfg=cfg, learner=learner)
@@ -205,6 +235,8 @@ def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: i
     if not isinstance(exp.env, envs.Env):
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
     cfg = exp.cfg
+    if exp.model_free:
+        return make_evaluator(exp, letters, episodes, episode_length, detail)(key, state)
     args = (exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, state.params, state.norm, letters,
             episodes, key, episode_length or eval_episode_length(cfg), compiler_options(cfg))
     if exp.seed_axis:
@@ -219,6 +251,12 @@ def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_l
     if not isinstance(exp.env, envs.Env):
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
     cfg = exp.cfg
+    if exp.model_free:
+        R = cfg.num_envs // cfg.num_tasks if cfg.algo == "maml" else 0
+        pfn = evaluation.make_policy_evaluator(exp.env, exp.learner, letters, episodes,
+                                               episode_length or eval_episode_length(cfg), R, exp.seed_axis,
+                                               compiler_options(cfg), detail)
+        return lambda key, state, explore=False: pfn(key, state.params, state.obs_norm)
     fn = evaluation.make_evaluator(exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, letters,
                                    episodes, episode_length or eval_episode_length(cfg), exp.seed_axis,
                                    compiler_options(cfg), detail)

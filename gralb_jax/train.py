@@ -1,4 +1,5 @@
-"""Train GrBAL, ReBAL, MB or MB+DE (Algorithm 1) and evaluate on the env's test tasks.
+"""Train GrBAL, ReBAL, MB or MB+DE (Algorithm 1), or a model-free baseline (TRPO, MAML-RL), and evaluate on
+the env's test tasks.
 
     python -m gralb_jax.train --env ant_crippled --algo grbal --preset small [field=value ...]
 """

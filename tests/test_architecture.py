@@ -53,7 +53,8 @@ def test_one_list_of_env_and_algorithm_names():
     assert configs.ENVS == envs.ENV_NAMES == tuple(envs.REGISTRY)
     assert set(configs.ROBOT) == set(envs.ENV_NAMES)
     assert configs.OFFLINE_ENVS == ("millirobot",)
-    for algo in configs.ALGOS:
+    assert configs.ALGOS == configs.MODEL_BASED + configs.MODEL_FREE
+    for algo in configs.MODEL_BASED:
         assert make_learner(LearnerConfig(algo=algo, hidden_sizes=(4,), rnn_hidden=4), 3, 2).name == algo
 
 

@@ -32,8 +32,16 @@ def test_grid_cells_results_and_figures(tmp_path):
     assert [c["return"] for c in mb["curve"]] == [c["return"] for c in mbde["curve"]]
     assert mb["versions"]["jax"] and mb["card"]
 
+    # A model-free cell: TRPO with MB's data, through the same driver, hook and results file.
+    reproduce.run_trained("hc_disabled", "trpo", "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
+    trpo = json.load(open(os.path.join(out, "hc_disabled__trpo.json")))
+    assert trpo["algo"] == "trpo" and trpo["budget"] == "low_data" and len(trpo["per_seed"]) == 2
+    assert trpo["env_steps_per_iteration"] == 4 * 24 and [c["env_steps"] for c in trpo["curve"]] == [96, 192]
+    assert trpo["wall_s"]["training"] > 0 and set(trpo["per_seed"][1]["tasks"]) == {"a", "b", "c"}
+
     figures.main([out])
     readme = open(os.path.join(out, "README.md")).read()
+    assert "| GrBAL above TRPO with the same data on every task | (a) hc_disabled | - | not yet measured |" in readme
     assert os.path.exists(os.path.join(out, "fig4.png")) and os.path.exists(os.path.join(out, "fig3.png"))
     assert "| GrBAL above MB on every task | (a) hc_disabled | - | not yet measured |" in readme
     assert "`hc_disabled__grbal`" in readme  # listed among the missing cells

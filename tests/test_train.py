@@ -209,13 +209,17 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path, capsys):
 
 def test_every_env_algo_preset_has_a_valid_config():
     """Every env x algorithm x preset resolves to a validated config (the CLI's first step)."""
-    from gralb_jax.configs import ALGOS, ENVS, OFFLINE_ENVS, PRESETS
+    from gralb_jax.configs import ALGOS, ENVS, MODEL_FREE, OFFLINE_ENVS, PRESETS
 
     for env in ENVS:
         for algo in ALGOS:
             for preset in PRESETS:
+                if algo in MODEL_FREE and env in OFFLINE_ENVS:
+                    continue  # a policy learns by acting: tests/test_model_free.py checks the error
                 cfg = get_config(env, algo, preset)
-                assert cfg.episode_length > cfg.M + cfg.K and cfg.num_iterations >= 1
+                assert cfg.num_iterations >= 1
+                if algo not in MODEL_FREE:
+                    assert cfg.episode_length > cfg.M + cfg.K
                 if env in OFFLINE_ENVS:
                     assert cfg.dataset and cfg.planner == "rs"
     paper = get_config("hc_slope", "grbal", "paper")

@@ -1,0 +1,218 @@
+"""The update rules of the model-free baselines: policy rollouts in a batched env, generalised advantage
+estimation, the conjugate-gradient solve, TRPO's natural-gradient step with its KL-constrained line search
+(Schulman et al. 2015), and MAML-RL's inner policy-gradient step (Finn et al. 2017).
+
+Every function is pure and works on pytrees of parameters; vectors of the natural-gradient step are the
+parameters flattened with `jax.flatten_util.ravel_pytree`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from gralb_jax.models import policy as pol
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """The policy and the step of TRPO (and of MAML-RL's outer step).
+
+    max_kl: the bound on the mean KL(old || new) of a step (the tables' TRPO "LR", 0.05).
+    inner_lr: MAML-RL's step size of the inner policy-gradient step.
+    """
+
+    hidden_sizes: tuple = (64, 64)
+    init_std: float = 1.0
+    max_kl: float = 0.05
+    discount: float = 0.99
+    gae_lambda: float = 0.97
+    cg_iters: int = 10
+    cg_damping: float = 1e-2
+    backtrack_ratio: float = 0.8
+    max_backtracks: int = 15
+    inner_lr: float = 0.1
+
+
+class Policy:
+    """The Gaussian MLP policy of a PolicyConfig for an env's sizes: `init(key)`, `dist(params, obs_norm, obs)`."""
+
+    def __init__(self, cfg: PolicyConfig, obs_size: int, action_size: int):
+        self.cfg, self.obs_size, self.action_size = cfg, obs_size, action_size
+        self.module = pol.GaussianMLP(action_size=action_size, hidden_sizes=tuple(cfg.hidden_sizes),
+                                      init_std=cfg.init_std)
+
+    def init(self, key):
+        return self.module.init(key, jnp.zeros((self.obs_size,)))["params"]
+
+    def dist(self, params, obs_norm: pol.ObsNormalizer, obs):
+        """(mean [..., A], log_std [A]) at raw observations obs [..., O]."""
+        return self.module.apply({"params": params}, obs_norm(obs))
+
+
+@struct.dataclass
+class Paths:
+    """Rollouts of a policy: obs [..., T, O] (the observation each action was taken at), act [..., T, A]
+    (the sampled action, before the env clips it to [-1, 1]), reward [..., T]."""
+
+    obs: jax.Array
+    act: jax.Array
+    reward: jax.Array
+
+
+def make_policy_rollout(env, policy: Policy, episode_length: int):
+    """`rollout(key, params, obs_norm, task, deterministic) -> Paths` of one episode (leaves [T, ...]):
+    actions sampled from the policy (its mean with `deterministic`), clipped to [-1, 1] for the env."""
+
+    def rollout(key, params, obs_norm, task, deterministic=False):
+        key_reset, key_act = jax.random.split(key)
+        s0 = env.reset(key_reset, task)
+
+        def body(s, key_t):
+            mean, log_std = policy.dist(params, obs_norm, s.obs)
+            noise = jax.random.normal(key_t, mean.shape)
+            act = jnp.where(deterministic, mean, mean + jnp.exp(log_std) * noise)
+            s1 = env.step(s, jnp.clip(act, -1.0, 1.0))
+            return s1, (s.obs, act, s1.reward)
+
+        _, (obs, act, rew) = jax.lax.scan(body, s0, jax.random.split(key_act, episode_length))
+        return Paths(obs, act, rew)
+
+    return rollout
+
+
+# ---- advantages --------------------------------------------------------------------------------
+
+def discounted_returns(reward, discount: float):
+    """sum_{k >= t} discount^(k - t) r_k along the last axis of reward [..., T]."""
+    def body(acc, r):
+        acc = r + discount * acc
+        return acc, acc
+
+    rev = jnp.moveaxis(reward, -1, 0)[::-1]
+    _, out = jax.lax.scan(body, jnp.zeros(rev.shape[1:], reward.dtype), rev)
+    return jnp.moveaxis(out[::-1], 0, -1)
+
+
+def gae(reward, values, discount: float, lam: float):
+    """Generalised advantage estimates [..., T] of rewards [..., T] and values [..., T + 1] (values[..., T]
+    is the value after the last step: 0 where the episode ends there)."""
+    deltas = reward + discount * values[..., 1:] - values[..., :-1]
+    return discounted_returns(deltas, discount * lam)
+
+
+def linear_baseline_advantages(obs_norm, paths: Paths, discount: float, lam: float):
+    """Advantages [..., T] of paths [..., T] from rllab's linear feature baseline, fitted in closed form to
+    the discounted returns of all of `paths`; episodes end at T (the time features let the baseline see it)."""
+    feats = pol.baseline_features(obs_norm(paths.obs))
+    rets = discounted_returns(paths.reward, discount)
+    w = pol.fit_linear_baseline(feats.reshape(-1, feats.shape[-1]), rets.reshape(-1))
+    values = feats @ w
+    values = jnp.concatenate([values, jnp.zeros(values.shape[:-1] + (1,), values.dtype)], axis=-1)
+    return gae(paths.reward, values, discount, lam)
+
+
+def centred(adv):
+    """Advantages with mean 0 and standard deviation 1 over all their entries."""
+    return (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+
+
+# ---- the natural-gradient step -----------------------------------------------------------------
+
+def conjugate_gradient(matvec, b, iters: int, tol: float = 1e-10):
+    """x with matvec(x) ~= b for a symmetric positive-definite matvec, after `iters` CG iterations (stopping
+    early once the squared residual is below tol)."""
+    def body(_, c):
+        x, r, p, rr = c
+        go = rr > tol
+        ap = matvec(p)
+        alpha = jnp.where(go, rr / jnp.maximum(p @ ap, 1e-30), 0.0)
+        x, r = x + alpha * p, r - alpha * ap
+        rr_new = r @ r
+        beta = jnp.where(go, rr_new / jnp.maximum(rr, 1e-30), 0.0)
+        return x, r, jnp.where(go, r + beta * p, p), jnp.where(go, rr_new, rr)
+
+    x0 = jnp.zeros_like(b)
+    return jax.lax.fori_loop(0, iters, body, (x0, b, b, b @ b))[0]
+
+
+def trpo_step(surrogate_fn, kl_fn, params, cfg: PolicyConfig):
+    """One TRPO step: maximise surrogate_fn(params) subject to kl_fn(params) <= cfg.max_kl.
+
+    kl_fn(p) is the mean KL from the policy the data was sampled with (at `params`) to p. The search
+    direction is F^-1 g by conjugate gradient on Fisher-vector products (the Hessian of kl_fn at params,
+    damped by cfg.cg_damping); the step is scaled to the KL bound's quadratic estimate, then shrunk by
+    backtrack_ratio until the KL is within the bound and the surrogate improves; if no fraction does,
+    params are kept. Returns (params, info)."""
+    flat, unravel = ravel_pytree(params)
+    f_surr = lambda v: surrogate_fn(unravel(v))  # noqa: E731
+    f_kl = lambda v: kl_fn(unravel(v))  # noqa: E731
+    surr0, g = jax.value_and_grad(f_surr)(flat)
+    grad_kl = jax.grad(f_kl)
+
+    def fvp(v):
+        return jax.jvp(grad_kl, (flat,), (v,))[1] + cfg.cg_damping * v
+
+    direction = conjugate_gradient(fvp, g, cfg.cg_iters)
+    shs = direction @ fvp(direction)
+    step = jnp.sqrt(2.0 * cfg.max_kl / jnp.maximum(shs, 1e-30)) * direction
+    fractions = cfg.backtrack_ratio ** jnp.arange(cfg.max_backtracks, dtype=flat.dtype)
+    candidates = flat[None] + fractions[:, None] * step[None]
+    surr, kls = jax.lax.map(lambda v: (f_surr(v), f_kl(v)), candidates)
+    ok = (kls <= cfg.max_kl) & (surr > surr0) & jnp.isfinite(surr) & jnp.isfinite(kls)
+    first = jnp.argmax(ok)
+    accepted = jnp.any(ok) & jnp.all(jnp.isfinite(step))
+    new = jnp.where(accepted, candidates[first], flat)
+    info = {"surrogate_before": surr0, "surrogate_after": jnp.where(accepted, surr[first], surr0),
+            "kl": jnp.where(accepted, kls[first], 0.0), "accepted": accepted.astype(jnp.float32),
+            "backtracks": jnp.where(accepted, first, cfg.max_backtracks).astype(jnp.float32),
+            "expected_improvement": g @ step, "grad_norm": jnp.linalg.norm(g)}
+    return unravel(new), info
+
+
+def surrogate_and_kl(policy: Policy, obs_norm, paths: Paths, adv, old_params, adapt=None):
+    """TRPO's surrogate(p) = mean(pi_p(a|s) / pi_old(a|s) * A) and kl(p) = mean KL(pi_old || pi_p) over paths,
+    with pi_old the policy of old_params (held fixed). adapt(p) maps the optimised parameters to the policy
+    that acted (MAML-RL: the inner step), identity by default."""
+    adapt = adapt or (lambda p: p)
+    mean0, log_std0 = jax.lax.stop_gradient(policy.dist(adapt(old_params), obs_norm, paths.obs))
+    logp0 = pol.log_prob(mean0, log_std0, paths.act)
+
+    def surrogate(p):
+        mean, log_std = policy.dist(adapt(p), obs_norm, paths.obs)
+        return jnp.mean(jnp.exp(pol.log_prob(mean, log_std, paths.act) - logp0) * adv)
+
+    def kl(p):
+        mean, log_std = policy.dist(adapt(p), obs_norm, paths.obs)
+        return jnp.mean(pol.kl(mean0, log_std0, mean, log_std))
+
+    return surrogate, kl
+
+
+# ---- MAML-RL's inner step ----------------------------------------------------------------------
+
+def pg_objective(policy: Policy, params, obs_norm, paths: Paths, adv):
+    """The policy-gradient surrogate mean(log pi(a|s) * A), whose gradient is the vanilla policy gradient."""
+    mean, log_std = policy.dist(params, obs_norm, paths.obs)
+    return jnp.mean(pol.log_prob(mean, log_std, paths.act) * adv)
+
+
+def inner_step(policy: Policy, params, obs_norm, paths: Paths, adv, inner_lr: float):
+    """MAML-RL's adaptation: params + inner_lr * grad pg_objective on one task's paths (differentiable in params)."""
+    g = jax.grad(lambda p: pg_objective(policy, p, obs_norm, paths, adv))(params)
+    return jax.tree.map(lambda p, d: p + inner_lr * d, params, g)
+
+
+def adapt_on_paths(policy: Policy, params, obs_norm, paths: Paths, cfg: PolicyConfig):
+    """The inner step on one task's paths [R, T, ...] with their own baseline's centred advantages."""
+    adv = centred(jax.lax.stop_gradient(linear_baseline_advantages(obs_norm, paths, cfg.discount, cfg.gae_lambda)))
+    return inner_step(policy, params, obs_norm, paths, adv, cfg.inner_lr)
+
+
+__all__ = ["Paths", "Policy", "PolicyConfig", "adapt_on_paths", "centred", "conjugate_gradient", "discounted_returns",
+           "gae", "inner_step", "linear_baseline_advantages", "make_policy_rollout", "pg_objective",
+           "surrogate_and_kl", "trpo_step"]
