@@ -31,11 +31,12 @@ ALGOS = ("grbal", "rebal", "mb", "mbde")
 # Fig. 4's bars: the model-based algorithms and TRPO with their data (the low-data regime).
 BARS = ALGOS + ("trpo",)
 # Fig. 3's dotted lines: the model-free baselines at their converged budget.
-CONVERGED = ("trpo_converged", "maml")
+CONVERGED = ("trpo_converged", "maml", "ppo")
 LABELS = {"grbal": "GrBAL", "rebal": "ReBAL", "mb": "MB", "mbde": "MB+DE", "random": "random", "oracle": "MB oracle",
-          "trpo": "TRPO", "trpo_converged": "TRPO (converged)", "maml": "MAML-RL (converged)"}
+          "trpo": "TRPO", "trpo_converged": "TRPO (converged)", "maml": "MAML-RL (converged)",
+          "ppo": "brax PPO (converged)"}
 COLORS = {"grbal": "tab:red", "rebal": "tab:orange", "mb": "tab:blue", "mbde": "tab:green", "trpo": "tab:purple",
-          "trpo_converged": "tab:purple", "maml": "tab:brown"}
+          "trpo_converged": "tab:purple", "maml": "tab:brown", "ppo": "tab:gray"}
 ENV_ORDER = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
 FIG7_RANGES = ("none", "narrow", "train", "wide")
 # Test tasks whose MB oracle the paper says GrBAL beats (pier (g), fast-adapting ant (j)).
@@ -423,7 +424,8 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
               "(TRPO and MAML-RL with the converged budget, Fig. 3's dotted lines at their final test return; "
               "their curves are measured at about 10 iterations). TRPO and MAML-RL act with the policy's mean; "
               "MAML-RL's test episode follows its inner step on one stochastic rollout of the same task (the "
-              "whole schedule of a switching task). brax's PPO is not a cell yet.", ""]
+              "whole schedule of a switching task). `ppo` is brax's PPO (its networks, loss and training-notebook "
+              "settings for halfcheetah, ant and pusher) with the converged budget, also a dotted line.", ""]
     lines += ["## The paper's claims", ""] + claims(results) + [""]
     lines += ["## Fig. 4 numbers: return per test task", "",
               "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1), and the "

@@ -15,6 +15,7 @@ Cells (one results file each, `DIR/<env>__<cell>.json`):
   trpo_converged     TRPO with the converged budget (two days of experience at paper size; Fig. 3's dotted line)
   maml               MAML-RL with the converged budget (Fig. 3's dotted line); its test episodes follow the
                      inner step on one adaptation rollout per episode (evaluation.make_policy_evaluator)
+  ppo                brax's PPO with the converged budget (Fig. 3's dotted line)
 
 A cell whose results file exists is skipped; a cell whose training stopped resumes from its checkpoints
 (`DIR/runs/<env>__<cell>/`), so a grid fills piece by piece, on different machines and days. Per-iteration
@@ -39,8 +40,9 @@ from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
 GRID_ENVS = ("hc_disabled", "ant_crippled", "arm_force", "hc_pier", "hc_slope")
-ALGO_CELLS = ("random", "mb", "mbde", "grbal", "rebal", "oracle", "fig7", "trpo", "trpo_converged", "maml")
-MODEL_FREE_CELLS = {"trpo": ("trpo", "low_data"), "trpo_converged": ("trpo", "converged"), "maml": ("maml", "converged")}
+ALGO_CELLS = ("random", "mb", "mbde", "grbal", "rebal", "oracle", "fig7", "trpo", "trpo_converged", "maml", "ppo")
+MODEL_FREE_CELLS = {"trpo": ("trpo", "low_data"), "trpo_converged": ("trpo", "converged"), "maml": ("maml", "converged"),
+                    "ppo": ("ppo", "converged")}
 # Model-free cells run many cheap iterations: their test return is measured at about this many points.
 CURVE_POINTS = 10
 # Fig. 7's training force ranges of g (the object's weight is m g): none, narrow, the training range, wide.

@@ -10,6 +10,7 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -44,12 +45,26 @@ def _digests(step_dir: str) -> dict:
     return out
 
 
+def _without_empty(tree):
+    """tree with every zero-size array replaced by None: orbax saves no empty arrays (an MJX Data, as the
+    model-free baselines' env states hold, has some); `_with_empty` puts them back on restore."""
+    return jax.tree.map(lambda x: None if np.size(x) == 0 else x, tree)
+
+
+def _with_empty(restored, abstract):
+    leaves, treedef = jax.tree_util.tree_flatten(abstract)
+    got = jax.tree_util.tree_flatten(restored, is_leaf=lambda x: x is None)[0]
+    return treedef.unflatten([jax.device_put(jnp.zeros(a.shape, a.dtype), _target(a).sharding) if g is None else g
+                              for a, g in zip(leaves, got, strict=True)])
+
+
 def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: dict | None = None,
          after_commit=None) -> None:
     """Save `state` as `step` with the config and `extra` as metadata, then its checksums. after_commit():
     called between orbax's commit and the checksums (the fault tests stop a process there)."""
     meta = {"config": cfg_dict, **(extra or {})}
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
+                                            meta=ocp.args.JsonSave(meta)))
     mngr.wait_until_finished()
     if after_commit is not None:
         after_commit()
@@ -138,9 +153,10 @@ def restore(workdir: str, abstract_state, step: int | None = None):
     step, meta = read_meta(workdir, step)
     verify(workdir, step)
     mngr = manager(workdir)
-    target = jax.tree.map(_target, abstract_state)
+    target = _without_empty(jax.tree.map(_target, abstract_state))
     try:
         out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+        out = {**out, "state": _with_empty(out["state"], abstract_state)}
     except Exception as e:
         raise GralbError(
             f"corrupt checkpoint {workdir}/checkpoints/{step}: cannot restore its state ({type(e).__name__}: "

@@ -25,14 +25,14 @@ ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc
          "arm_force": "arm_force", "millirobot": "millirobot"}
 # Model-based (Algorithm 1 with a dynamics model and a planner) and model-free (a policy) algorithms.
 MODEL_BASED = ("grbal", "rebal", "mb", "mbde")
-MODEL_FREE = ("trpo", "maml")
+MODEL_FREE = ("trpo", "maml", "ppo")
 ALGOS = MODEL_BASED + MODEL_FREE
 BUDGETS = ("converged", "low_data")
 PRESETS = ("small", "paper", "tiny")
 MODEL_DTYPES = ("float32", "bfloat16", "float16")
 
 
-TUPLE_FIELDS = ("hidden_sizes", "train_force_range", "policy_hidden_sizes")
+TUPLE_FIELDS = ("hidden_sizes", "train_force_range", "policy_hidden_sizes", "value_hidden_sizes")
 
 
 def _field(group: str, default, doc: str = ""):
@@ -91,6 +91,13 @@ class Config:
     cg_iters: int = _field("algorithm", 10)
     cg_damping: float = _field("algorithm", 1e-2)
     policy_inner_lr: float = _field("algorithm", 0.1, "MAML-RL's inner policy-gradient step size")
+    # brax's PPO (its ppo.train arguments; batch_size and lr are its batch_size and learning_rate)
+    value_hidden_sizes: tuple = _field("algorithm", (256, 256, 256, 256, 256), "PPO's value MLP")
+    unroll_length: int = _field("algorithm", 10, "PPO")
+    num_minibatches: int = _field("algorithm", 8, "PPO")
+    updates_per_batch: int = _field("algorithm", 4, "PPO's epochs over each batch")
+    entropy_cost: float = _field("algorithm", 1e-2, "PPO")
+    reward_scaling: float = _field("algorithm", 1.0, "PPO")
     # update rules: M past transitions to adapt on, K future ones to score
     M: int = _field("adaptation", 16)
     K: int = _field("adaptation", 16)
@@ -208,6 +215,20 @@ _PAPER_MODEL_FREE = {
 }
 _SMALL_MODEL_FREE = dict(num_envs=32, num_tasks=16)
 _TINY_MODEL_FREE = dict(num_envs=4, num_tasks=2, policy_hidden_sizes=(16,), cg_iters=4)
+# brax's PPO: the settings of brax's training notebook for its halfcheetah, ant and pusher (the 7-DoF arm
+# closest to ours), with brax's default networks (policy 4 x 32, value 5 x 256) and our envs' T.
+_PPO = dict(policy_hidden_sizes=(32, 32, 32, 32), value_hidden_sizes=(256, 256, 256, 256, 256), gae_lambda=0.95, lr=3e-4)
+_PAPER_PPO = {
+    "hc_disabled": dict(num_envs=2048, batch_size=512, unroll_length=20, num_minibatches=32, updates_per_batch=8,
+                        discount=0.95, entropy_cost=1e-3, reward_scaling=1.0, episode_length=1000, eval_episodes=4),
+    "ant_crippled": dict(num_envs=4096, batch_size=2048, unroll_length=5, num_minibatches=32, updates_per_batch=4,
+                         discount=0.97, entropy_cost=1e-2, reward_scaling=10.0, episode_length=500, eval_episodes=4),
+    "arm_force": dict(num_envs=2048, batch_size=512, unroll_length=30, num_minibatches=16, updates_per_batch=8,
+                      discount=0.95, entropy_cost=1e-2, reward_scaling=5.0, episode_length=500, eval_episodes=4),
+}
+_SMALL_PPO = dict(num_envs=64, batch_size=32, unroll_length=10, num_minibatches=8, updates_per_batch=4)
+_TINY_PPO = dict(num_envs=4, batch_size=4, unroll_length=5, num_minibatches=2, updates_per_batch=1,
+                 policy_hidden_sizes=(16,), value_hidden_sizes=(16,))
 # Section 4.1: the model-free methods train "until convergence, using the equivalent of about two days of
 # real-world experience": 48 h at the robot's control period (hc 17.3M steps, ant and arm 8.6M). At `small`
 # the converged budget is SMALL_CONVERGED_FACTOR x the model-based runs' data (a CPU-sized stand-in).
@@ -231,7 +252,10 @@ def budget_steps(env: str, preset: str, budget: str) -> int:
 
 
 def steps_per_iteration(cfg: "Config") -> int:
-    """Env steps one iteration of cfg uses (MAML-RL: before and after its inner step)."""
+    """Env steps one iteration of cfg uses (MAML-RL: before and after its inner step; PPO: one brax
+    training step, batch_size x num_minibatches unrolls of unroll_length)."""
+    if cfg.algo == "ppo":
+        return cfg.batch_size * cfg.num_minibatches * cfg.unroll_length
     return (2 if cfg.algo == "maml" else 1) * cfg.num_envs * cfg.episode_length
 
 
@@ -276,6 +300,16 @@ def _model_free_config(env: str, algo: str, preset: str, overrides: dict) -> Con
         fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]], **_SMALL_MODEL_FREE)
     else:
         fields.update(_TINY, **_TINY_MODEL_FREE)
+    if algo == "ppo":
+        fields.update(_PPO)
+        if preset == "paper":
+            fields.update(_PAPER_PPO[ROBOT[env]], discount=_PAPER_PPO[ROBOT[env]]["discount"])
+        elif preset == "small":
+            fields.update(_SMALL_PPO, discount=_PAPER_PPO[ROBOT[env]]["discount"],
+                          entropy_cost=_PAPER_PPO[ROBOT[env]]["entropy_cost"],
+                          reward_scaling=_PAPER_PPO[ROBOT[env]]["reward_scaling"])
+        else:
+            fields.update(_TINY_PPO)
     cfg = apply_overrides(Config(**fields), overrides)
     if preset != "tiny" and "num_iterations" not in overrides:
         steps = budget_steps(env, preset, cfg.budget)
@@ -393,7 +427,9 @@ RULES: dict[str, tuple] = {
     "train_chunk": ("int", 1), "budget": ("choice", BUDGETS), "policy_hidden_sizes": ("sizes",),
     "policy_init_std": ("float>", 0.0), "max_kl": ("float>", 0.0), "discount": ("float>", 0.0),
     "gae_lambda": ("float", 0.0), "cg_iters": ("int", 1), "cg_damping": ("float", 0.0),
-    "policy_inner_lr": ("float>", 0.0),
+    "policy_inner_lr": ("float>", 0.0), "value_hidden_sizes": ("sizes",), "unroll_length": ("int", 1),
+    "num_minibatches": ("int", 1), "updates_per_batch": ("int", 1), "entropy_cost": ("float", 0.0),
+    "reward_scaling": ("float>", 0.0),
 }
 # Fields that only some algorithms use; a user override of one elsewhere gets a one-line warning.
 APPLIES_TO = {
@@ -401,11 +437,14 @@ APPLIES_TO = {
     "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"),
     "rnn_hidden": ("rebal",), "rnn_cell": ("rebal",), "hidden_sizes": ("grbal", "mb", "mbde"),
     "inner_lr": ("grbal", "mb", "mbde"), "adapt_min": ("grbal", "rebal", "mbde"), "adapt_guard": ("grbal", "rebal", "mbde"),
-    **{k: MODEL_FREE for k in ("budget", "policy_hidden_sizes", "policy_init_std", "max_kl", "discount", "gae_lambda",
-                               "cg_iters", "cg_damping")},
+    **{k: MODEL_FREE for k in ("budget", "policy_hidden_sizes", "discount", "gae_lambda")},
+    **{k: ("trpo", "maml") for k in ("policy_init_std", "max_kl", "cg_iters", "cg_damping")},
     "policy_inner_lr": ("maml",),
-    **{k: MODEL_BASED for k in ("epochs", "batch_size", "lr", "M", "K", "train_task", "planner", "train_num_samples",
-                                "train_horizon", "test_num_samples", "test_horizon", "split_timing")},
+    **{k: ("ppo",) for k in ("value_hidden_sizes", "unroll_length", "num_minibatches", "updates_per_batch", "entropy_cost",
+                             "reward_scaling")},
+    **{k: (*MODEL_BASED, "ppo") for k in ("batch_size", "lr")},
+    **{k: MODEL_BASED for k in ("epochs", "M", "K", "planner", "train_num_samples", "train_horizon",
+                                "test_num_samples", "test_horizon", "split_timing")},
 }
 
 
@@ -451,6 +490,12 @@ def _validate_model_free(cfg: Config) -> None:
         raise GralbError(f"config field discount={cfg.discount!r}: must be in (0, 1]")
     if not cfg.gae_lambda <= 1.0:
         raise GralbError(f"config field gae_lambda={cfg.gae_lambda!r}: must be in [0, 1]")
+    if cfg.algo == "ppo" and (cfg.batch_size * cfg.num_minibatches) % cfg.num_envs:
+        raise GralbError(f"ppo: batch_size x num_minibatches = {cfg.batch_size * cfg.num_minibatches} must be a "
+                         f"multiple of num_envs={cfg.num_envs} (brax's unrolls per training step)")
+    if cfg.algo == "ppo" and (cfg.train_task or cfg.train_force_range):
+        raise GralbError("ppo trains on the env's training distribution (brax's auto-reset keeps each env's first "
+                         "task): train_task and train_force_range are for trpo, maml and the model-based algorithms")
     if cfg.algo == "maml" and cfg.num_envs % cfg.num_tasks:
         raise GralbError(f"maml: num_envs={cfg.num_envs} must be a multiple of num_tasks={cfg.num_tasks} "
                          "(the same rollouts per task before and after the inner step)")

@@ -5,6 +5,7 @@ JSON lines and TensorBoard events. `python -m gralb_jax.train` is its command li
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -189,8 +190,9 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                 for k, v in row.items():
                     if isinstance(v, list) and k != "seeds":
                         for s, x in zip(exp.seeds, v, strict=True):
-                            writer.add_scalar(f"{k}/seed{s}", x, it)
-                    elif isinstance(v, (int, float)):
+                            if math.isfinite(x):
+                                writer.add_scalar(f"{k}/seed{s}", x, it)
+                    elif isinstance(v, (int, float)) and math.isfinite(v):  # PPO's return: NaN where no episode ended
                         writer.add_scalar(k, v, it)
                 writer.flush()
                 history.append(row)

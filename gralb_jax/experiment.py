@@ -19,6 +19,7 @@ import jax
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, planners, runtime
+from gralb_jax.brax_ppo import PPOConfig, PPOTrainer
 from gralb_jax.configs import MODEL_FREE, Config, apply_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import OfflineTrainer, SeedBatch, Trainer, TrainerConfig, TrainState
@@ -102,6 +103,15 @@ def policy_trainer_config(cfg: Config) -> PolicyTrainerConfig:
                                num_envs=cfg.num_envs, num_tasks=cfg.num_tasks, policy=policy_config(cfg))
 
 
+def ppo_config(cfg: Config) -> PPOConfig:
+    return PPOConfig(num_iterations=cfg.num_iterations, episode_length=cfg.episode_length, num_envs=cfg.num_envs,
+                     unroll_length=cfg.unroll_length, batch_size=cfg.batch_size, num_minibatches=cfg.num_minibatches,
+                     num_updates_per_batch=cfg.updates_per_batch, discounting=cfg.discount, learning_rate=cfg.lr,
+                     entropy_cost=cfg.entropy_cost, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
+                     policy_hidden_sizes=tuple(cfg.policy_hidden_sizes),
+                     value_hidden_sizes=tuple(cfg.value_hidden_sizes))
+
+
 def compiler_options(cfg: Config) -> dict:
     """XLA compile options of cfg's training and evaluation programs."""
     return runtime.compiler_options(cfg.cuda_graph_loops)
@@ -161,6 +171,9 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = Fa
     `num_paths` (to restore a checkpoint); collect_sim_data first fills an empty dataset folder from the
     simulated robot."""
     env = envs.make(cfg.env)
+    if cfg.algo == "ppo":
+        trainer = PPOTrainer(env, ppo_config(cfg), mesh=mesh)
+        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)
     if cfg.algo in MODEL_FREE:
         trainer = PolicyTrainer(env, policy_trainer_config(cfg), mesh=mesh, sample_task=_sample_task(cfg, env))
         return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)

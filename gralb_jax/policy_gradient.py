@@ -53,6 +53,11 @@ class Policy:
         """(mean [..., A], log_std [A]) at raw observations obs [..., O]."""
         return self.module.apply({"params": params}, obs_norm(obs))
 
+    def act(self, params, obs_norm: pol.ObsNormalizer, obs, key, deterministic):
+        """An action [A] at obs [O]: a sample, or the mean where `deterministic` (a traced bool)."""
+        mean, log_std = self.dist(params, obs_norm, obs)
+        return jnp.where(deterministic, mean, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape))
+
 
 @struct.dataclass
 class Paths:
@@ -64,18 +69,16 @@ class Paths:
     reward: jax.Array
 
 
-def make_policy_rollout(env, policy: Policy, episode_length: int):
+def make_policy_rollout(env, policy, episode_length: int):
     """`rollout(key, params, obs_norm, task, deterministic) -> Paths` of one episode (leaves [T, ...]):
-    actions sampled from the policy (its mean with `deterministic`), clipped to [-1, 1] for the env."""
+    actions from `policy.act` (a sample, or the mean with `deterministic`), clipped to [-1, 1] for the env."""
 
     def rollout(key, params, obs_norm, task, deterministic=False):
         key_reset, key_act = jax.random.split(key)
         s0 = env.reset(key_reset, task)
 
         def body(s, key_t):
-            mean, log_std = policy.dist(params, obs_norm, s.obs)
-            noise = jax.random.normal(key_t, mean.shape)
-            act = jnp.where(deterministic, mean, mean + jnp.exp(log_std) * noise)
+            act = policy.act(params, obs_norm, s.obs, key_t, deterministic)
             s1 = env.step(s, jnp.clip(act, -1.0, 1.0))
             return s1, (s.obs, act, s1.reward)
 

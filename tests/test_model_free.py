@@ -16,6 +16,7 @@ import pytest
 
 from gralb_jax import envs
 from gralb_jax import policy_gradient as pg
+from gralb_jax.brax_ppo import PPOConfig, PPOTrainer
 from gralb_jax.configs import get_config
 from gralb_jax.envs.base import EnvState, make_schedule
 from gralb_jax.errors import GralbError
@@ -243,6 +244,30 @@ def test_maml_learns_to_adapt_to_unseen_goals():
     assert float(rows[-1]["env_steps"]) == 30 * 2 * 32 * 20
 
 
+class FixedGoal(PointGoal):
+    """PointGoal whose training distribution is one goal."""
+
+    def sample_train_task(self, key):
+        return self.goal_task([0.6, -0.4])
+
+
+def test_brax_ppo_learns_to_reach_a_fixed_goal():
+    env = FixedGoal()
+    cfg = PPOConfig(episode_length=20, num_envs=16, unroll_length=10, batch_size=16, num_minibatches=4,
+                    num_updates_per_batch=4, discounting=0.95, learning_rate=3e-3, entropy_cost=1e-3,
+                    policy_hidden_sizes=(16,), value_hidden_sizes=(16,))
+    trainer = PPOTrainer(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(0))
+    step = jax.jit(trainer.iteration)
+    ret = []
+    for _ in range(30):
+        state, m = step(state)
+        ret.append(float(m["return"]))
+    assert all(np.isfinite(ret)), ret  # 640 steps per iteration: every iteration ends 32 episodes
+    assert np.mean(ret[-3:]) > np.mean(ret[:3]) + 2.0, ret
+    assert float(state.env_steps) == 30 * 16 * 4 * 10
+
+
 # ---- configs and the CLI -----------------------------------------------------------------------------
 
 def test_model_free_configs_follow_the_tables():
@@ -259,6 +284,12 @@ def test_model_free_configs_follow_the_tables():
     assert maml.num_iterations * 2 * maml.num_envs * maml.episode_length == pytest.approx(ant.num_iterations * 50000,
                                                                                           rel=0.01)
     assert get_config("hc_disabled", "trpo", "small", num_iterations=7).num_iterations == 7
+    # brax's PPO: its training notebook's halfcheetah settings; 327680 steps per training step
+    ppo = get_config("hc_disabled", "ppo", "paper")
+    assert (ppo.num_envs, ppo.batch_size, ppo.unroll_length, ppo.num_minibatches, ppo.updates_per_batch) == (
+        2048, 512, 20, 32, 8)
+    assert (ppo.discount, ppo.lr, ppo.entropy_cost) == (0.95, 3e-4, 1e-3)
+    assert ppo.num_iterations * 327680 == pytest.approx(48 * 3600 / 0.01, rel=0.05)
 
 
 def test_model_free_dt_table_matches_the_envs(hc, ant):
@@ -306,3 +337,12 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     out = run("-m", "gralb_jax.eval", "--checkpoint", str(wm), "--tasks", "c")
     res = json.load(open(wm / "eval.json"))["results"]
     assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out.stdout
+    # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
+    wp = tmp_path / "ppo"
+    run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
+        "--no-progress", "--no-eval", "num_iterations=1")
+    run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
+        "--no-progress", "--resume")
+    rows = [json.loads(line) for line in open(wp / "metrics.jsonl")]
+    assert [r["env_steps"] for r in rows] == [40, 80]
+    assert set(json.load(open(wp / "eval.json"))["results"]) == {"h", "i", "j"}

@@ -1,0 +1,180 @@
+"""brax's PPO as the third model-free baseline, with the interface of Algorithm 1's `Trainer` (init,
+iteration; `SeedBatch` vmaps it) so the driver checkpoints, resumes and logs it like every other algorithm.
+
+The algorithm is brax's: its networks (`brax.training.agents.ppo.networks`: tanh-Gaussian policy, value
+MLP), its loss (`ppo.losses.compute_ppo_loss`: clipped surrogate, GAE, entropy bonus), its running
+observation statistics and its unrolls (`brax.training.acting.generate_unroll`) in its training wrappers
+(episode truncation at T, auto-reset) around our env through `BraxAdapter`; each env draws its task from
+the training distribution at its first reset and keeps it (brax's auto-reset returns to that state). What
+is ours is the loop: one iteration is one brax training step (batch_size x num_minibatches / num_envs
+unrolls of unroll_length steps per env, then num_updates_per_batch epochs of minibatch Adam steps), with
+the env states carried in the train state between iterations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.wrappers import training as brax_wrappers
+from brax.training import acting
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import losses as ppo_losses
+from brax.training.agents.ppo import networks as ppo_networks
+from flax import struct
+
+from gralb_jax import sharding as shd
+from gralb_jax.brax_adapter import BraxAdapter
+
+try:
+    from jax.core import Tracer as _Tracer
+except ImportError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """brax's `ppo.train` arguments that the training step uses (their meaning is brax's)."""
+
+    num_iterations: int = 10
+    episode_length: int = 100
+    num_envs: int = 16
+    unroll_length: int = 10
+    batch_size: int = 16
+    num_minibatches: int = 4
+    num_updates_per_batch: int = 2
+    discounting: float = 0.97
+    learning_rate: float = 3e-4
+    entropy_cost: float = 1e-2
+    reward_scaling: float = 1.0
+    gae_lambda: float = 0.95
+    clipping_epsilon: float = 0.3
+    policy_hidden_sizes: tuple = (32, 32, 32, 32)
+    value_hidden_sizes: tuple = (256, 256, 256, 256, 256)
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.batch_size * self.num_minibatches * self.unroll_length
+
+    @property
+    def unrolls_per_iteration(self) -> int:
+        return self.batch_size * self.num_minibatches // self.num_envs
+
+
+@struct.dataclass
+class PPOState:
+    params: ppo_losses.PPONetworkParams
+    obs_norm: running_statistics.RunningStatisticsState
+    opt_state: optax.OptState
+    env_state: object  # brax State of the wrapped, batched env: [num_envs, ...]
+    iteration: jax.Array
+    env_steps: jax.Array  # float32
+    key: jax.Array
+
+
+class PPOPolicy:
+    """brax's PPO policy as the evaluation's policy: `act(params, obs_norm, obs, key, deterministic)`."""
+
+    def __init__(self, network):
+        self.network = network
+
+    def act(self, params, obs_norm, obs, key, deterministic):
+        logits = self.network.policy_network.apply(obs_norm, params.policy, obs)
+        dist = self.network.parametric_action_distribution
+        return jnp.where(deterministic, dist.mode(logits), dist.sample(logits, key))
+
+
+class PPOTrainer:
+    """brax's PPO on an env's training task distribution."""
+
+    checkpoint_extra: dict = {}
+    splits = False
+
+    def __init__(self, env, cfg: PPOConfig, mesh=None):
+        if cfg.batch_size * cfg.num_minibatches % cfg.num_envs:
+            raise ValueError("batch_size x num_minibatches must be a multiple of num_envs")
+        self.cfg, self.env = cfg, env
+        self.mesh = mesh if mesh is not None else shd.data_mesh()
+        self.brax_env = brax_wrappers.wrap(BraxAdapter(env), episode_length=cfg.episode_length)
+        self.network = ppo_networks.make_ppo_networks(
+            env.observation_size, env.action_size, preprocess_observations_fn=running_statistics.normalize,
+            policy_hidden_layer_sizes=tuple(cfg.policy_hidden_sizes), value_hidden_layer_sizes=tuple(cfg.value_hidden_sizes))
+        self.policy = self.learner = PPOPolicy(self.network)
+        self.optimizer = optax.adam(cfg.learning_rate)
+        self.loss = functools.partial(ppo_losses.compute_ppo_loss, ppo_network=self.network,
+                                      entropy_cost=cfg.entropy_cost, discounting=cfg.discounting,
+                                      reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
+                                      clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=True)
+
+    def init(self, key) -> PPOState:
+        key_policy, key_value, key_envs, key = jax.random.split(key, 4)
+        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
+                                             value=self.network.value_network.init(key_value))
+        obs_norm = running_statistics.init_state(jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))
+        env_state = self.brax_env.reset(jax.random.split(key_envs, self.cfg.num_envs))
+        # brax's auto-reset keeps the first state beside the current one: the same buffers twice, which a
+        # donated train state must not hold
+        env_state = jax.tree.map(lambda x: jnp.array(x, copy=True), env_state)
+        state = PPOState(params, obs_norm, self.optimizer.init(params), env_state, jnp.int32(0), jnp.float32(0.0), key)
+        if isinstance(key, _Tracer):
+            return state
+        return shd.replicate(state, self.mesh)
+
+    def iteration(self, state: PPOState):
+        cfg = self.cfg
+        key_sgd, key_unroll, key = jax.random.split(state.key, 3)
+        make_policy = ppo_networks.make_inference_fn(self.network)
+        policy = make_policy((state.obs_norm, state.params.policy))
+
+        def unroll(carry, _):
+            env_state, k = carry
+            k, k_next = jax.random.split(k)
+            env_state, data = acting.generate_unroll(self.brax_env, env_state, policy, k, cfg.unroll_length,
+                                                     extra_fields=("truncation", "episode_metrics", "episode_done"))
+            return (env_state, k_next), data
+
+        (env_state, _), data = jax.lax.scan(unroll, (state.env_state, key_unroll), None,
+                                            length=cfg.unrolls_per_iteration)
+        # [unrolls, unroll_length, envs, ...] -> [unrolls x envs, unroll_length, ...], as brax's loss expects
+        data = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), data)
+        data = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
+        obs_norm = running_statistics.update(state.obs_norm, data.observation)
+
+        def minibatch(carry, batch):
+            opt_state, params, k = carry
+            k, k_loss = jax.random.split(k)
+            (_, m), grads = jax.value_and_grad(self.loss, has_aux=True)(params, obs_norm, batch, k_loss)
+            updates, opt_state = self.optimizer.update(grads, opt_state)
+            return (opt_state, optax.apply_updates(params, updates), k), m
+
+        def epoch(carry, _):
+            opt_state, params, k = carry
+            k, k_perm, k_grad = jax.random.split(k, 3)
+            shuffled = jax.tree.map(lambda x: jax.random.permutation(k_perm, x).reshape(
+                (cfg.num_minibatches, -1) + x.shape[1:]), data)
+            (opt_state, params, _), m = jax.lax.scan(minibatch, (opt_state, params, k_grad), shuffled)
+            return (opt_state, params, k), m
+
+        (opt_state, params, _), losses = jax.lax.scan(epoch, (state.opt_state, state.params, key_sgd), None,
+                                                      length=cfg.num_updates_per_batch)
+        extras = data.extras["state_extras"]
+        done = extras["episode_done"]
+        ended = jnp.sum(done)
+        steps = state.env_steps + jnp.float32(cfg.steps_per_iteration)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        metrics = {
+            # episodes that ended in this iteration's unrolls (nan where none did)
+            "return": jnp.where(ended > 0, jnp.sum(done * extras["episode_metrics"]["sum_reward"]) / jnp.maximum(ended, 1),
+                                jnp.nan),
+            "episodes_ended": ended, "env_steps": steps, "params_finite": finite.astype(jnp.float32),
+            **{k: jnp.mean(v) for k, v in losses.items()},
+        }
+        new = state.replace(params=params, obs_norm=obs_norm, opt_state=opt_state, env_state=env_state,
+                            iteration=state.iteration + 1, env_steps=steps, key=key)
+        return new, metrics
+
+
+__all__ = ["PPOConfig", "PPOPolicy", "PPOState", "PPOTrainer"]
