@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from gralb_jax import envs, experiment, runtime  # noqa: E402
 from gralb_jax.errors import GralbError  # noqa: E402
 from gralb_jax.online import make_rollout  # noqa: E402
+from gralb_jax.policy_gradient import make_policy_rollout  # noqa: E402
 
 RED = np.array([0.9, 0.1, 0.1, 1.0], np.float32)
 
@@ -33,9 +34,15 @@ def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
         cfg = exp.cfg
         if exp.env.name != env.name:
             raise GralbError(f"checkpoint was trained on {cfg.env}, not on this env")
-        # Re-run Algorithm 2 with qpos recorded: the rollout returns observations only, so replay its actions.
-        roll = jax.jit(make_rollout(env, exp.learner, experiment.planner_config(cfg, test=True), cfg.M, cfg.K, steps))
-        actions = roll(key, state.params, state.norm, task, jnp.bool_(False)).act
+        if exp.seed_axis:
+            raise GralbError(f"{checkpoint} holds {cfg.num_seeds} seeds; render a single-seed run")
+        # Re-run the episode with qpos recorded: the rollouts return observations only, so replay their actions.
+        if exp.model_free:  # the policy's mean action (MAML-RL: its unadapted policy)
+            roll = jax.jit(make_policy_rollout(env, exp.learner, steps), static_argnums=4)
+            actions = jnp.clip(roll(key, state.params, state.obs_norm, task, True).act, -1.0, 1.0)
+        else:  # Algorithm 2
+            roll = jax.jit(make_rollout(env, exp.learner, experiment.planner_config(cfg, test=True), cfg.M, cfg.K, steps))
+            actions = roll(key, state.params, state.norm, task, jnp.bool_(False)).act
         key_reset = jax.random.split(key)[0]
     else:
         key_reset, key_act = jax.random.split(key)

@@ -331,6 +331,9 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     assert [r["iteration"] for r in rows] == [0, 1] and rows[1]["env_steps"] == 2 * 4 * 24
     res = json.load(open(wd / "eval.json"))["results"]
     assert set(res) >= {"a", "b", "c"} and all(np.isfinite(res[k]["return_mean"]) for k in "abc")
+    run("-m", "gralb_jax.render", "--env", "hc_disabled", "--task", "c", "--checkpoint", str(wd), "--steps", "24",
+        "--out", str(tmp_path / "trpo_c.gif"))
+    assert (tmp_path / "trpo_c.gif").stat().st_size > 0
     wm = tmp_path / "maml"
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir", str(wm),
         "--no-progress", "--no-eval", "num_seeds=2")
