@@ -29,11 +29,6 @@ from flax import struct
 from gralb_jax import sharding as shd
 from gralb_jax.brax_adapter import BraxAdapter
 
-try:
-    from jax.core import Tracer as _Tracer
-except ImportError:  # pragma: no cover
-    from jax._src.core import Tracer as _Tracer
-
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
@@ -119,9 +114,7 @@ class PPOTrainer:
         # donated train state must not hold
         env_state = jax.tree.map(lambda x: jnp.array(x, copy=True), env_state)
         state = PPOState(params, obs_norm, self.optimizer.init(params), env_state, jnp.int32(0), jnp.float32(0.0), key)
-        if isinstance(key, _Tracer):
-            return state
-        return shd.replicate(state, self.mesh)
+        return shd.place(state, key, self.mesh)
 
     def iteration(self, state: PPOState):
         cfg = self.cfg

@@ -25,11 +25,6 @@ from gralb_jax.models.normalizer import Normalizer
 # Windows of the data drawn after each meta-training phase to measure the adaptation step (metrics).
 DIAGNOSTIC_WINDOWS = 256
 
-try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
-    from jax.core import Tracer as _Tracer
-except ImportError:  # pragma: no cover
-    from jax._src.core import Tracer as _Tracer
-
 
 @struct.dataclass
 class TrainState:
@@ -120,9 +115,7 @@ class Trainer:
         data = ds_lib.Dataset.create(cfg.capacity, cfg.episode_length, env.observation_size, env.action_size)
         norm = Normalizer.identity(env.observation_size, env.action_size)
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
-        if isinstance(key, _Tracer):  # under jit / eval_shape: placement is the caller's
-            return state
-        return shd.replicate(state, self.mesh)
+        return shd.place(state, key, self.mesh)
 
     def collect(self, state: TrainState):
         """Algorithm 2 on num_envs training tasks; returns (state with data added, metrics)."""
@@ -263,9 +256,7 @@ class OfflineTrainer(Trainer):
             data = ds_lib.add_paths(data, *(jnp.asarray(a, jnp.float32) for a in self.arrays))
             norm = ds_lib.fit(data)
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
-        if isinstance(key, _Tracer):
-            return state
-        return shd.replicate(state, self.mesh)
+        return shd.place(state, key, self.mesh)
 
     def collect(self, state: TrainState):
         return state, {}
@@ -288,9 +279,7 @@ class SeedBatch:
     def init(self, keys) -> TrainState:
         """keys [S] -> the S seeds' initial states."""
         state = jax.vmap(self.trainer.init)(keys)
-        if isinstance(keys, _Tracer):
-            return state
-        return shd.replicate(state, self.mesh)
+        return shd.place(state, keys, self.mesh)
 
     def collect(self, state: TrainState):
         return jax.vmap(self.trainer.collect)(state)

@@ -26,13 +26,6 @@ from gralb_jax.configs import MODEL_FREE
 from gralb_jax.models import policy as pol
 from gralb_jax.models.policy import ObsNormalizer, entropy
 
-try:
-    from jax.core import Tracer as _Tracer
-except ImportError:  # pragma: no cover
-    from jax._src.core import Tracer as _Tracer
-
-
-
 
 @struct.dataclass
 class PolicyState:
@@ -77,9 +70,7 @@ class PolicyTrainer:
         key_params, key = jax.random.split(key)
         state = PolicyState(self.policy.init(key_params), ObsNormalizer.create(self.env.observation_size),
                             jnp.int32(0), jnp.float32(0.0), key)
-        if isinstance(key, _Tracer):
-            return state
-        return shd.replicate(state, self.mesh)
+        return shd.place(state, key, self.mesh)
 
     def _tasks(self, key):
         return jax.vmap(self.sample_task)(jax.random.split(key, self.cfg.num_tasks))

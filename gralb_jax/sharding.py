@@ -14,6 +14,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gralb_jax.errors import GralbError
 
+try:  # jax.core.Tracer is public in jax 0.10 and 0.11; fall back should it move
+    from jax.core import Tracer as _Tracer
+except ImportError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer
+
 AXIS = "data"
 
 
@@ -36,3 +41,9 @@ def shard_leading(tree, mesh: Mesh):
 def replicate(tree, mesh: Mesh):
     """Place a pytree on every device of the mesh (outside jit)."""
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def place(state, key, mesh: Mesh):
+    """An init function's state: replicated over the mesh, or left as it is where `key` is traced (under
+    jit or eval_shape the caller places it)."""
+    return state if isinstance(key, _Tracer) else replicate(state, mesh)

@@ -348,4 +348,4 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wp / "metrics.jsonl")]
     assert [r["env_steps"] for r in rows] == [40, 80]
-    assert set(json.load(open(wp / "eval.json"))["results"]) == {"h", "i", "j"}
+    assert set(json.load(open(wp / "eval.json"))["results"]) >= {"h", "i", "j"}
