@@ -34,6 +34,7 @@ from importlib import metadata
 
 import jax
 
+from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, experiment, runtime
 from gralb_jax.configs import MODEL_FREE, PRESETS, get_config, steps_per_iteration
 from gralb_jax.driver import train
@@ -201,7 +202,7 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
             row[f"test_return{'_' + v if v else ''}"] = {k: [r[k]["return_mean"] for r in res] for k in letters}
         return row
 
-    done = os.path.isdir(os.path.join(workdir, "checkpoints"))
+    done = bool(ckpt.all_steps(workdir))  # a run stopped before its first checkpoint starts again
     t0 = time.perf_counter()
     state, _, exp = train(cfg, workdir, resume=done, progress=progress, on_iteration=hook)
     train_s = time.perf_counter() - t0

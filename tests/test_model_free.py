@@ -102,6 +102,16 @@ def test_linear_baseline_fits_a_linear_target():
     np.testing.assert_allclose(np.asarray(pol.fit_linear_baseline(feats, feats @ w)), np.asarray(w), atol=1e-3)
 
 
+def test_cholesky_solve_matches_numpy():
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(30, 9))
+    spd = a.T @ a + 1e-3 * np.eye(9)
+    b = rng.normal(size=9)
+    np.testing.assert_allclose(np.asarray(pol.cholesky_solve(jnp.asarray(spd), jnp.asarray(b))), np.linalg.solve(spd, b),
+                               rtol=1e-3, atol=1e-4)
+    assert not np.all(np.isfinite(np.asarray(pol.cholesky_solve(-jnp.eye(3), jnp.ones(3)))))  # not positive definite
+
+
 def _batch(policy, key, n=256):
     k1, k2, k3, k4 = jax.random.split(key, 4)
     obs = jax.random.normal(k1, (n, policy.obs_size))

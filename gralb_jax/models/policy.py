@@ -88,18 +88,42 @@ def baseline_features(obs):
     return jnp.concatenate([o, jnp.square(o), t, jnp.square(t), t ** 3, jnp.ones_like(t)], axis=-1)
 
 
+def cholesky_solve(a, b):
+    """x with a x = b for a symmetric positive-definite a [n, n], b [n], by a Cholesky factorisation in plain
+    JAX (NaN where a is not positive definite). XLA's CPU LAPACK kernels, batched under vmap inside a
+    compiled loop, can deadlock their thread pool on a small machine; this never calls them."""
+    n = a.shape[0]
+    idx = jnp.arange(n)
+
+    def column(j, low):
+        row = low[j]
+        d = jnp.sqrt(a[j, j] - jnp.sum(jnp.where(idx < j, row * row, 0.0)))
+        off = (a[:, j] - jnp.sum(jnp.where(idx[None] < j, low * row[None], 0.0), axis=1)) / d
+        col = jnp.where(idx > j, off, jnp.where(idx == j, d, 0.0))
+        return low.at[:, j].set(col)
+
+    low = jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+    def forward(i, y):
+        return y.at[i].set((b[i] - jnp.sum(jnp.where(idx < i, low[i] * y, 0.0))) / low[i, i])
+
+    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+
+    def backward(k, x):
+        i = n - 1 - k
+        return x.at[i].set((y[i] - jnp.sum(jnp.where(idx > i, low[:, i] * x, 0.0))) / low[i, i])
+
+    return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
+
+
 def fit_linear_baseline(features, returns, reg: float = 1e-5):
     """Ridge regression of returns [N] on features [N, F] (rllab's baseline, whose regulariser grows
     tenfold until the solve is finite): weights [F]."""
     a = features.T @ features
     b = features.T @ returns
     eye = jnp.eye(a.shape[0], dtype=a.dtype)
-
-    def solve(r):
-        return jnp.linalg.solve(a + r * eye, b)
-
     # Up to five tries, as rllab does; the first finite solution is kept.
-    sols = jnp.stack([solve(reg * 10.0 ** i) for i in range(5)])
+    sols = jnp.stack([cholesky_solve(a + reg * 10.0 ** i * eye, b) for i in range(5)])
     ok = jnp.all(jnp.isfinite(sols), axis=-1)
     idx = jnp.argmax(ok)
     return jnp.where(jnp.any(ok), sols[idx], jnp.zeros_like(b))
@@ -111,5 +135,5 @@ def init_policy(key, obs_size: int, action_size: int, hidden_sizes, init_std: fl
     return model, params
 
 
-__all__ = ["GaussianMLP", "ObsNormalizer", "baseline_features", "entropy", "fit_linear_baseline", "init_policy", "kl",
+__all__ = ["GaussianMLP", "ObsNormalizer", "baseline_features", "cholesky_solve", "entropy", "fit_linear_baseline", "init_policy", "kl",
            "log_prob"]
