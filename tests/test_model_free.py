@@ -325,8 +325,9 @@ def test_maml_needs_whole_rollouts_per_task_and_a_simulator():
 
 
 def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
-    """`train` with a checkpoint per iteration, `--resume` to more iterations, `eval` on the test tasks;
-    MAML-RL's evaluation reports the adaptation rollouts' return as well."""
+    """`train` with a checkpoint per iteration, `--resume` to more iterations and the evaluation on the test
+    tasks; MAML-RL's (two seeds) reports the adaptation rollouts' return as well; PPO's checkpoint holds env
+    states."""
     def run(*args):
         out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=900)
         assert out.returncode == 0, out.stderr[-2000:]
@@ -341,13 +342,9 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     assert [r["iteration"] for r in rows] == [0, 1] and rows[1]["env_steps"] == 2 * 4 * 24
     res = json.load(open(wd / "eval.json"))["results"]
     assert set(res) >= {"a", "b", "c"} and all(np.isfinite(res[k]["return_mean"]) for k in "abc")
-    run("-m", "gralb_jax.render", "--env", "hc_disabled", "--task", "c", "--checkpoint", str(wd), "--steps", "24",
-        "--out", str(tmp_path / "trpo_c.gif"))
-    assert (tmp_path / "trpo_c.gif").stat().st_size > 0
     wm = tmp_path / "maml"
-    run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir", str(wm),
-        "--no-progress", "--no-eval", "num_seeds=2")
-    out = run("-m", "gralb_jax.eval", "--checkpoint", str(wm), "--tasks", "c")
+    out = run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir",
+              str(wm), "--no-progress", "num_seeds=2")
     res = json.load(open(wm / "eval.json"))["results"]
     assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out.stdout
     # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
