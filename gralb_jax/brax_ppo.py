@@ -28,6 +28,7 @@ from flax import struct
 
 from gralb_jax import sharding as shd
 from gralb_jax.brax_adapter import BraxAdapter
+from gralb_jax.numerics import all_finite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +158,7 @@ class PPOTrainer:
         done = extras["episode_done"]
         ended = jnp.sum(done)
         steps = state.env_steps + jnp.float32(cfg.steps_per_iteration)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        finite = all_finite(params)
         metrics = {
             # episodes that ended in this iteration's unrolls (nan where none did)
             "return": jnp.where(ended > 0, jnp.sum(done * extras["episode_metrics"]["sum_reward"]) / jnp.maximum(ended, 1),

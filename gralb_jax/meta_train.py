@@ -21,6 +21,7 @@ from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
 from gralb_jax import sharding as shd
 from gralb_jax.models.normalizer import Normalizer
+from gralb_jax.numerics import all_finite
 
 # Windows of the data drawn after each meta-training phase to measure the adaptation step (metrics).
 DIAGNOSTIC_WINDOWS = 256
@@ -200,8 +201,7 @@ class Trainer:
             "grad_norm_theta_max": sums["grad_norm_theta_max"],
             "clipped_share": sums["clipped"] / n,
             # 1 where every weight (and psi) is finite: the driver refuses to checkpoint anything else
-            "params_finite": jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
-            .astype(jnp.float32),
+            "params_finite": all_finite(params).astype(jnp.float32),
         }
         if "psi" in params:
             # The step sizes the inner step uses, one per weight tensor (or per parameter).

@@ -23,8 +23,8 @@ from flax import struct
 from gralb_jax import policy_gradient as pg
 from gralb_jax import sharding as shd
 from gralb_jax.configs import MODEL_FREE
-from gralb_jax.models import policy as pol
 from gralb_jax.models.policy import ObsNormalizer, entropy
+from gralb_jax.numerics import all_finite
 
 
 @struct.dataclass
@@ -113,23 +113,17 @@ class PolicyTrainer:
         adv = jax.vmap(lambda paths: pg.centred(pg.linear_baseline_advantages(norm, paths, pcfg.discount,
                                                                                  pcfg.gae_lambda)))(post)
 
-        # The outer objective: the post-update surrogate of every task, each through its own inner step.
-        mean0, log_std0 = jax.lax.stop_gradient(jax.vmap(policy.dist, in_axes=(0, None, 0))(theta_i, norm, post.obs))
-        logp0 = pol.log_prob(mean0, log_std0[:, None, None], post.act)
+        # The outer objective: the mean over tasks of each task's post-update surrogate and KL, each through
+        # its own inner step; the behaviour policies theta_i are held fixed.
+        old = jax.vmap(lambda paths, th: pg.behaviour(policy, norm, paths, th))(post, theta_i)
 
-        def dists(p):
-            th = adapted(p, pre)
-            mean, log_std = jax.vmap(policy.dist, in_axes=(0, None, 0))(th, norm, post.obs)
-            return mean, log_std[:, None, None]
+        per_task_terms = jax.vmap(lambda paths, a, o, th: pg.surrogate_terms(policy, norm, paths, a, o, th))
 
-        def surrogate(p):
-            mean, log_std = dists(p)
-            return jnp.mean(jnp.exp(pol.log_prob(mean, log_std, post.act) - logp0) * adv)
+        def terms(p):
+            surr, kl = per_task_terms(post, adv, old, adapted(p, pre))
+            return jnp.mean(surr), jnp.mean(kl)
 
-        def kl(p):
-            mean, log_std = dists(p)
-            return jnp.mean(pol.kl(mean0, log_std0[:, None, None], mean, log_std))
-
+        surrogate, kl = (lambda p: terms(p)[0]), (lambda p: terms(p)[1])
         params, info = pg.trpo_step(surrogate, kl, state.params, pcfg)
         metrics = {"return": jnp.mean(jnp.sum(post.reward, -1)), "return_pre": jnp.mean(jnp.sum(pre.reward, -1)),
                    **info}
@@ -138,7 +132,7 @@ class PolicyTrainer:
 
     def _finish(self, state, params, obs, key, metrics):
         steps = state.env_steps + jnp.float32(self.cfg.steps_per_iteration)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        finite = all_finite(params)
         log_std = params["log_std"]
         metrics = {**metrics, "env_steps": steps, "policy_std_mean": jnp.mean(jnp.exp(log_std)),
                    "entropy": entropy(log_std), "params_finite": finite.astype(jnp.float32)}

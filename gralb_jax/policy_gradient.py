@@ -177,23 +177,28 @@ def trpo_step(surrogate_fn, kl_fn, params, cfg: PolicyConfig):
     return unravel(new), info
 
 
+def behaviour(policy: Policy, obs_norm, paths: Paths, params):
+    """The acting policy's (mean [..., A], log_std [A], log pi(a|s) [...]) on paths, held fixed (no gradient)."""
+    mean0, log_std0 = jax.lax.stop_gradient(policy.dist(params, obs_norm, paths.obs))
+    return mean0, log_std0, pol.log_prob(mean0, log_std0, paths.act)
+
+
+def surrogate_terms(policy: Policy, obs_norm, paths: Paths, adv, old, params):
+    """(mean(pi_p(a|s) / pi_old(a|s) * A), mean KL(pi_old || pi_p)) over paths, with old = behaviour(...)."""
+    mean0, log_std0, logp0 = old
+    mean, log_std = policy.dist(params, obs_norm, paths.obs)
+    surrogate = jnp.mean(jnp.exp(pol.log_prob(mean, log_std, paths.act) - logp0) * adv)
+    return surrogate, jnp.mean(pol.kl(mean0, log_std0, mean, log_std))
+
+
 def surrogate_and_kl(policy: Policy, obs_norm, paths: Paths, adv, old_params, adapt=None):
-    """TRPO's surrogate(p) = mean(pi_p(a|s) / pi_old(a|s) * A) and kl(p) = mean KL(pi_old || pi_p) over paths,
-    with pi_old the policy of old_params (held fixed). adapt(p) maps the optimised parameters to the policy
-    that acted (MAML-RL: the inner step), identity by default."""
+    """TRPO's surrogate(p) and kl(p) (`surrogate_terms`) against the policy of old_params, held fixed.
+    adapt(p) maps the optimised parameters to the policy that acted (MAML-RL: the inner step), identity by
+    default."""
     adapt = adapt or (lambda p: p)
-    mean0, log_std0 = jax.lax.stop_gradient(policy.dist(adapt(old_params), obs_norm, paths.obs))
-    logp0 = pol.log_prob(mean0, log_std0, paths.act)
-
-    def surrogate(p):
-        mean, log_std = policy.dist(adapt(p), obs_norm, paths.obs)
-        return jnp.mean(jnp.exp(pol.log_prob(mean, log_std, paths.act) - logp0) * adv)
-
-    def kl(p):
-        mean, log_std = policy.dist(adapt(p), obs_norm, paths.obs)
-        return jnp.mean(pol.kl(mean0, log_std0, mean, log_std))
-
-    return surrogate, kl
+    old = behaviour(policy, obs_norm, paths, adapt(old_params))
+    terms = lambda p: surrogate_terms(policy, obs_norm, paths, adv, old, adapt(p))  # noqa: E731
+    return (lambda p: terms(p)[0]), (lambda p: terms(p)[1])
 
 
 # ---- MAML-RL's inner step ----------------------------------------------------------------------
@@ -216,6 +221,6 @@ def adapt_on_paths(policy: Policy, params, obs_norm, paths: Paths, cfg: PolicyCo
     return inner_step(policy, params, obs_norm, paths, adv, cfg.inner_lr)
 
 
-__all__ = ["Paths", "Policy", "PolicyConfig", "adapt_on_paths", "centred", "conjugate_gradient", "discounted_returns",
+__all__ = ["Paths", "Policy", "PolicyConfig", "adapt_on_paths", "behaviour", "centred", "conjugate_gradient", "discounted_returns",
            "gae", "inner_step", "linear_baseline_advantages", "make_policy_rollout", "pg_objective",
-           "surrogate_and_kl", "trpo_step"]
+           "surrogate_and_kl", "surrogate_terms", "trpo_step"]

@@ -15,10 +15,11 @@ import pytest
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import dataset as ds_lib
-from gralb_jax import experiment
-from gralb_jax.configs import get_config
+from gralb_jax import experiment, meta_train
+from gralb_jax.configs import Config, get_config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
+from gralb_jax.numerics import all_finite
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "num_iterations=3"]
@@ -96,6 +97,34 @@ def test_a_non_finite_checkpoint_is_refused(straight, tmp_path):
     ckpt.save(mngr, 4, poisoned, meta["config"], {"metrics": meta["metrics"]})  # valid checksums, NaN inside
     with pytest.raises(GralbError, match="checkpoints/4: .*params.* holds non-finite values"):
         experiment.load(wd)
+
+
+def test_all_finite_finds_a_non_finite_element_in_any_leaf():
+    tree = {"a": jnp.ones((2, 3)), "b": [jnp.zeros(4), jnp.arange(3)], "c": jnp.zeros((0,))}
+    assert bool(all_finite(tree)) and bool(all_finite({}))
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):
+        assert not bool(all_finite({**tree, "b": [jnp.zeros(4).at[3].set(bad), jnp.arange(3)]}))
+
+
+def test_non_finite_parameters_end_training_before_their_checkpoint(straight, tmp_path, monkeypatch):
+    """An iteration whose parameters come out non-finite is refused by the driver with a one-line error, and
+    the newest checkpoint stays the last finite one."""
+    wd = str(tmp_path / "diverge")
+    shutil.copytree(straight, wd)
+    _, meta = ckpt.read_meta(wd)
+    cfg = Config.from_dict(meta["config"]).replace(num_iterations=4)
+    iteration = meta_train.Trainer.iteration
+
+    def diverging(self, state):
+        state, metrics = iteration(self, state)
+        state = state.replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
+        return state, {**metrics, "params_finite": all_finite(state.params).astype(jnp.float32)}
+
+    monkeypatch.setattr(meta_train.Trainer, "iteration", diverging)
+    with pytest.raises(GralbError, match="iteration 3 produced non-finite parameters: not checkpointed"):
+        train(cfg, wd, resume=True, progress=False)
+    assert ckpt.all_steps(wd)[-1] == 3
+    assert len(_rows(wd)) == 3
 
 
 def test_a_diverged_path_stays_out_of_the_dataset():

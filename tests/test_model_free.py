@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gralb_jax import envs
+from gralb_jax import envs, experiment, render
 from gralb_jax import policy_gradient as pg
 from gralb_jax.brax_ppo import PPOConfig, PPOTrainer
 from gralb_jax.configs import get_config
@@ -342,6 +342,16 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     assert [r["iteration"] for r in rows] == [0, 1] and rows[1]["env_steps"] == 2 * 4 * 24
     res = json.load(open(wd / "eval.json"))["results"]
     assert set(res) >= {"a", "b", "c"} and all(np.isfinite(res[k]["return_mean"]) for k in "abc")
+    # The picture of a trained policy: its mean actions, replayed here one step at a time.
+    env = envs.make("hc_disabled")
+    task = envs.test_task(env, "c", 6)
+    qpos = render.rollout_qpos(env, task, 6, jax.random.PRNGKey(4), str(wd))
+    exp, state = experiment.load(str(wd))
+    step, dist = jax.jit(env.step), jax.jit(exp.learner.dist)
+    s = env.reset(jax.random.split(jax.random.PRNGKey(4))[0], task)
+    for t in range(6):
+        s = step(s, jnp.clip(dist(state.params, state.obs_norm, s.obs)[0], -1.0, 1.0))
+        np.testing.assert_allclose(qpos[t + 1], np.asarray(s.data.qpos), rtol=1e-4, atol=1e-5)
     wm = tmp_path / "maml"
     out = run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir",
               str(wm), "--no-progress", "num_seeds=2")
