@@ -159,8 +159,8 @@ def fig3(results: dict, path: str) -> bool:
             if r is None:
                 continue
             per = np.mean([seed_values(r, letter) for letter in r["per_seed"][0]["tasks"]], axis=0)
-            steps = r["config"]["num_iterations"] * r["env_steps_per_iteration"]
-            ax.axhline(mean_ci(per)[0], color=COLORS[cell], ls=":", label=f"{LABELS[cell]}, {steps / 1e6:.2g}M steps")
+            ax.axhline(mean_ci(per)[0], color=COLORS[cell], ls=":",
+                       label=f"{LABELS[cell]}, {env_steps(r) / 1e6:.2g}M steps")
         dt = next(results[(env, a)]["dt"] for a in ALGOS if (env, a) in results)
         ax.set_title(f"{env}", fontsize=10)
         ax.set_xlabel(f"env steps (x {dt} s)")
@@ -316,6 +316,38 @@ def table(results: dict) -> list[str]:
     return lines
 
 
+FIG3_CELLS = ("grbal", "rebal", "mb") + CONVERGED
+
+
+def env_steps(result: dict) -> int:
+    """Env steps one seed of a cell trained on."""
+    return int(result["config"]["num_iterations"] * result["env_steps_per_iteration"])
+
+
+def fig3_table(results: dict) -> list[str]:
+    """Final test return of the model-based cells and of the converged model-free ones, per task, and the env
+    steps each took; MAML-RL's return before its inner step beside its adapted one."""
+    heads = [LABELS[c] for c in FIG3_CELLS[:4]] + ["MAML-RL before its step", LABELS["maml"], LABELS["ppo"]]
+    lines = ["| task | " + " | ".join(heads) + " |", "| --- " * (len(heads) + 1) + "|"]
+    cols = [(c, "return_mean") for c in FIG3_CELLS[:4]] + [("maml", "return_pre_mean"), ("maml", "return_mean"),
+                                                          ("ppo", "return_mean")]
+    for env in ENV_ORDER:
+        for letter in tasks_of(results, env):
+            row = [f"({letter}) {env}"]
+            for cell, key in cols:
+                r = results.get((env, cell))
+                v = seed_values(r, letter, key) if r is not None and letter in r["per_seed"][0]["tasks"] else []
+                row.append(_fmt(*mean_ci(v)) if len(v) else "-")
+            lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Env steps per seed:", "", "| env | " + " | ".join(LABELS[c] for c in FIG3_CELLS) + " |",
+              "| --- " * (len(FIG3_CELLS) + 1) + "|"]
+    for env in ENV_ORDER:
+        if any((env, c) in results for c in FIG3_CELLS):
+            lines.append(f"| {env} | " + " | ".join(f"{env_steps(results[(env, c)]):,}" if (env, c) in results else "-"
+                                                     for c in FIG3_CELLS) + " |")
+    return lines
+
+
 def _compare(a, b, letter: str) -> tuple[str, str]:
     """(verdict, measured text) of "cell a's return above cell b's" on `letter`, by a Welch interval."""
     if a is None or b is None:
@@ -430,6 +462,10 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
     lines += ["## Fig. 4 numbers: return per test task", "",
               "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1), and the "
               "differences GrBAL - MB and GrBAL - MB+DE with their 95% Welch intervals.", ""] + table(results) + [""]
+    lines += ["## Fig. 3 numbers: the model-free baselines at their converged budget", "",
+              "Final return per test task (mean ± 95% t half-width over seeds) of the model-based cells and of the "
+              "model-free ones trained on their converged budget, and the env steps each took.", ""] + \
+        fig3_table(results) + [""]
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     lines += ["## Wall time per cell", "", "Seconds on the card named; compile apart from the rest.", ""] + \
         wall_table(results, _remarks(folder)) + [""]

@@ -45,6 +45,8 @@ def test_grid_cells_results_and_figures(tmp_path):
     assert os.path.exists(os.path.join(out, "fig4.png")) and os.path.exists(os.path.join(out, "fig3.png"))
     assert "| GrBAL above MB on every task | (a) hc_disabled | - | not yet measured |" in readme
     assert "`hc_disabled__grbal`" in readme  # listed among the missing cells
+    # Fig. 3's table: the data each cell took (tiny MB: 2 iterations of its rollouts); no converged cells yet
+    assert f"| hc_disabled | - | - | {2 * mb['env_steps_per_iteration']:,} | - | - | - |" in readme
     # Fig. 4's normalisation by hand: random 0, oracle 1 on task a.
     rnd, orc = (np.mean([s["tasks"]["a"]["return_mean"] for s in r["per_seed"]])
                 for r in (json.load(open(os.path.join(out, "hc_disabled__random.json"))), oracle))
