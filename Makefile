@@ -47,7 +47,7 @@ eval:
 
 # One worker per core; a test file stays on one worker so its module fixtures are built once.
 test:
-	$(PY) -m pytest -n auto --dist loadfile tests
+	$(PY) -m pytest -n auto --dist loadfile --no-loadscope-reorder tests
 
 bench:
 	$(PY) -m benchmarks.run $(ARGS)

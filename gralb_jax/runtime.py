@@ -30,6 +30,12 @@ def configure_xla() -> None:
       kinematics of deep chains exponentially slow (the 7-DoF arm: 4 vs 8.5k vmapped steps/s on a
       2-core CPU; benchmarks/README.md). XLA aborts on flags it does not know, and its CPU backend is
       retiring the legacy emitters, so the flag is only set on the jaxlib line it was measured on.
+    - PJRT_NPROC=1 (one XLA CPU intra-op thread) unless set: jaxlib's batched LAPACK kernels (MJX's
+      Cholesky of the mass matrix, LU) split a large batch into tasks on that pool and block their pool
+      thread until the tasks finish, so when every pool thread is so blocked the process hangs with all
+      threads idle (hc_pier PPO at `small` hung in its first iteration, every time, with 2 threads on a
+      2-core CPU). One thread runs the batch inline and cannot hang; on the 2-core CPU it cost nothing
+      measurable (benchmarks/README.md). With GRALB_JAX_CPU_DEVICES the XLA default stays.
     - GRALB_JAX_CPU_DEVICES=N (or auto: one per core) splits the CPU into N host devices, so the
       data-parallel mesh (gralb_jax.sharding) spreads collection over the cores.
     """
@@ -49,6 +55,8 @@ def configure_xla() -> None:
         else:
             raise GralbError(f"GRALB_JAX_CPU_DEVICES={cpu_devices!r}: give a device count >= 1 or 'auto'")
         _add_xla_flag(f"--xla_force_host_platform_device_count={n}")
+    elif not cpu_devices:
+        os.environ.setdefault("PJRT_NPROC", "1")
 
 
 def setup(matmul_precision: str = "default") -> None:

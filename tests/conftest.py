@@ -36,3 +36,15 @@ def ant():
     from gralb_jax import envs
 
     return envs.make("ant_crippled")
+
+
+# The files with the most work first (seconds of worker time in a full run on the 2-core CPU: model_free
+# 620, train 460, envs 430, seeds 330, faults 310, bench 300, grid 210), so the last file to start is a
+# short one and the workers finish together (`make test` keeps this order: --no-loadscope-reorder).
+HEAVY_FIRST = ("test_model_free.py", "test_train.py", "test_envs.py", "test_seeds.py", "test_faults.py",
+               "test_bench.py", "test_grid.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items[:] = sorted(items, key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))
