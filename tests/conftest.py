@@ -9,6 +9,12 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # One compilation cache for this process and the CLI processes the tests start.
 os.environ.setdefault("GRALB_JAX_CACHE", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".jax_cache"))
 
+# XLA's own thread count (one per core) rather than gralb_jax's one: with one thread the suite took 1178 s
+# instead of about 900 here. The hang `runtime.configure_xla` avoids needs every pool thread inside a
+# LAPACK kernel split over a large batch at once; the suite's tiny programs have run this way for many
+# sessions without one.
+os.environ.setdefault("PJRT_NPROC", str(os.cpu_count() or 1))
+
 from gralb_jax import runtime  # noqa: E402
 
 runtime.configure_xla()  # the XLA CPU flags, before jax starts a backend; inherited by the CLI processes
