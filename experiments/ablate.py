@@ -1,6 +1,7 @@
 """Ablations of GrBAL's adaptation on the validation tasks (the half-cheetah diagnosis), seeds batched.
 
-    python -m experiments.ablate --env hc_disabled --preset small --seeds 3 [--only a,b] [--out DIR] [field=value ...]
+    python -m experiments.ablate --env hc_disabled --preset small --seeds 3 [--only a,b] [--out DIR] [--jobs N]
+        [field=value ...]
 
 Each ablation is a set of config overrides on the base (env, preset, overrides): `train` ablations train
 their own run (resumable, `DIR/runs/<name>`), `eval` ablations evaluate another ablation's checkpoint with
@@ -8,7 +9,12 @@ test-time changes. Every one is evaluated on `--validation` tasks drawn from the
 (never the test tasks) with `--episodes` episodes each per seed, and writes `DIR/<name>.json` with the
 validation return and K-step errors per seed and the last iteration's instruments (psi, the per-window
 post/pre ratio, gradient norms and clipping). `DIR/README.md` tabulates them with 95% t intervals over
-seeds; a choice is made on these numbers, never on the test tasks.
+seeds; a choice is made on these numbers, never on the test tasks. `--jobs N` trains N ablations at once in
+N processes (one core each), then evaluates the `eval` ablations the same way.
+
+The `reference` ablation is GrBAL's meta-model as the reference code has it (every observation entry an input,
+2 windows of M + K per step at `small`, an epoch counted in whole windows); `ref_*` each add one of the
+current defaults' changes to it, `ref_all` all of them: the measurements behind those defaults.
 """
 
 from __future__ import annotations
@@ -21,12 +27,16 @@ import time
 import jax
 import numpy as np
 
+from experiments import workers
 from experiments.figures import mean_ci, welch_ci
 from gralb_jax import evaluation, experiment, runtime
 from gralb_jax.configs import apply_overrides, get_config, parse_overrides
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
+# The reference code's meta-model: every observation entry an input, an epoch counted in windows of M + K,
+# and the meta-batch holding about MB's batch in transitions ("reference_windows", filled in per preset).
+REFERENCE = {"model_inputs": "all", "epoch_unit": "window", "batch_size": "reference_windows"}
 # name -> (kind, algorithm, overrides, the run an eval ablation loads, what it tests). M-relative values
 # are filled in from the base config.
 ABLATIONS = {
@@ -49,14 +59,39 @@ ABLATIONS = {
     "mbde_1e-2": ("eval", "mbde", {"inner_lr": 1e-2}, "mb", "MB+DE, test-time step 1e-2"),
     "mbde_1e-3": ("eval", "mbde", {"inner_lr": 1e-3}, "mb", "MB+DE, test-time step 1e-3"),
     "mbde_1e-4": ("eval", "mbde", {"inner_lr": 1e-4}, "mb", "MB+DE, test-time step 1e-4"),
+    # GrBAL's meta-model, from the reference code's to the defaults, one change at a time.
+    "reference": ("train", "grbal", REFERENCE, None, "the reference code's meta-model: all inputs, the per-window "
+                  "epoch and meta-batch"),
+    "ref_batch": ("train", "grbal", {"model_inputs": "all"}, None, "reference + MB's targets per step (windows "
+                  "per K), at the reference's gradient steps"),
+    "ref_inputs": ("train", "grbal", {**REFERENCE, "model_inputs": "bounded"}, None,
+                   "reference + no absolute position input"),
+    "ref_sigmoid": ("train", "grbal", {**REFERENCE, "psi_param": "sigmoid", "psi_max": 1.0}, None,
+                    "reference + psi in (0, 1) by a sigmoid"),
+    "ref_partial": ("train", "grbal", {**REFERENCE, "partial_windows": True}, None,
+                    "reference + meta-training on partial past windows"),
+    "ref_all": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0, "partial_windows": True}, None,
+                "reference + all four changes"),
+    "mb_all_inputs": ("train", "mb", {"model_inputs": "all"}, None, "MB with the absolute position input"),
 }
 INSTRUMENTS = ("psi_min", "psi_median", "psi_max", "window_ratio_median", "window_ratio_p99", "window_worse_share",
                "clipped_share", "grad_norm_psi_max", "inner_grad_norm_max", "train_loss_pre", "train_loss_post")
 
 
+def reference_windows(cfg) -> int:
+    """The meta-batch before the per-target reading: windows of M + K holding about MB's batch of transitions."""
+    w = max(1, round(get_config(cfg.env, "mb", cfg.preset).batch_size / (cfg.M + cfg.K)))
+    return w + (w % 2) if w > 1 else w
+
+
 def _resolve(overrides: dict, cfg) -> dict:
     """Overrides with field names as values (e.g. "M") replaced by the base config's value."""
-    return {k: getattr(cfg, v) if isinstance(v, str) and hasattr(cfg, v) else v for k, v in overrides.items()}
+    def value(v):
+        if v == "reference_windows":
+            return reference_windows(cfg)
+        return getattr(cfg, v) if isinstance(v, str) and hasattr(cfg, v) else v
+
+    return {k: value(v) for k, v in overrides.items()}
 
 
 def _train_config(env: str, preset: str, seeds: int, base: dict, name: str):
@@ -132,6 +167,9 @@ def readme(out: str) -> str:
              "| ablation | what | validation return | err pre | err post | err post, partial windows | plan gap | "
              "failed episodes | psi min / median / max | window post/pre median, p99, worse share | clipped share | s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    notes_path = os.path.join(out, "notes.md")  # what holds for the whole folder (e.g. the defaults it ran under)
+    if os.path.exists(notes_path):
+        lines[2:2] = [open(notes_path).read().strip(), ""]
     # {"name": text}: runs whose clock was disturbed (a process paused, a machine shared)
     remarks_path = os.path.join(out, "remarks.json")
     remarks = json.load(open(remarks_path)) if os.path.exists(remarks_path) else {}
@@ -178,10 +216,15 @@ def findings(results: list[dict]) -> list[str]:
                 differ.append(f"{n} ({d:+.1f} [{lo:+.1f}, {hi:+.1f}])")
         out.append(f"- Validation return against `{base}` (Welch 95%): " +
                    (", ".join(differ) if differ else f"no ablation of {len(names)} differs beyond its interval") + ".")
-    out.append("- A default changes only on a difference shown here and at paper size; "
-               + ("this size shows the symptoms, so its differences can decide." if shown else
-                  "this size does not show the paper-size symptoms, so the decision waits for the paper-size "
-                  "ablations on a GPU (the same command with `--preset paper`)."))
+    if "reference" in by:
+        out.append("- The `ref_*` rows decide the meta-model's defaults by the rules of "
+                   "`results/study_small/PREREGISTRATION.md`, on the paired model check of these runs "
+                   "(`python -m experiments.model_check --split validation`), not on these returns alone.")
+    else:
+        out.append("- A default changes only on a difference shown here and at paper size; "
+                   + ("this size shows the symptoms, so its differences can decide." if shown else
+                      "this size does not show the paper-size symptoms, so the decision waits for the paper-size "
+                      "ablations on a GPU (the same command with `--preset paper`)."))
     return out
 
 
@@ -196,6 +239,8 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=2, help="episodes per validation task and seed")
     p.add_argument("--force", action="store_true", help="rerun ablations whose results file exists")
     p.add_argument("--readme", action="store_true", help="only rewrite DIR/README.md from the results files there")
+    p.add_argument("--jobs", type=int, default=workers.default_jobs(), help="ablations run at once, one process each "
+                   "(default: one per core)")
     p.add_argument("overrides", nargs="*", help="base config overrides, field=value")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(ABLATIONS)
@@ -214,14 +259,20 @@ def main(argv=None):
             f.write(readme(out))
         print(readme(out))
         return
-    for name in names:
-        if not args.force and os.path.exists(os.path.join(out, f"{name}.json")):
-            continue
-        run_ablation(name, args.env, args.preset, args.seeds, base, out, args.validation, args.episodes,
-                     progress=False)
+    todo = [n for n in names if args.force or not os.path.exists(os.path.join(out, f"{n}.json"))]
+    # An eval ablation needs its source's checkpoint: a source not trained yet trains first.
+    sources = {ABLATIONS[n][3] for n in todo if ABLATIONS[n][0] == "eval"}
+    todo = [s for s in ABLATIONS if s in sources and s not in todo
+            and not os.path.isdir(os.path.join(out, "runs", s, "checkpoints"))] + todo
+    t0 = time.perf_counter()
+    for kind in ("train", "eval"):
+        workers.run_jobs([(n, run_ablation, (n, args.env, args.preset, args.seeds, base, out, args.validation,
+                                             args.episodes), {"progress": False})
+                          for n in todo if ABLATIONS[n][0] == kind], args.jobs)
         with open(os.path.join(out, "README.md"), "w") as f:
             f.write(readme(out))
     print(readme(out))
+    print(f"ran {len(todo)} ablations in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s)")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The paper's experiments as one resumable grid of cells, each cell one (env, algorithm) with all its
 seeds trained in one compiled program.
 
-    python -m experiments.reproduce --preset small --seeds 3 [--envs a,b] [--algos grbal,mb] [--out DIR]
+    python -m experiments.reproduce --preset small --seeds 3 [--envs a,b] [--algos grbal,mb] [--out DIR] [--jobs N]
 
 Cells (one results file each, `DIR/<env>__<cell>.json`):
   random             uniform random actions on the test tasks: the 0 anchor of Fig. 4's normalisation
@@ -20,7 +20,8 @@ Cells (one results file each, `DIR/<env>__<cell>.json`):
 A cell whose results file exists is skipped; a cell whose training stopped resumes from its checkpoints
 (`DIR/runs/<env>__<cell>/`), so a grid fills piece by piece, on different machines and days. Per-iteration
 evaluations run from the driver's hook on the state just checkpointed, with `--iteration-episodes`
-episodes per task and seed; their time is counted apart from training.
+episodes per task and seed (0: none, no Fig. 3 curve); their time is counted apart from training. `--jobs N`
+runs N cells at once, each in its own process (XLA uses one CPU core per process here).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from importlib import metadata
 
 import jax
 
+from experiments import workers
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, experiment, runtime
 from gralb_jax.configs import MODEL_FREE, PRESETS, get_config, steps_per_iteration
@@ -189,12 +191,13 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
     variants = {"": base}
     if cfg.algo == "mb" and not cfg.train_task:
         variants["mbde"] = experiment.for_test_time(base, "mbde")
-    per_iter = {v: experiment.make_evaluator(e, letters, iteration_episodes, T) for v, e in variants.items()}
+    per_iter = {v: experiment.make_evaluator(e, letters, iteration_episodes, T) for v, e in variants.items()} \
+        if iteration_episodes else {}
     every = max(1, cfg.num_iterations // CURVE_POINTS) if cfg.algo in MODEL_FREE else 1
 
     def hook(it, state, exp):
         row = {}
-        if (it + 1) % every and it + 1 != cfg.num_iterations:
+        if not per_iter or ((it + 1) % every and it + 1 != cfg.num_iterations):
             return row
         for v, fn in per_iter.items():
             res = fn(experiment.init_keys(cfg, offset=10_000 + it), state)
@@ -231,22 +234,28 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
     return written
 
 
+def run_cell(env_name: str, cell: str, preset: str, seeds: int, seed: int, eval_episodes: int | None,
+             iteration_episodes: int, out: str, progress: bool, log=print) -> str:
+    """One cell of the grid (trained, resumed or the random anchor); returns its name."""
+    log(f"== {env_name}__{cell} ({seeds} seeds, {preset})")
+    if cell == "random":
+        run_random(env_name, preset, seeds, seed, eval_episodes, out, log)
+    else:
+        run_trained(env_name, cell, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress, log)
+    return f"{env_name}__{cell}"
+
+
 def run_grid(preset: str, seeds: int, env_names, algos, out: str, seed: int = 0, eval_episodes: int | None = None,
-             iteration_episodes: int = 1, progress: bool = True, log=print) -> list[str]:
-    """Every missing cell of the grid, in order; returns the cells run."""
+             iteration_episodes: int = 1, progress: bool = True, log=print, jobs: int = 1) -> list[str]:
+    """Every missing cell of the grid, in order (`jobs` at once, one process each); returns the cells run."""
     os.makedirs(out, exist_ok=True)
-    ran = []
-    for env_name in env_names:
-        for cell in cells_of(env_name, algos):
-            if all(os.path.exists(os.path.join(out, f"{env_name}__{f}.json")) for f in cell_files(cell)):
-                continue
-            log(f"== {env_name}__{cell} ({seeds} seeds, {preset})")
-            if cell == "random":
-                run_random(env_name, preset, seeds, seed, eval_episodes, out, log)
-            else:
-                run_trained(env_name, cell, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress, log)
-            ran.append(f"{env_name}__{cell}")
-    return ran
+    todo = [(env_name, cell) for env_name in env_names for cell in cells_of(env_name, algos)
+            if not all(os.path.exists(os.path.join(out, f"{env_name}__{f}.json")) for f in cell_files(cell))]
+    progress = progress and jobs == 1  # bars of several processes would interleave
+    results = workers.run_jobs([(f"{e}__{c}", run_cell, (e, c, preset, seeds, seed, eval_episodes, iteration_episodes,
+                                                         out, progress), {"log": log} if jobs == 1 else {})
+                               for e, c in todo], jobs, log)
+    return [name for name in (f"{e}__{c}" for e, c in todo) if name in results]
 
 
 def _names(spec: str, known, what: str) -> list[str]:
@@ -266,21 +275,26 @@ def main(argv=None):
     p.add_argument("--algos", default=",".join(ALGO_CELLS), help=f"cells to run, of {list(ALGO_CELLS)}")
     p.add_argument("--out", default=None, help="results folder (default: results/<preset>)")
     p.add_argument("--eval-episodes", type=int, default=None, help="final episodes per task and seed (default: preset's)")
-    p.add_argument("--iteration-episodes", type=int, default=1, help="episodes per task and seed after each iteration")
+    p.add_argument("--iteration-episodes", type=int, default=1, help="episodes per task and seed after each iteration "
+                   "(0: no per-iteration evaluation)")
+    p.add_argument("--jobs", type=int, default=workers.default_jobs(), help="cells run at once, one process each "
+                   "(default: one per core)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.preset not in PRESETS:
         raise GralbError(f"unknown preset {args.preset!r}; choose from {list(PRESETS)}")
-    if args.seeds < 1 or args.iteration_episodes < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
-        raise GralbError("--seeds, --eval-episodes and --iteration-episodes must be at least 1")
+    if args.seeds < 1 or args.iteration_episodes < 0 or (args.eval_episodes is not None and args.eval_episodes < 1):
+        raise GralbError("--seeds and --eval-episodes must be at least 1 and --iteration-episodes at least 0")
+    if args.jobs < 1:
+        raise GralbError(f"--jobs must be at least 1, got {args.jobs}")
     env_names = _names(args.envs, envs.SIMULATED_ENVS, "env")
     algos = _names(args.algos, ALGO_CELLS, "cell kind")
     runtime.setup()
     out = args.out or os.path.join("results", args.preset)
     t0 = time.perf_counter()
     ran = run_grid(args.preset, args.seeds, env_names, algos, out, args.seed, args.eval_episodes,
-                   args.iteration_episodes, not args.no_progress)
-    print(f"ran {len(ran)} cells in {time.perf_counter() - t0:.0f} s; results in {out}")
+                   args.iteration_episodes, not args.no_progress, jobs=args.jobs)
+    print(f"ran {len(ran)} cells in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s); results in {out}")
 
 
 if __name__ == "__main__":

@@ -73,6 +73,10 @@ class Config:
     psi_shape: str = _field("algorithm", "tensor", "a step size per weight 'tensor' or per 'parameter'")
     clip_apart: bool = _field("algorithm", False, "clip theta's and psi's meta-gradients apart, not jointly")
     partial_windows: bool = _field("algorithm", False, "meta-train on past windows with a random prefix masked")
+    epoch_unit: str = _field("algorithm", "target", "an epoch: each transition once as a K-step 'target' (windows "
+                             "counted per K) or once inside a 'window' (per M + K)")
+    model_inputs: str = _field("algorithm", "bounded", "the model's input: 'all' observation entries, or 'bounded' "
+                               "ones (without the env's absolute positions, kept for the reward)")
     hidden_sizes: tuple = _field("algorithm", (64, 64))
     rnn_hidden: int = _field("algorithm", 64)
     rnn_cell: str = _field("algorithm", "gru")
@@ -156,6 +160,9 @@ class Config:
                 d[name] = tuple(d[name])
         if "mppi_temperature" in d and "mppi_temperature_scale" not in d:
             d["mppi_temperature_scale"] = "absolute"  # saved before the scale existed: keep its meaning
+        # Saved before these existed: the model saw every input and an epoch counted whole windows.
+        d.setdefault("model_inputs", "all")
+        d.setdefault("epoch_unit", "window")
         return cls(**d)
 
 
@@ -285,7 +292,7 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         if env in OFFLINE_ENVS:
             fields.update(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs")
     if preset != "tiny" and algo in ("grbal", "rebal"):
-        fields["batch_size"] = windows_per_batch(fields["batch_size"], fields["M"], fields["K"])
+        fields["batch_size"] = windows_per_batch(fields["batch_size"], fields["K"])
     cfg = Config(**fields)
     return apply_overrides(cfg, overrides)
 
@@ -317,19 +324,19 @@ def _model_free_config(env: str, algo: str, preset: str, overrides: dict) -> Con
     return cfg
 
 
-def windows_per_batch(transitions: int, M: int, K: int) -> int:
-    """Windows of M + K transitions per meta-gradient step that hold about `transitions` transitions.
+def windows_per_batch(targets: int, K: int) -> int:
+    """Windows per meta-gradient step whose K targets each hold at least `targets` targets in all.
 
     The paper's tables give one "batch size" for every algorithm (500 for half-cheetah and ant); for MB
-    it counts transitions, so the presets read it as transitions per step for GrBAL and ReBAL too:
-    half-cheetah 500 / 64 -> 8 windows, ant 500 / 26 -> 19 (rounded to an even count, 20, so that two
-    devices can share it). The reference code's meta-batch default is 20 windows of 2 x 16 transitions,
-    but its run script passes 10 windows and it stops meta-training early on a validation loss, so it
-    settles neither reading. Read as 500 windows, an epoch over 64k transitions is 2 steps and the
-    meta-model stays far under-trained (a measured training loss 4x MB's at the same data).
-    A `batch_size=` override is taken as windows.
+    it counts transitions, each one a target. The presets read it as targets per step for GrBAL and
+    ReBAL too: half-cheetah 500 / 32 -> 16 windows, ant 500 / 10 -> 50, `small` 64 / 16 -> 4 (rounded up
+    to an even count, so that two devices can share it), and with `epoch_unit=target` an epoch counts
+    windows per K, so the meta-model takes MB's gradient steps on MB's targets per step. The reference
+    code's meta-batch default is 20 windows of 2 x 16 transitions, but its run script passes 10 windows
+    and it stops meta-training early on a validation loss, so it settles no reading. A `batch_size=`
+    override is taken as windows.
     """
-    w = max(1, round(transitions / (M + K)))
+    w = max(1, -(-targets // K))
     return w + (w % 2) if w > 1 else w
 
 
@@ -413,7 +420,8 @@ RULES: dict[str, tuple] = {
     "num_tasks": ("int", 1), "epochs": ("int", 1), "batch_size": ("int", 1), "lr": ("float>", 0.0),
     "psi_lr": ("float", 0.0), "max_grad_norm": ("float>", 0.0), "first_order": ("bool",), "learn_psi": ("bool",),
     "psi_param": ("choice", ("free", "sigmoid")), "psi_max": ("float>", 0.0), "psi_shape": ("choice", ("tensor", "parameter")),
-    "clip_apart": ("bool",), "partial_windows": ("bool",), "hidden_sizes": ("sizes",), "rnn_hidden": ("int", 1),
+    "clip_apart": ("bool",), "partial_windows": ("bool",), "epoch_unit": ("choice", ("target", "window")),
+    "model_inputs": ("choice", ("all", "bounded")), "hidden_sizes": ("sizes",), "rnn_hidden": ("int", 1),
     "rnn_cell": ("choice", ("gru", "lstm")), "train_task": ("letter",), "train_force_range": ("range",),
     "dataset": ("path",), "dataset_minutes": ("float", 0.0), "M": ("int", 1), "K": ("int", 1),
     "inner_lr": ("float>", 0.0), "adapt_min": ("int", 0), "adapt_guard": ("bool",), "planner": ("choice", ("mppi", "rs")),
@@ -434,7 +442,7 @@ RULES: dict[str, tuple] = {
 # Fields that only some algorithms use; a user override of one elsewhere gets a one-line warning.
 APPLIES_TO = {
     "psi_lr": ("grbal",), "learn_psi": ("grbal",), "first_order": ("grbal",), "psi_param": ("grbal",),
-    "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"),
+    "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"), "epoch_unit": ("grbal", "rebal"),
     "rnn_hidden": ("rebal",), "rnn_cell": ("rebal",), "hidden_sizes": ("grbal", "mb", "mbde"),
     "inner_lr": ("grbal", "mb", "mbde"), "adapt_min": ("grbal", "rebal", "mbde"), "adapt_guard": ("grbal", "rebal", "mbde"),
     **{k: MODEL_FREE for k in ("budget", "policy_hidden_sizes", "discount", "gae_lambda")},
@@ -443,7 +451,7 @@ APPLIES_TO = {
     **{k: ("ppo",) for k in ("value_hidden_sizes", "unroll_length", "num_minibatches", "updates_per_batch", "entropy_cost",
                              "reward_scaling")},
     **{k: (*MODEL_BASED, "ppo") for k in ("batch_size", "lr")},
-    **{k: MODEL_BASED for k in ("epochs", "M", "K", "planner", "train_num_samples", "train_horizon",
+    **{k: MODEL_BASED for k in ("epochs", "M", "K", "model_inputs", "planner", "train_num_samples", "train_horizon",
                                 "test_num_samples", "test_horizon", "split_timing")},
 }
 

@@ -103,6 +103,7 @@ def sample_windows(ds: Dataset, key, batch_size: int, length: int) -> Transition
 
 
 def steps_per_epoch(ds: Dataset, batch_size: int, length: int) -> jax.Array:
-    """Gradient steps in one pass over the data: ceil((transitions / window length) / batch)."""
+    """Gradient steps in one pass over the data: ceil((transitions / length) / batch), where `length` is
+    the transitions one window counts for (its M + K, or its K targets)."""
     windows = ds.num_transitions() // length
     return jnp.maximum(1, (windows + batch_size - 1) // batch_size)

@@ -56,17 +56,18 @@ class Experiment:
 
 # ---- Config -> the library's configs -------------------------------------------------------------
 
-def learner_config(cfg: Config) -> LearnerConfig:
+def learner_config(cfg: Config, env: envs.EnvSpec) -> LearnerConfig:
+    drop = tuple(env.unbounded_obs) if cfg.model_inputs == "bounded" else ()
     return LearnerConfig(algo=cfg.algo, hidden_sizes=tuple(cfg.hidden_sizes), M=cfg.M, K=cfg.K, inner_lr=cfg.inner_lr,
                          first_order=cfg.first_order, learn_psi=cfg.learn_psi, rnn_hidden=cfg.rnn_hidden,
                          rnn_cell=cfg.rnn_cell, model_dtype=cfg.model_dtype, psi_param=cfg.psi_param,
                          psi_max=cfg.psi_max, psi_shape=cfg.psi_shape, adapt_min=cfg.adapt_min,
-                         adapt_guard=cfg.adapt_guard)
+                         adapt_guard=cfg.adapt_guard, drop_inputs=drop)
 
 
-def make_learner(cfg: Config, obs_size: int, action_size: int) -> Learner:
-    """The update rule and model of cfg.algo for an env of these sizes."""
-    return _make_learner(learner_config(cfg), obs_size, action_size)
+def make_learner(cfg: Config, env: envs.EnvSpec) -> Learner:
+    """The update rule and model of cfg.algo for env (its sizes, and the inputs cfg.model_inputs keeps)."""
+    return _make_learner(learner_config(cfg, env), env.observation_size, env.action_size)
 
 
 def planner_config(cfg: Config, test: bool) -> planners.PlannerConfig:
@@ -89,7 +90,7 @@ def trainer_config(cfg: Config) -> TrainerConfig:
                          num_tasks=cfg.num_tasks, epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr,
                          psi_lr=cfg.psi_lr, max_grad_norm=cfg.max_grad_norm, M=cfg.M, K=cfg.K,
                          train_chunk=cfg.train_chunk, planner=planner_config(cfg, test=False),
-                         clip_apart=cfg.clip_apart, partial_windows=cfg.partial_windows)
+                         clip_apart=cfg.clip_apart, partial_windows=cfg.partial_windows, epoch_unit=cfg.epoch_unit)
 
 
 def policy_config(cfg: Config) -> PolicyConfig:
@@ -177,7 +178,7 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = Fa
     if cfg.algo in MODEL_FREE:
         trainer = PolicyTrainer(env, policy_trainer_config(cfg), mesh=mesh, sample_task=_sample_task(cfg, env))
         return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)
-    learner = make_learner(cfg, env.observation_size, env.action_size)
+    learner = make_learner(cfg, env)
     if not env.offline:
         return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh))
     if num_paths is not None:
@@ -236,8 +237,8 @@ def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | No
         cfg = cfg.replace(algo=algo)
     if exp.model_free:
         return dataclasses.replace(exp, cfg=cfg)
-    learner = exp.learner if learner_config(cfg) == learner_config(exp.cfg) else \
-        make_learner(cfg, exp.env.observation_size, exp.env.action_size)
+    learner = exp.learner if learner_config(cfg, exp.env) == learner_config(exp.cfg, exp.env) else \
+        make_learner(cfg, exp.env)
     return dataclasses.replace(exp, cfg=cfg, learner=learner)
 
 

@@ -61,6 +61,9 @@ class TrainerConfig:
     planner: planners.PlannerConfig = planners.PlannerConfig()
     clip_apart: bool = False  # clip theta's and psi's meta-gradients each to max_grad_norm, not jointly
     partial_windows: bool = False  # mask a random prefix (0 to M - 1) of each window's past M: train short windows
+    # One epoch: every stored transition once as one of a window's K targets ('target': windows counted
+    # per K, so GrBAL takes MB's steps at MB's targets per step) or once inside a window ('window': per M + K).
+    epoch_unit: str = "target"
 
     @property
     def capacity(self) -> int:
@@ -151,7 +154,8 @@ class Trainer:
         cfg, learner = self.cfg, self.learner
         opt = self._optimizer(state.params)
         L = learner.train_window
-        num_steps = cfg.epochs * ds_lib.steps_per_epoch(state.data, cfg.batch_size, L)
+        counted = cfg.K if cfg.epoch_unit == "target" and L > 1 else L
+        num_steps = cfg.epochs * ds_lib.steps_per_epoch(state.data, cfg.batch_size, counted)
         key, key_train = jax.random.split(state.key)
 
         def batch_loss(params, norm, windows):

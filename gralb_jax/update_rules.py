@@ -63,8 +63,23 @@ class Learner(NamedTuple):
     adapt_guard: bool = False
 
 
-def _fused_rollout(dtype):
+def input_keep(obs_size: int, action_size: int, drop_inputs) -> jax.Array | None:
+    """[obs_size + action_size] 1.0 where an input enters the model, 0.0 at the observation entries
+    `drop_inputs`; None when every input enters."""
+    if not drop_inputs:
+        return None
+    bad = [i for i in drop_inputs if not 0 <= i < obs_size]
+    if bad:
+        raise GralbError(f"drop_inputs {bad} are not observation entries (0..{obs_size - 1})")
+    return jnp.ones((obs_size + action_size,), jnp.float32).at[jnp.asarray(drop_inputs)].set(0.0)
+
+
+def _fused_rollout(dtype, keep=None):
     def make(theta, norm, reward_fn, **kernel_options):
+        if keep is not None:
+            # A dropped input's first-layer weights multiply it by zero: the same model as the masked input.
+            first = theta["Dense_0"]
+            theta = {**theta, "Dense_0": {**first, "kernel": first["kernel"] * keep[:, None]}}
         return make_mlp_rollout(theta, norm, reward_fn, dtype, **kernel_options)
 
     return make
@@ -91,9 +106,14 @@ def masked_mean(err, mask):
     return jnp.sum(err * mask, axis=-1) / jnp.maximum(jnp.sum(mask, axis=-1), 1.0)
 
 
-def _mlp_fns(model):
+def _model_input(norm: Normalizer, obs, act, keep):
+    x = norm.inputs(obs, act)
+    return x if keep is None else x * keep
+
+
+def _mlp_fns(model, keep=None):
     def predict_delta(theta, norm: Normalizer, obs, act):
-        return model.apply({"params": theta}, norm.inputs(obs, act))
+        return model.apply({"params": theta}, _model_input(norm, obs, act, keep))
 
     def loss(adapted: Adapted, norm: Normalizer, tr: Transitions):
         pred = predict_delta(adapted.theta, norm, tr.obs, tr.act)
@@ -119,19 +139,22 @@ PSI_SHAPES = ("tensor", "parameter")
 
 
 def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=False, learn_psi=True,
-               dtype=None, psi_param: str = "free", psi_max: float = 1.0, psi_shape: str = "tensor") -> Learner:
+               dtype=None, psi_param: str = "free", psi_max: float = 1.0, psi_shape: str = "tensor",
+               drop_inputs=()) -> Learner:
     """GrBAL: MAML-style one-step adaptation with learned step sizes psi (dtype: the model's compute dtype).
 
     psi_param: 'free' (psi is the step size, any sign, unbounded) or 'sigmoid' (the step size is
     psi_max * sigmoid(psi): positive and below psi_max). psi_shape: one step size per weight 'tensor'
-    (Algorithm 1's default here) or per 'parameter' (Li et al.'s Meta-SGD).
+    (Algorithm 1's default here) or per 'parameter' (Li et al.'s Meta-SGD). drop_inputs: observation
+    entries the model does not see (their normalised input is zero).
     """
     if psi_param not in PSI_PARAMS or psi_shape not in PSI_SHAPES:
         raise GralbError(f"psi_param must be one of {list(PSI_PARAMS)} and psi_shape one of {list(PSI_SHAPES)}")
     if psi_param == "sigmoid" and not 0 < inner_lr < psi_max:
         raise GralbError(f"psi_param=sigmoid needs 0 < inner_lr ({inner_lr}) < psi_max ({psi_max})")
     model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
-    loss, predict = _mlp_fns(model)
+    keep = input_keep(obs_size, action_size, drop_inputs)
+    loss, predict = _mlp_fns(model, keep)
     raw0 = inner_lr if psi_param == "free" else float(jnp.log(inner_lr / (psi_max - inner_lr)))
 
     def init(key):
@@ -161,17 +184,19 @@ def make_grbal(obs_size, action_size, hidden_sizes, M, K, inner_lr, first_order=
         grads = jax.grad(lambda th: loss(Adapted(th, ()), norm, window[:M]))(params["theta"])
         return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
 
-    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype),
+    return Learner("grbal", init, adapt, loss, train_loss, predict, unadapted, M + K, _fused_rollout(dtype, keep),
                    inner_grad_norm, step_sizes)
 
 
-def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None) -> Learner:
+def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_lr=0.0, dtype=None,
+            drop_inputs=()) -> Learner:
     """MB (no adaptation) or, with dynamic_eval, MB+DE: same training, a fixed-size test-time step.
 
     Training samples single transitions (a window of 1), so `batch_size` counts transitions.
     """
     model, _ = init_mlp(jax.random.PRNGKey(0), obs_size, action_size, hidden_sizes, dtype)
-    loss, predict = _mlp_fns(model)
+    keep = input_keep(obs_size, action_size, drop_inputs)
+    loss, predict = _mlp_fns(model, keep)
 
     def init(key):
         _, theta = init_mlp(key, obs_size, action_size, hidden_sizes)
@@ -191,12 +216,13 @@ def make_mb(obs_size, action_size, hidden_sizes, dynamic_eval=False, M=0, inner_
         return value, {"loss_pre": value, "loss_post": value}
 
     name = "mbde" if dynamic_eval else "mb"
-    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 1, _fused_rollout(dtype))
+    return Learner(name, init, adapt, loss, train_loss, predict, unadapted, 1, _fused_rollout(dtype, keep))
 
 
-def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
+def make_rebal(obs_size, action_size, hidden_size, cell, M, K, drop_inputs=()) -> Learner:
     """ReBAL: the recurrent hidden state after the last M transitions is the adapted model."""
     model, _ = init_recurrent(jax.random.PRNGKey(0), obs_size, action_size, hidden_size, cell)
+    keep = input_keep(obs_size, action_size, drop_inputs)
     carry0 = model.initial_carry()
 
     def init(key):
@@ -208,7 +234,7 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
 
         def body(c, x):
             obs, act, nxt, m = x
-            c_new, pred = model.apply({"params": theta}, c, norm.inputs(obs, act))
+            c_new, pred = model.apply({"params": theta}, c, _model_input(norm, obs, act, keep))
             c = jax.tree.map(lambda a, b: jnp.where(m > 0, a, b), c_new, c)
             err = jnp.mean(jnp.square(pred - norm.delta(obs, nxt)))
             return c, err
@@ -233,7 +259,7 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K) -> Learner:
         return post, {"loss_pre": pre, "loss_post": post}
 
     def predict(theta, norm, carry, obs, act):
-        carry, delta = model.apply({"params": theta}, carry, norm.inputs(obs, act))
+        carry, delta = model.apply({"params": theta}, carry, _model_input(norm, obs, act, keep))
         return norm.next_obs(obs, delta), carry
 
     return Learner("rebal", init, adapt, loss, train_loss, predict, unadapted, M + K)
@@ -262,20 +288,22 @@ class LearnerConfig:
     psi_shape: str = "tensor"
     adapt_min: int = 0
     adapt_guard: bool = False
+    drop_inputs: tuple = ()  # observation entries left out of the model's input (absolute positions)
 
 
 def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int) -> Learner:
     """The learner of cfg.algo (grbal, rebal, mb, mbde) for observations [obs_size], actions [action_size]."""
     dtype = None if cfg.model_dtype == "float32" else jnp.dtype(cfg.model_dtype)  # None: the inputs' dtype
     online = dict(adapt_min=cfg.adapt_min, adapt_guard=cfg.adapt_guard)
+    drop = tuple(cfg.drop_inputs)
     if cfg.algo == "grbal":
         return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
-                          cfg.learn_psi, dtype, cfg.psi_param, cfg.psi_max, cfg.psi_shape)._replace(**online)
+                          cfg.learn_psi, dtype, cfg.psi_param, cfg.psi_max, cfg.psi_shape, drop)._replace(**online)
     if cfg.algo == "rebal":
-        return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K)._replace(**online)
+        return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K, drop)._replace(**online)
     if cfg.algo == "mb":
-        return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype)
+        return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype, drop_inputs=drop)
     if cfg.algo == "mbde":
         return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
-                       dtype=dtype)._replace(**online)
+                       dtype=dtype, drop_inputs=drop)._replace(**online)
     raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")

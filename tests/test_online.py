@@ -16,7 +16,7 @@ T = 12
 
 def _setup(hc, algo="grbal"):
     cfg = get_config("hc_disabled", algo, "tiny")
-    learner = make_learner(cfg, hc.observation_size, hc.action_size)
+    learner = make_learner(cfg, hc)
     params = learner.init(jax.random.PRNGKey(0))
     norm = Normalizer.identity(hc.observation_size, hc.action_size)
     return cfg, learner, params, norm

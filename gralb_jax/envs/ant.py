@@ -45,6 +45,7 @@ class CrippledLegParams:
 
 class AntEnv(base.MJXEnv):
     name = "ant"
+    unbounded_obs = (0, 1, 38, 39)  # the root's x, y and the torso subtree's com x, y
     task_model_fields = ("geom_size", "geom_pos")
 
     def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):

@@ -104,6 +104,9 @@ class EnvSpec(abc.ABC):
 
     name: str = "base"
     offline: bool = False
+    # Observation entries that grow without bound over an episode (absolute positions in the world):
+    # kept in the observation for the reward, left out of the model's input under model_inputs=bounded.
+    unbounded_obs: tuple[int, ...] = ()
 
     @property
     @abc.abstractmethod

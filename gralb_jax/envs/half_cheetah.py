@@ -32,6 +32,7 @@ def _reward(obs, action, next_obs, dt, ctrl_cost):
 
 class HalfCheetahEnv(base.MJXEnv):
     name = "half_cheetah"
+    unbounded_obs = (17,)  # the torso subtree's com x
 
     def __init__(self, iterations: int = 4, ls_iterations: int = 10, frame_skip: int = 1):
         self._solver = (iterations, ls_iterations)

@@ -37,6 +37,8 @@ class PierParams:
 
 class HalfCheetahPierEnv(HalfCheetahEnv):
     name = "half_cheetah_pier"
+    # x says which block (each with its own damping and friction) the cheetah stands on.
+    unbounded_obs = ()
     task_model_fields = ("dof_damping", "geom_friction")
 
     def _build_mj_model(self):

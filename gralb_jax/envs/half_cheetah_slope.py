@@ -50,6 +50,8 @@ def ramp_profile(knots_x, knots_h) -> jax.Array:
 
 class HalfCheetahSlopeEnv(HalfCheetahEnv):
     name = "half_cheetah_slope"
+    # x says where on the task's terrain profile the cheetah stands: information, not only growth.
+    unbounded_obs = ()
     task_model_fields = ("hfield_data",)
 
     def _build_mj_model(self):
