@@ -62,3 +62,63 @@ def test_statistics_against_closed_forms():
     assert d == 0.0 and lo < 0 < hi and abs(hi + lo) < 1e-12
     assert figures.verdict(0.1, 0.5) == "holds" and figures.verdict(-0.5, -0.1) == "does not hold"
     assert figures.verdict(-0.1, 0.5).startswith("not shown")
+
+
+def test_model_check_scores_the_grids_models_on_one_recorded_set(tmp_path):
+    """The model check on a tiny grid's MB cell: MB and MB+DE scored on the same recorded transitions, the set
+    regenerated bit-identically from its seed, a damaged set refused, and the scores equal to a loop over
+    windows by hand."""
+    import jax
+    import jax.numpy as jnp
+    import pytest
+
+    from experiments import model_check as mc
+    from gralb_jax import experiment
+    from gralb_jax.errors import GralbError
+    from gralb_jax.update_rules import adapt_or_keep
+
+    out = str(tmp_path / "grid")
+    reproduce.run_grid("tiny", 2, ["hc_disabled"], ["mb"], out, progress=False, log=lambda *_: None,
+                       iteration_episodes=0)
+    assert json.load(open(os.path.join(out, "hc_disabled__mb.json")))["curve"] == []  # no per-iteration evaluation
+    small = dict(num_samples=8, horizon=3, noise_std=0.5, temperature=0.1, action_noise=0.3)
+    path = str(tmp_path / "set.npz")
+    res = mc.check("hc_disabled", os.path.join(out, "runs"), {"mb"}, ["test", "validation"], 1, 2, 0, path,
+                   log=lambda *_: None, behaviour=small)
+    assert set(res["models"]) == {"mb", "mbde"} and res["models"]["mb"]["seeds"] == [0, 1]
+    assert set(res["tasks"]) == {"a", "b", "c", "v0", "v1"}
+    again = mc.check("hc_disabled", os.path.join(out, "runs"), {"mb"}, ["test", "validation"], 1, 2, 0,
+                     str(tmp_path / "b.npz"),
+                     log=lambda *_: None, behaviour=small)
+    assert again["sha256"] == res["sha256"]  # recorded afresh from the seed: the same bits
+    rows = mc.table(res, "test")
+    assert any(r.startswith("| mbde / mb |") and "paired" in r for r in rows)
+    with np.load(path) as z:
+        data = {k: z[k] for k in ("obs", "act", "next_obs")}
+        meta = str(z["meta"])
+    data["obs"][0, 0, 0] += 1.0
+    np.savez(path, **data, meta=meta)
+    with pytest.raises(GralbError, match="damaged"):
+        mc.check("hc_disabled", os.path.join(out, "runs"), {"mb"}, ["test", "validation"], 1, 2, 0, path,
+                 log=lambda *_: None, behaviour=small)
+
+    # The scorer against a loop over end steps by hand (MB+DE adapts, so the windows' bounds matter).
+    exp, state = experiment.load(os.path.join(out, "runs", "hc_disabled__mb"))
+    exp = experiment.for_test_time(exp, "mbde")
+    M, K = exp.cfg.M, exp.cfg.K
+    data["obs"][0, 0, 0] -= 1.0
+    scale = mc.delta_scale(data)
+    past, future = mc.windows_at(data, M, K)
+    params, norm = jax.tree.map(lambda x: x[1], (state.params, state.norm))  # seed 1
+    got = np.asarray(mc.make_scorer(exp.learner, M, K, scale)(params, norm, past, future))
+    T = data["obs"].shape[1]
+    for n in (0, 3):
+        for e in (1, K, K + 2, M + K, T):
+            lo, mid = max(0, e - K - M), max(0, e - K)
+            w = lambda a, b: mc.Transitions(*(jnp.asarray(data[k][n, a:b]) for k in ("obs", "act", "next_obs")),  # noqa: E731
+                                            jnp.ones((b - a,)))
+            model = adapt_or_keep(exp.learner, params, norm, w(lo, mid)) if mid > lo else exp.learner.unadapted(params)
+            f = w(mid, e)
+            errs = [float(jnp.mean(jnp.square((exp.learner.predict(model.theta, norm, (), f.obs[i], f.act[i])[0]
+                                               - f.next_obs[i]) / scale))) for i in range(e - mid)]
+            np.testing.assert_allclose(got[n, e - 1], np.mean(errs), rtol=2e-5)

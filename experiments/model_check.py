@@ -1,0 +1,371 @@
+"""The paired model check: every trained model scored on the same recorded transitions.
+
+    python -m experiments.model_check --env hc_disabled --runs DIR/runs [--cells grbal,mb,...]
+        [--split test,validation] [--episodes 4] [--validation 8] [--out FILE] [--readme FILE]
+
+Transitions: per test task (its switching schedule included) and per validation task (training-distribution
+draws, `evaluation.validation_tasks`, never a test task), `--episodes` episodes recorded once by a behaviour
+that is no algorithm under test: MPPI planning through the env's own physics (`benchmarks.oracle_planner`'s
+planner with a perfect model) with Gaussian action noise. They are regenerated bit-identically from
+`--seed` on this CPU (their SHA-256 is in the output; a cached file that does not match is refused) and
+cached in `--transitions` (default `results/model_check/<env>_transitions.npz`): both splits are recorded
+there, whichever are scored, so every folder scored on an env shares one set.
+
+Score: the K-step error of Eq. 1 at every step t of every recorded episode, as Algorithm 2 measures it online:
+adapt on tau(t-K-M, t-K-1) (fewer at the start of an episode: the partial windows), predict each of the next K
+transitions tau(t-K, t-1) teacher-forced, and average the squared error of the predicted state change over
+the observation entries, each scaled by the spread of that entry's change in the recorded set. One scale for
+every model, so errors compare across algorithms (each model's own normaliser differs). Models: every run in
+`--runs` (a folder of training workdirs: a grid's `runs/` or an ablation's), all seeds of each; GrBAL before
+(`:pre`) and after its step, MB as MB and as MB+DE, ReBAL after its window.
+
+Statistics: per seed, the geometric mean error over the windows of a group (full windows: M past and K future
+transitions; partial: fewer than M past); across two models, the ratio of geometric means with a 95% interval
+over seeds (Welch on the log, the models' seeds independent), paired by construction on the transitions (every
+model sees the same windows, so the windows' difficulty cancels); within one checkpoint (GrBAL after / before,
+MB+DE / MB) the per-seed ratio with a paired t interval.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from gralb_jax import envs, evaluation, experiment, planners, runtime
+from gralb_jax.errors import GralbError
+from gralb_jax.transitions import Transitions
+from gralb_jax.update_rules import adapt_or_keep
+
+# The behaviour: MPPI through the true physics, with this much Gaussian noise on every action.
+BEHAVIOUR = dict(num_samples=32, horizon=6, noise_std=0.5, temperature=0.1, action_noise=0.3)
+
+
+def task_set(env: envs.Env, episode_length: int, validation: int, splits) -> dict:
+    """{name: (split, Task)}: the test tasks ("test") and `validation` validation tasks ("validation")."""
+    out = {}
+    if "test" in splits:
+        for letter, (_, task) in sorted(env.test_tasks(episode_length).items()):
+            out[letter] = ("test", task)
+    if "validation" in splits:
+        for name, (_, task) in evaluation.validation_tasks(env, validation).items():
+            out[name] = ("validation", task)
+    return out
+
+
+def record(env: envs.Env, tasks: list, episodes: int, episode_length: int, seed: int, behaviour=None) -> dict:
+    """`episodes` episodes per task of the behaviour (default BEHAVIOUR): {"obs", "act", "next_obs"}
+    [len(tasks) * episodes, T, ...] in (task, episode) order."""
+    b = behaviour or BEHAVIOUR
+    cfg = planners.PlannerConfig(kind="mppi", num_samples=b["num_samples"], horizon=b["horizon"],
+                                 temperature=b["temperature"], temperature_scale="std", noise_std=b["noise_std"])
+
+    def true_model(state, obs, act):
+        nxt = env.step(state, act)
+        return nxt.obs, nxt
+
+    def episode(key, task):
+        k_reset, k_steps = jax.random.split(key)
+        s = env.reset(k_reset, task)
+
+        def control(c, k):
+            s, mean = c
+            k_plan, k_noise = jax.random.split(k)
+            a, mean, _ = planners.plan(k_plan, cfg, true_model, env.reward, s.obs, s, mean)
+            a = jnp.clip(a + b["action_noise"] * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
+            nxt = env.step(s, a)
+            return (nxt, mean), (s.obs, a, nxt.obs)
+
+        init = (s, planners.init_plan(cfg, env.action_size))
+        return jax.lax.scan(control, init, jax.random.split(k_steps, episode_length))[1]
+
+    batch = jax.tree.map(lambda *xs: jnp.stack([x for x in xs for _ in range(episodes)]), *tasks)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(tasks) * episodes)
+    obs, act, nxt = jax.device_get(jax.jit(jax.vmap(episode))(keys, batch))
+    return {"obs": np.asarray(obs, np.float32), "act": np.asarray(act, np.float32),
+            "next_obs": np.asarray(nxt, np.float32)}
+
+
+def digest(data: dict) -> str:
+    h = hashlib.sha256()
+    for k in ("obs", "act", "next_obs"):
+        h.update(np.ascontiguousarray(data[k]).tobytes())
+    return h.hexdigest()
+
+
+def delta_scale(data: dict) -> np.ndarray:
+    """[O] the spread of each observation entry's change over the recorded set: the common error scale."""
+    d = (data["next_obs"] - data["obs"]).reshape(-1, data["obs"].shape[-1]).astype(np.float64)
+    return (d.std(0) + 1e-6).astype(np.float32)
+
+
+def windows_at(data, M: int, K: int):
+    """Per episode and end step e = 1..T: the adaptation window tau(e-K-M, e-K-1) and the scored window
+    tau(e-K, e-1), as Transitions [N, T, M, ...] and [N, T, K, ...], masked where the episode has not begun."""
+    obs, act, nxt = (jnp.asarray(data[k]) for k in ("obs", "act", "next_obs"))
+    N, T = obs.shape[:2]
+    W = M + K
+
+    def pad(x):
+        return jnp.concatenate([jnp.zeros((N, W) + x.shape[2:], x.dtype), x], axis=1)
+
+    e = jnp.arange(1, T + 1)
+    idx = e[:, None] - W + jnp.arange(W)[None, :]  # [T, W] in episode steps; < 0 before the episode
+    mask = jnp.broadcast_to((idx >= 0).astype(jnp.float32), (N, T, W))
+    take = lambda x: pad(x)[:, idx + W]  # noqa: E731  [N, T, W, ...]
+    win = Transitions(take(obs), take(act), take(nxt), mask)
+    return win[:, :, :M], win[:, :, M:]
+
+
+def make_scorer(learner, M: int, K: int, scale, adapt: bool = True):
+    """score(params, norm, past [N, T, M], future [N, T, K]) -> [N, T] K-step errors in the common scale,
+    after adapting on `past` (adapt=False: the unadapted model)."""
+    scale = jnp.asarray(scale)
+
+    def one(params, norm, past, future):
+        model = adapt_or_keep(learner, params, norm, past) if adapt else learner.unadapted(params)
+
+        def step(carry, x):
+            obs, act, nxt, m = x
+            pred, new = learner.predict(model.theta, norm, carry, obs, act)
+            carry = jax.tree.map(lambda a, b: jnp.where(m > 0, a, b), new, carry)
+            err = jnp.mean(jnp.square((pred - nxt) / scale))
+            return carry, err
+
+        _, err = jax.lax.scan(step, model.carry, (future.obs, future.act, future.next_obs, future.mask))
+        return jnp.sum(err * future.mask) / jnp.maximum(jnp.sum(future.mask), 1.0)
+
+    per_t = jax.vmap(one, in_axes=(None, None, 0, 0))
+
+    def score(params, norm, past, future):
+        return jax.lax.map(lambda pf: per_t(params, norm, *pf), (past, future))
+
+    return score
+
+
+def score_run(exp, state, data, scale, M: int, K: int) -> dict:
+    """{variant: [S, N, T] errors} of one run's checkpoint: grbal and grbal:pre, mb and mbde, rebal."""
+    past, future = windows_at(data, M, K)
+    variants = {exp.cfg.algo: (exp, True)}
+    if exp.cfg.algo == "grbal":
+        variants["grbal:pre"] = (exp, False)
+    if exp.cfg.algo == "mb":
+        variants["mbde"] = (experiment.for_test_time(exp, "mbde"), True)
+    out = {}
+    for name, (e, adapt) in variants.items():
+        fn = make_scorer(e.learner, M, K, scale, adapt)
+        if e.seed_axis:
+            fn = jax.vmap(fn, in_axes=(0, 0, None, None))
+        err = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, past, future)), np.float64)
+        out[name] = err if e.seed_axis else err[None]
+    return out
+
+
+def groups(T: int, M: int, K: int) -> dict:
+    """[T] masks over end steps e = 1..T: full windows (M past, K future) and partial ones (K future, < M past)."""
+    e = np.arange(1, T + 1)
+    return {"full": e >= M + K, "partial": (e >= K + 1) & (e < M + K)}
+
+
+def geo(err: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """[S] per-seed geometric mean of err [S, N, T] over the selected (episode, step) windows."""
+    v = np.log(np.maximum(err, 1e-12))
+    return np.exp((v * sel).sum((1, 2)) / sel.sum())
+
+
+def ratio_ci(a: np.ndarray, b: np.ndarray, paired: bool) -> tuple[float, float, float]:
+    """Ratio of the geometric means of per-seed values a / b with a 95% interval (paired t or Welch on the log)."""
+    la, lb = np.log(a), np.log(b)
+    if paired:
+        d = la - lb
+        if len(d) < 2:
+            return float(np.exp(d.mean())), math.nan, math.nan
+        h = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d))
+        return float(np.exp(d.mean())), float(np.exp(d.mean() - h)), float(np.exp(d.mean() + h))
+    if len(la) < 2 or len(lb) < 2:
+        return float(np.exp(la.mean() - lb.mean())), math.nan, math.nan
+    va, vb = la.var(ddof=1) / len(la), lb.var(ddof=1) / len(lb)
+    df = (va + vb) ** 2 / max(va**2 / (len(la) - 1) + vb**2 / (len(lb) - 1), 1e-300)
+    h = stats.t.ppf(0.975, df) * math.sqrt(va + vb)
+    m = la.mean() - lb.mean()
+    return float(np.exp(m)), float(np.exp(m - h)), float(np.exp(m + h))
+
+
+def load_or_record(path: str, env, tasks: dict, episodes: int, T: int, seed: int, log=print, behaviour=None) -> dict:
+    """The recorded transitions of `tasks`, from `path` if it holds them (checked against a fresh digest of
+    its arrays and its recorded settings), else recorded now and saved there."""
+    behaviour = behaviour or BEHAVIOUR
+    meta = {"tasks": list(tasks), "episodes": episodes, "episode_length": T, "seed": seed, "behaviour": behaviour}
+    if os.path.exists(path):
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in ("obs", "act", "next_obs")}
+            saved = json.loads(str(z["meta"]))
+        if saved["meta"] != json.loads(json.dumps(meta)) or saved["sha256"] != digest(data):
+            raise GralbError(f"{path} holds other or damaged transitions (settings or SHA-256 differ): delete it to "
+                             "record them again")
+        return data
+    t0 = time.perf_counter()
+    data = record(env, [task for _, task in tasks.values()], episodes, T, seed, behaviour)
+    log(f"recorded {data['obs'].shape[0]} episodes of {T} steps in {time.perf_counter() - t0:.0f} s")
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **data, meta=json.dumps({"meta": meta, "sha256": digest(data)}))
+    os.replace(tmp, path)
+    return data
+
+
+def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation: int, seed: int,
+          transitions: str, log=print, behaviour=None) -> dict:
+    """Score every run of `runs_dir` for env_name on the recorded transitions; the results dict."""
+    env = envs.make(env_name)
+    names = sorted(d for d in os.listdir(runs_dir) if os.path.isdir(os.path.join(runs_dir, d, "checkpoints")))
+    runs = {}
+    for d in names:
+        name = d.split("__", 1)[1] if "__" in d else d
+        if cells and name not in cells:
+            continue
+        _, _, cfg = experiment.saved_config(os.path.join(runs_dir, d))
+        if cfg.env == env_name and cfg.algo in ("grbal", "rebal", "mb", "mbde"):
+            runs[name] = (os.path.join(runs_dir, d), cfg)
+    if not runs:
+        raise GralbError(f"no {env_name} model-based run with a checkpoint in {runs_dir}"
+                         + (f" among cells {sorted(cells)}" if cells else ""))
+    T = experiment.eval_episode_length(next(iter(runs.values()))[1])
+    # Both splits are recorded (one set per env, shared by every folder scored on it); `splits` are scored.
+    tasks = task_set(env, T, validation, ("test", "validation"))
+    data = load_or_record(transitions, env, tasks, episodes, T, seed, log, behaviour)
+    scale = delta_scale(data)
+    split_of = np.repeat([s for s, _ in tasks.values()], episodes)
+    task_of = np.repeat(list(tasks), episodes)
+    result = {"env": env_name, "runs": runs_dir, "transitions": os.path.relpath(transitions), "sha256": digest(data),
+              "episodes": episodes, "episode_length": T, "splits": list(splits),
+              "tasks": {k: s for k, (s, _) in tasks.items() if s in splits},
+              "behaviour": behaviour or BEHAVIOUR, "card": jax.devices()[0].device_kind, "models": {}}
+    for name, (workdir, _) in runs.items():
+        t0 = time.perf_counter()
+        exp, state = experiment.load(workdir)
+        M, K = exp.cfg.M, exp.cfg.K
+        for variant, err in score_run(exp, state, data, scale, M, K).items():
+            key = f"{name}:pre" if variant == "grbal:pre" else ("mbde" if variant == "mbde" and name == "mb" else
+                                                              f"{name}:de" if variant == "mbde" else name)
+            entry = {"run": name, "variant": variant, "seeds": list(exp.seeds), "M": M, "K": K, "groups": {}}
+            for g, gmask in groups(T, M, K).items():
+                for split in splits:
+                    sel = (split_of == split)[:, None] & gmask[None, :]
+                    entry["groups"][f"{split}/{g}"] = geo(err, sel.astype(np.float64)).tolist()
+                for letter in (k for k, (s, _) in tasks.items() if s in splits):
+                    sel = (task_of == letter)[:, None] & gmask[None, :]
+                    entry["groups"][f"{letter}/{g}"] = geo(err, sel.astype(np.float64)).tolist()
+            entry["per_step"] = {split: np.exp(np.log(np.maximum(err[:, split_of == split], 1e-12)).mean((0, 1))).tolist()
+                                 for split in splits}
+            result["models"][key] = entry
+        log(f"{name}: scored {len(exp.seeds)} seeds in {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+def comparisons(result: dict) -> list[tuple[str, str, bool]]:
+    """(a, b, paired) pairs the table reports: GrBAL and the others against MB, and each step against no step."""
+    models = result["models"]
+    out = []
+    for a, b, paired in (("grbal", "mb", False), ("grbal:pre", "mb", False), ("grbal", "grbal:pre", True),
+                         ("mbde", "mb", True), ("rebal", "mb", False), ("grbal", "mbde", False),
+                         ("grbal", "rebal", False)):
+        if a in models and b in models:
+            out.append((a, b, paired))
+    for name in models:  # each run's step against no step, on the same checkpoint
+        for other in (f"{name}:pre", f"{name}:de"):
+            if other in models and (name, other, True) not in out and (other, name, True) not in out \
+                    and not (name == "grbal" and other == "grbal:pre"):
+                out.append((name, other, True) if other.endswith(":pre") else (other, name, True))
+    if "reference" in models:  # ablation runs: each change against the reference meta-model
+        out += [(name, "reference", False) for name in models if name.startswith("ref_") and ":" not in name
+                or name == "grbal"]
+    if "mb_all_inputs" in models and "mb" in models:
+        out.append(("mb", "mb_all_inputs", False))
+    return out
+
+
+def table(result: dict, group: str | None = None) -> list[str]:
+    """Markdown rows: every model's geometric mean error per split (group None), or the ratios of
+    `comparisons` on one split."""
+    splits = sorted({k.split("/")[0] for m in result["models"].values() for k in m["groups"]
+                     if k.split("/")[0] in ("test", "validation")})
+    lines = ["| model | seeds | " + " | ".join(f"{s}, full windows | {s}, partial windows" for s in splits) + " |",
+             "| --- | --- | " + " | ".join("--- | ---" for _ in splits) + " |"]
+
+    def cell(v):
+        v = np.asarray(v)
+        if len(v) < 2:
+            return f"{v.mean():.4f}"
+        lv = np.log(v)
+        h = stats.t.ppf(0.975, len(v) - 1) * lv.std(ddof=1) / math.sqrt(len(v))
+        return f"{np.exp(lv.mean()):.4f} [{np.exp(lv.mean() - h):.4f}, {np.exp(lv.mean() + h):.4f}]"
+
+    if group is None:
+        for name, m in result["models"].items():
+            lines.append(f"| {name} | {len(m['seeds'])} | " + " | ".join(
+                f"{cell(m['groups'][f'{s}/full'])} | {cell(m['groups'][f'{s}/partial'])}" for s in splits) + " |")
+        return lines
+    lines = [f"| ratio of geometric mean errors ({group} split) | full windows | partial windows | interval |",
+              "| --- | --- | --- | --- |"]
+    for a, b, paired in comparisons(result):
+        ma, mb = result["models"][a], result["models"][b]
+        row = []
+        for g in ("full", "partial"):
+            r, lo, hi = ratio_ci(np.asarray(ma["groups"][f"{group}/{g}"]), np.asarray(mb["groups"][f"{group}/{g}"]), paired)
+            row.append(f"{r:.3f} [{lo:.3f}, {hi:.3f}]")
+        lines.append(f"| {a} / {b} | {row[0]} | {row[1]} | {'paired t over seeds' if paired else 'Welch over seeds'} |")
+    return lines
+
+
+def main(argv=None):
+    p = runtime.ArgumentParser(prog="python -m experiments.model_check", description=__doc__.splitlines()[0])
+    p.add_argument("--env", required=True)
+    p.add_argument("--runs", required=True, help="a folder of training workdirs (a grid's or an ablation's runs/)")
+    p.add_argument("--cells", default="", help="comma-separated run names to score (default: every model-based run)")
+    p.add_argument("--split", default="test,validation", help="test, validation or both")
+    p.add_argument("--episodes", type=int, default=4, help="recorded episodes per task")
+    p.add_argument("--validation", type=int, default=8, help="validation tasks")
+    p.add_argument("--seed", type=int, default=0, help="seed of the recorded transitions")
+    p.add_argument("--transitions", default=None, help="the recorded set's file "
+                   "(default: results/model_check/<env>_transitions.npz)")
+    p.add_argument("--out", default=None, help="results file (default: next to --runs, model_check_<env>.json)")
+    args = p.parse_args(argv)
+    splits = [s.strip() for s in args.split.split(",") if s.strip()]
+    if not splits or any(s not in ("test", "validation") for s in splits):
+        raise GralbError(f"--split {args.split!r}: give test, validation or test,validation")
+    if args.episodes < 1 or args.validation < 0 or ("validation" in splits and args.validation < 1):
+        raise GralbError("--episodes must be at least 1 and --validation at least 1 with the validation split")
+    if args.env not in envs.SIMULATED_ENVS:
+        raise GralbError(f"unknown env {args.env!r}; choose from {list(envs.SIMULATED_ENVS)}")
+    if not os.path.isdir(args.runs):
+        raise GralbError(f"--runs {args.runs!r} is not a folder")
+    base = os.path.dirname(os.path.abspath(args.runs))
+    transitions = args.transitions or os.path.join("results", "model_check", f"{args.env}_transitions.npz")
+    out = args.out or os.path.join(base, f"model_check_{args.env}.json")
+    if args.transitions is None:
+        os.makedirs(os.path.dirname(transitions), exist_ok=True)
+    for path in (transitions, out):
+        if not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise GralbError(f"{path}: its folder does not exist")
+    runtime.setup()
+    cells = {c.strip() for c in args.cells.split(",") if c.strip()}
+    result = check(args.env, args.runs, cells, splits, args.episodes, args.validation, args.seed, transitions)
+    tmp = out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f)
+    os.replace(tmp, out)
+    print("\n".join(table(result)) + "\n")
+    for g in splits:
+        print("\n".join(table(result, g)) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    runtime.run_cli(main)

@@ -1,0 +1,157 @@
+"""The preregistered adaptation study's endpoints, from its results folder.
+
+    python -m experiments.study results/study_small
+
+Reads the cells `experiments.reproduce` wrote there (grbal, mb, mbde, rebal per env) and, where present, the
+model check (`model_check_<env>.json`), and writes `DIR/README.md`: the endpoints of `DIR/PREREGISTRATION.md`,
+each with its interval, the realised spreads (seed SD, episode SD) and the difference the realised design
+detects. The unit of replication is the seed: episodes are averaged within a seed first.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+from scipy import stats
+
+from experiments import model_check
+from experiments.figures import load, mean_ci, seed_values, welch_ci
+from gralb_jax import runtime
+from gralb_jax.errors import GralbError
+
+ENVS = ("hc_disabled", "ant_crippled")
+NAMES = {"grbal": "GrBAL", "mb": "MB", "mbde": "MB+DE", "rebal": "ReBAL"}
+
+
+def paired_ci(a, b) -> tuple[float, float, float]:
+    """mean(a - b) over paired seeds and its 95% paired t interval."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if len(d) < 2:
+        return float(d.mean()), math.nan, math.nan
+    h = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d))
+    return float(d.mean()), float(d.mean() - h), float(d.mean() + h)
+
+
+def task_mean(result: dict, letters) -> np.ndarray:
+    """[S] each seed's mean return over `letters` (episodes averaged within the seed first)."""
+    return np.mean([seed_values(result, k) for k in letters], axis=0)
+
+
+def spreads(result: dict, letters) -> tuple[float, float]:
+    """(seed SD of the per-task seed means, mean within-seed episode SD), averaged over the tasks."""
+    seed_sd = float(np.mean([np.std(seed_values(result, k), ddof=1) for k in letters]))
+    ep_sd = float(np.mean([np.mean(seed_values(result, k, "return_std")) for k in letters]))
+    return seed_sd, ep_sd
+
+
+def detectable(sd_a: float, sd_b: float, n_a: int, n_b: int) -> float:
+    """The difference detected with 80% power by a two-sided 5% test of two independent means."""
+    return (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * math.sqrt(sd_a**2 / n_a + sd_b**2 / n_b)
+
+
+def _ci(d, lo, hi) -> str:
+    return f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+
+
+def _verdict(lo, hi, a: str, b: str) -> str:
+    if math.isnan(lo):
+        return "one seed: no interval"
+    if lo > 0:
+        return f"{a} above {b}"
+    if hi < 0:
+        return f"{a} below {b}"
+    return "no difference shown (the interval spans 0)"
+
+
+def env_section(results: dict, folder: str, env: str) -> list[str]:
+    cells = {c: results[(env, c)] for c in NAMES if (env, c) in results}
+    if "grbal" not in cells or "mb" not in cells:
+        return [f"## {env}", "", f"Not complete: cells present {sorted(cells) or 'none'}.", ""]
+    letters = sorted(cells["mb"]["per_seed"][0]["tasks"])
+    g, m = cells["grbal"], cells["mb"]
+    lines = [f"## {env}", "",
+             f"Seeds {g['seeds'][0]}-{g['seeds'][-1]} ({len(g['seeds'])} per algorithm), {g['eval_episodes']} episodes "
+             f"per task and seed, tasks {', '.join(f'({k})' for k in letters)}, T = "
+             f"{g['per_seed'][0]['tasks'][letters[0]]['episode_length']}.", "",
+             "| algorithm | seeds | " + " | ".join(f"({k})" for k in letters) + " | mean of the tasks | seed SD | episode SD |",
+             "| --- | --- | " + " | ".join("---" for _ in letters) + " | --- | --- | --- |"]
+    for c, r in cells.items():
+        per = [mean_ci(seed_values(r, k)) for k in letters]
+        mm, mh = mean_ci(task_mean(r, letters))
+        ssd, esd = spreads(r, letters)
+        lines.append(f"| {NAMES[c]} | {len(r['seeds'])} | " + " | ".join(f"{a:.1f} ± {h:.1f}" for a, h in per)
+                     + f" | {mm:.1f} ± {mh:.1f} | {ssd:.1f} | {esd:.1f} |")
+    lines += ["", "Mean ± 95% t half-width over seeds; seed SD: of a task's per-seed means; episode SD: within a seed.",
+              "", "| endpoint | difference [95% interval] | interval | reading |", "| --- | --- | --- | --- |"]
+    d = welch_ci(task_mean(g, letters), task_mean(m, letters))
+    lines.append(f"| **primary**: GrBAL - MB, mean of the tasks | {_ci(*d)} | Welch over seeds | "
+                 f"{_verdict(d[1], d[2], 'GrBAL', 'MB')} |")
+    for k in letters:
+        d = welch_ci(seed_values(g, k), seed_values(m, k))
+        lines.append(f"| GrBAL - MB, ({k}) | {_ci(*d)} | Welch over seeds | {_verdict(d[1], d[2], 'GrBAL', 'MB')} |")
+    if "mbde" in cells:
+        de = cells["mbde"]
+        if de["seeds"] != m["seeds"]:
+            raise GralbError(f"{env}: the mbde cell's seeds {de['seeds']} are not the mb cell's {m['seeds']}")
+        d = paired_ci(task_mean(de, letters), task_mean(m, letters))
+        lines.append(f"| MB+DE - MB, mean of the tasks | {_ci(*d)} | paired t (same checkpoints) | "
+                     f"{_verdict(d[1], d[2], 'MB+DE', 'MB')} |")
+        for k in letters:
+            d = paired_ci(seed_values(de, k), seed_values(m, k))
+            lines.append(f"| MB+DE - MB, ({k}) | {_ci(*d)} | paired t | {_verdict(d[1], d[2], 'MB+DE', 'MB')} |")
+        d = welch_ci(task_mean(g, letters), task_mean(de, letters))
+        lines.append(f"| GrBAL - MB+DE, mean of the tasks | {_ci(*d)} | Welch over seeds | "
+                     f"{_verdict(d[1], d[2], 'GrBAL', 'MB+DE')} |")
+    if "rebal" in cells:
+        d = welch_ci(task_mean(cells["rebal"], letters), task_mean(m, letters))
+        lines.append(f"| ReBAL - MB, mean of the tasks | {_ci(*d)} | Welch over seeds | "
+                     f"{_verdict(d[1], d[2], 'ReBAL', 'MB')} |")
+    sa, sb = np.std(task_mean(g, letters), ddof=1), np.std(task_mean(m, letters), ddof=1)
+    lines += ["", f"Realised design: the seed SD of the mean of the tasks is {sa:.1f} (GrBAL) and {sb:.1f} (MB); with "
+              f"{len(g['seeds'])} and {len(m['seeds'])} seeds the primary endpoint detects a difference of "
+              f"{detectable(sa, sb, len(g['seeds']), len(m['seeds'])):.1f} with 80% power (two-sided 5%).", ""]
+    path = os.path.join(folder, f"model_check_{env}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            mc = json.load(f)
+        lines += [f"### Model check ({mc['episodes']} recorded episodes per task, SHA-256 {mc['sha256'][:12]})", "",
+                  "Geometric mean K-step error in the recorded set's scale, [95% t interval over seeds]:", ""]
+        lines += model_check.table(mc) + [""]
+        for split in sorted({k.split("/")[0] for k in next(iter(mc["models"].values()))["groups"]}
+                            & {"test", "validation"}):
+            lines += model_check.table(mc, split) + [""]
+    return lines
+
+
+def readme(folder: str) -> str:
+    results = load(folder)
+    if not results:
+        raise GralbError(f"no results files in {folder}")
+    lines = ["# The adaptation study at `small`: GrBAL against MB, preregistered", "",
+             "The design, the endpoints and the decision rules are fixed in `PREREGISTRATION.md` (committed before any "
+             "of these runs). Reproduce: the commands there, then `python -m experiments.study " +
+             os.path.relpath(folder) + "`.", ""]
+    for env in ENVS:
+        lines += env_section(results, folder, env)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = runtime.ArgumentParser(prog="python -m experiments.study", description=__doc__.splitlines()[0])
+    p.add_argument("folder")
+    args = p.parse_args(argv)
+    if not os.path.isdir(args.folder):
+        raise GralbError(f"{args.folder!r} is not a folder")
+    text = readme(args.folder)
+    tmp = os.path.join(args.folder, "README.md.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, os.path.join(args.folder, "README.md"))
+    print(text)
+
+
+if __name__ == "__main__":
+    runtime.run_cli(main)
