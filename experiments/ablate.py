@@ -35,17 +35,19 @@ from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
 # The reference code's meta-model: every observation entry an input, an epoch counted in windows of M + K,
-# and the meta-batch holding about MB's batch in transitions ("reference_windows", filled in per preset).
-REFERENCE = {"model_inputs": "all", "epoch_unit": "window", "batch_size": "reference_windows"}
+# the meta-batch holding about MB's batch in transitions ("reference_windows", filled in per preset), and a
+# free step size psi.
+REFERENCE = {"model_inputs": "all", "epoch_unit": "window", "batch_size": "reference_windows", "psi_param": "free"}
 # name -> (kind, algorithm, overrides, the run an eval ablation loads, what it tests). M-relative values
 # are filled in from the base config.
 ABLATIONS = {
-    "grbal": ("train", "grbal", {}, None, "the base: learned free psi per tensor, second order, joint clip"),
+    "grbal": ("train", "grbal", {}, None, "the base: the defaults (psi in (0, 1) per tensor, second order, joint clip)"),
     "adapt_full_window": ("eval", "grbal", {"adapt_min": "M"}, "grbal", "adapt online only once M transitions exist"),
     "partial_windows": ("train", "grbal", {"partial_windows": True}, None, "meta-train on partial past windows too"),
     "fixed_psi_1e-3": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-3}, None, "psi fixed at 1e-3"),
     "fixed_psi_1e-2": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-2}, None, "psi fixed at 1e-2"),
     "fixed_psi_1e-1": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-1}, None, "psi fixed at 1e-1"),
+    "psi_free": ("train", "grbal", {"psi_param": "free"}, None, "a free psi (any sign, unbounded)"),
     "psi_sigmoid": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0}, None, "psi in (0, 1) by a sigmoid"),
     "clip_apart": ("train", "grbal", {"clip_apart": True}, None, "theta and psi clipped apart"),
     "adapt_guard": ("eval", "grbal", {"adapt_guard": True}, "grbal", "keep the prior where the step raises its window's loss"),
@@ -62,8 +64,8 @@ ABLATIONS = {
     # GrBAL's meta-model, from the reference code's to the defaults, one change at a time.
     "reference": ("train", "grbal", REFERENCE, None, "the reference code's meta-model: all inputs, the per-window "
                   "epoch and meta-batch"),
-    "ref_batch": ("train", "grbal", {"model_inputs": "all"}, None, "reference + MB's targets per step (windows "
-                  "per K), at the reference's gradient steps"),
+    "ref_batch": ("train", "grbal", {"model_inputs": "all", "psi_param": "free"}, None, "reference + MB's targets "
+                  "per step (windows per K), at the reference's gradient steps"),
     "ref_inputs": ("train", "grbal", {**REFERENCE, "model_inputs": "bounded"}, None,
                    "reference + no absolute position input"),
     "ref_sigmoid": ("train", "grbal", {**REFERENCE, "psi_param": "sigmoid", "psi_max": 1.0}, None,
@@ -72,6 +74,7 @@ ABLATIONS = {
                     "reference + meta-training on partial past windows"),
     "ref_all": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0, "partial_windows": True}, None,
                 "reference + all four changes"),
+    "ref_batch_inputs": ("train", "grbal", {"psi_param": "free"}, None, "reference + the meta-batch and the inputs"),
     "mb_all_inputs": ("train", "mb", {"model_inputs": "all"}, None, "MB with the absolute position input"),
 }
 INSTRUMENTS = ("psi_min", "psi_median", "psi_max", "window_ratio_median", "window_ratio_p99", "window_worse_share",

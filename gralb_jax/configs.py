@@ -68,7 +68,8 @@ class Config:
     max_grad_norm: float = _field("algorithm", 10.0)
     first_order: bool = _field("algorithm", False)
     learn_psi: bool = _field("algorithm", True)
-    psi_param: str = _field("algorithm", "free", "GrBAL's step size: 'free' psi, or psi_max * sigmoid(psi)")
+    psi_param: str = _field("algorithm", "sigmoid", "GrBAL's step size: psi_max * sigmoid(psi), positive and "
+                            "bounded ('sigmoid'), or psi itself, any sign ('free', the reference code's)")
     psi_max: float = _field("algorithm", 1.0, "the bound of psi_param=sigmoid")
     psi_shape: str = _field("algorithm", "tensor", "a step size per weight 'tensor' or per 'parameter'")
     clip_apart: bool = _field("algorithm", False, "clip theta's and psi's meta-gradients apart, not jointly")
@@ -163,6 +164,7 @@ class Config:
         # Saved before these existed: the model saw every input and an epoch counted whole windows.
         d.setdefault("model_inputs", "all")
         d.setdefault("epoch_unit", "window")
+        d.setdefault("psi_param", "free")
         return cls(**d)
 
 
@@ -535,7 +537,7 @@ def validate(cfg: Config) -> None:
     if cfg.psi_param not in ("free", "sigmoid") or cfg.psi_shape not in ("tensor", "parameter"):
         raise GralbError(f"psi_param must be free or sigmoid and psi_shape tensor or parameter, got "
                          f"{cfg.psi_param!r}, {cfg.psi_shape!r}")
-    if cfg.psi_param == "sigmoid" and not 0 < cfg.inner_lr < cfg.psi_max:
+    if cfg.algo == "grbal" and cfg.psi_param == "sigmoid" and not 0 < cfg.inner_lr < cfg.psi_max:
         raise GralbError(f"psi_param=sigmoid needs 0 < inner_lr ({cfg.inner_lr}) < psi_max ({cfg.psi_max})")
     if not 0 <= cfg.adapt_min <= cfg.M:
         raise GralbError(f"adapt_min={cfg.adapt_min} must be between 0 and M = {cfg.M}")

@@ -4,8 +4,9 @@ iteration(state) = meta_train(collect(state)):
 - collect: Algorithm 2 on `num_envs` parallel envs, each with a task sampled from the training
   distribution (random actions at iteration 0), appended to the on-device dataset;
   normalisation statistics refitted on all stored data.
-- meta_train: `epochs` passes over the data in windows of M + K transitions (MB: single
-  transitions); each step takes vmapped inner updates and one Adam step on theta and psi.
+- meta_train: `epochs` passes over the data in windows of M + K transitions (MB: single transitions),
+  an epoch counting each transition once as a target (`epoch_unit`); each step takes vmapped inner
+  updates and one Adam step on theta and psi.
 """
 
 from __future__ import annotations

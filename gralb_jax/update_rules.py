@@ -283,7 +283,7 @@ class LearnerConfig:
     rnn_hidden: int = 256
     rnn_cell: str = "gru"
     model_dtype: str = "float32"
-    psi_param: str = "free"
+    psi_param: str = "sigmoid"  # make_grbal's 'free' is Eq. 3's psi as is; the configs bound it (configs.Config)
     psi_max: float = 1.0
     psi_shape: str = "tensor"
     adapt_min: int = 0

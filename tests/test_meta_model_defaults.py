@@ -117,4 +117,34 @@ def test_a_checkpoint_config_from_before_keeps_its_meaning():
 def test_the_reference_meta_model_is_reachable():
     cfg = get_config("hc_disabled", "grbal", "small")
     over = _resolve(REFERENCE, cfg)
-    assert over == {"model_inputs": "all", "epoch_unit": "window", "batch_size": 2}
+    assert over == {"model_inputs": "all", "epoch_unit": "window", "batch_size": 2, "psi_param": "free"}
+    assert (cfg.psi_param, cfg.partial_windows, cfg.adapt_min) == ("sigmoid", False, 0)  # the other defaults
+
+
+@pytest.mark.parametrize("psi_param", ["free", "sigmoid"])
+def test_a_step_that_hurts_drives_a_free_psi_negative_and_a_bounded_one_to_zero(psi_param):
+    """Past and future of a window disagree (the past's state change is +x, the future's -x): the meta-gradient
+    pushes the step size down. A free psi crosses zero (gradient ascent on that tensor: the defect); the sigmoid
+    one stays in (0, psi_max)."""
+    import optax
+
+    from gralb_jax import update_rules as ur
+
+    O, A, M, K = 2, 1, 8, 8
+    learner = ur.make_grbal(O, A, (8,), M, K, 0.05, psi_param=psi_param, psi_max=1.0)
+    params = learner.init(jax.random.PRNGKey(0))
+    x = jax.random.normal(jax.random.PRNGKey(1), (M + K, O))
+    sign = jnp.where(jnp.arange(M + K) < M, 1.0, -1.0)[:, None]
+    window = Transitions(x, jnp.zeros((M + K, A)), x + 0.5 * sign * x, jnp.ones((M + K,)))
+    norm = fit_normalizer(x, window.act, window.next_obs, window.mask)
+    opt = optax.adam(0.05)
+    psi, state = params["psi"], opt.init(params["psi"])
+    for _ in range(200):
+        g = jax.grad(lambda p: learner.train_loss({**params, "psi": p}, norm, window)[0])(psi)
+        upd, state = opt.update(g, state)
+        psi = optax.apply_updates(psi, upd)
+    sizes = np.asarray(jax.tree.leaves(learner.step_sizes({**params, "psi": psi})))
+    if psi_param == "free":
+        assert sizes.min() < 0
+    else:
+        assert sizes.min() > 0 and sizes.max() < 1.0

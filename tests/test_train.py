@@ -224,9 +224,9 @@ def test_every_env_algo_preset_has_a_valid_config():
                     assert cfg.dataset and cfg.planner == "rs"
     paper = get_config("hc_slope", "grbal", "paper")
     assert (paper.M, paper.K, paper.test_num_samples) == (32, 32, 2500)  # Table 3
-    # Table 3's batch of 500 transitions: MB's are single transitions, GrBAL's windows of M + K = 64.
-    assert paper.batch_size == 8 and get_config("hc_slope", "mb", "paper").batch_size == 500
-    assert get_config("ant_crippled", "grbal", "paper").batch_size == 20  # 500 / 26, even
+    # Table 3's batch of 500 targets: MB's are single transitions, GrBAL's windows of K = 32 targets each.
+    assert paper.batch_size == 16 and get_config("hc_slope", "mb", "paper").batch_size == 500
+    assert get_config("ant_crippled", "grbal", "paper").batch_size == 50  # 500 / K = 10
     assert get_config("ant_crippled", "grbal", "paper", batch_size=7).batch_size == 7  # overrides are windows
     arm = get_config("arm_force", "mb", "paper")
     assert (arm.batch_size, arm.epochs) == (10000, 70)  # Table 5
