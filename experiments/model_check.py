@@ -14,7 +14,8 @@ there, whichever are scored, so every folder scored on an env shares one set.
 Score: the K-step error of Eq. 1 at every step t of every recorded episode, as Algorithm 2 measures it online:
 adapt on tau(t-K-M, t-K-1) (fewer at the start of an episode: the partial windows), predict each of the next K
 transitions tau(t-K, t-1) teacher-forced, and average the squared error of the predicted state change over
-the observation entries, each scaled by the spread of that entry's change in the recorded set. One scale for
+the observation entries, each scaled by the spread of that entry's change in the recorded set (an entry that
+never changes there is left out). One scale for
 every model, so errors compare across algorithms (each model's own normaliser differs). Models: every run in
 `--runs` (a folder of training workdirs: a grid's `runs/` or an ablation's), all seeds of each; GrBAL before
 (`:pre`) and after its step, MB as MB and as MB+DE, ReBAL after its window.
@@ -101,9 +102,11 @@ def digest(data: dict) -> str:
 
 
 def delta_scale(data: dict) -> np.ndarray:
-    """[O] the spread of each observation entry's change over the recorded set: the common error scale."""
+    """[O] the spread of each observation entry's change over the recorded set: the common error scale; inf
+    for an entry that never changes there (the planar cheetah's com y), which the error leaves out."""
     d = (data["next_obs"] - data["obs"]).reshape(-1, data["obs"].shape[-1]).astype(np.float64)
-    return (d.std(0) + 1e-6).astype(np.float32)
+    sd = d.std(0)
+    return np.where(sd > 1e-6 * max(float(np.median(sd)), 1e-12), sd, np.inf).astype(np.float32)
 
 
 def windows_at(data, M: int, K: int):
@@ -127,7 +130,8 @@ def windows_at(data, M: int, K: int):
 def make_scorer(learner, M: int, K: int, scale, adapt: bool = True):
     """score(params, norm, past [N, T, M], future [N, T, K]) -> [N, T] K-step errors in the common scale,
     after adapting on `past` (adapt=False: the unadapted model)."""
-    scale = jnp.asarray(scale)
+    inv = jnp.where(jnp.isfinite(scale), 1.0 / jnp.asarray(scale), 0.0)
+    entries = jnp.maximum(jnp.sum(inv > 0), 1)
 
     def one(params, norm, past, future):
         model = adapt_or_keep(learner, params, norm, past) if adapt else learner.unadapted(params)
@@ -136,7 +140,7 @@ def make_scorer(learner, M: int, K: int, scale, adapt: bool = True):
             obs, act, nxt, m = x
             pred, new = learner.predict(model.theta, norm, carry, obs, act)
             carry = jax.tree.map(lambda a, b: jnp.where(m > 0, a, b), new, carry)
-            err = jnp.mean(jnp.square((pred - nxt) / scale))
+            err = jnp.sum(jnp.square((pred - nxt) * inv)) / entries
             return carry, err
 
         _, err = jax.lax.scan(step, model.carry, (future.obs, future.act, future.next_obs, future.mask))
@@ -286,6 +290,8 @@ def comparisons(result: dict) -> list[tuple[str, str, bool]]:
     if "reference" in models:  # ablation runs: each change against the reference meta-model
         out += [(name, "reference", False) for name in models if name.startswith("ref_") and ":" not in name
                 or name == "grbal"]
+    if "mb" in models:  # ablation runs: the reference meta-model and the chosen ones against MB
+        out += [(name, "mb", False) for name in ("reference", "ref_batch_inputs") if name in models]
     if "mb_all_inputs" in models and "mb" in models:
         out.append(("mb", "mb_all_inputs", False))
     return out

@@ -108,6 +108,7 @@ def test_model_check_scores_the_grids_models_on_one_recorded_set(tmp_path):
     M, K = exp.cfg.M, exp.cfg.K
     data["obs"][0, 0, 0] -= 1.0
     scale = mc.delta_scale(data)
+    assert not np.isfinite(scale[18]) and np.isfinite(scale).sum() == scale.size - 1
     past, future = mc.windows_at(data, M, K)
     params, norm = jax.tree.map(lambda x: x[1], (state.params, state.norm))  # seed 1
     got = np.asarray(mc.make_scorer(exp.learner, M, K, scale)(params, norm, past, future))
@@ -119,6 +120,7 @@ def test_model_check_scores_the_grids_models_on_one_recorded_set(tmp_path):
                                             jnp.ones((b - a,)))
             model = adapt_or_keep(exp.learner, params, norm, w(lo, mid)) if mid > lo else exp.learner.unadapted(params)
             f = w(mid, e)
-            errs = [float(jnp.mean(jnp.square((exp.learner.predict(model.theta, norm, (), f.obs[i], f.act[i])[0]
-                                               - f.next_obs[i]) / scale))) for i in range(e - mid)]
+            live = np.isfinite(scale)  # the planar cheetah's com y never changes: left out
+            errs = [float(np.mean(np.square((np.asarray(exp.learner.predict(model.theta, norm, (), f.obs[i], f.act[i])[0])
+                                             - np.asarray(f.next_obs[i]))[live] / scale[live]))) for i in range(e - mid)]
             np.testing.assert_allclose(got[n, e - 1], np.mean(errs), rtol=2e-5)
