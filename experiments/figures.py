@@ -444,6 +444,9 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
                   "paper's and say little about its claims at paper size; they are the first complete answer this "
                   "code can give on a CPU, and a check that every part of the pipeline runs. The paper-size cells "
                   "are `python -m experiments.reproduce --preset paper --seeds 5` on a GPU.", ""]
+    notes = os.path.join(folder, "notes.md")  # what holds for the whole folder (e.g. the defaults it ran under)
+    if os.path.exists(notes):
+        lines += [open(notes).read().strip(), ""]
     lines += ["Reproduce: `" + f"python -m experiments.reproduce --preset {preset} --seeds {seeds} "
               f"--eval-episodes {any_r.get('eval_episodes', cfg['eval_episodes'])} --out {out_arg}` (skips the cells "
               f"that exist), then `python -m experiments.figures {out_arg}`.", "",

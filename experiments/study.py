@@ -66,6 +66,31 @@ def _verdict(lo, hi, a: str, b: str) -> str:
     return "no difference shown (the interval spans 0)"
 
 
+def error_figure(mc: dict, path: str) -> None:
+    """The model check's K-step error at every step of the recorded episodes (geometric mean over seeds and
+    episodes), one panel per split, log scale; the first M + K steps are the start-up (partial windows)."""
+    from experiments.figures import _plt
+
+    plt = _plt()
+    splits = sorted(next(iter(mc["models"].values()))["per_step"])
+    fig, axes = plt.subplots(1, len(splits), figsize=(5 * len(splits), 3.2), squeeze=False)
+    for ax, split in zip(axes[0], splits, strict=True):
+        for name, m in mc["models"].items():
+            if name in ("grbal", "grbal:pre", "mb", "mbde", "rebal"):
+                ax.plot(np.arange(1, len(m["per_step"][split]) + 1), m["per_step"][split], label=name,
+                        linestyle="--" if ":" in name else "-", linewidth=1.2)
+        m0 = next(iter(mc["models"].values()))
+        ax.axvline(m0["M"] + m0["K"], color="grey", linewidth=0.6)
+        ax.set_yscale("log")
+        ax.set_xlabel("end step of the scored window")
+        ax.set_ylabel("K-step error (recorded set's scale)")
+        ax.set_title(f"{mc['env']}: {split} transitions (grey: M + K, full windows after)", fontsize=9)
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def env_section(results: dict, folder: str, env: str) -> list[str]:
     cells = {c: results[(env, c)] for c in NAMES if (env, c) in results}
     if "grbal" not in cells or "mb" not in cells:
@@ -117,7 +142,9 @@ def env_section(results: dict, folder: str, env: str) -> list[str]:
     if os.path.exists(path):
         with open(path) as f:
             mc = json.load(f)
+        error_figure(mc, os.path.join(folder, f"model_check_{env}.png"))
         lines += [f"### Model check ({mc['episodes']} recorded episodes per task, SHA-256 {mc['sha256'][:12]})", "",
+                  f"![K-step error at every step](model_check_{env}.png)", "",
                   "Geometric mean K-step error in the recorded set's scale, [95% t interval over seeds]:", ""]
         lines += model_check.table(mc) + [""]
         for split in sorted({k.split("/")[0] for k in next(iter(mc["models"].values()))["groups"]}
@@ -134,6 +161,9 @@ def readme(folder: str) -> str:
              "The design, the endpoints and the decision rules are fixed in `PREREGISTRATION.md` (committed before any "
              "of these runs). Reproduce: the commands there, then `python -m experiments.study " +
              os.path.relpath(folder) + "`.", ""]
+    notes = os.path.join(folder, "notes.md")  # the reading of the endpoints, written once they are in
+    if os.path.exists(notes):
+        lines += [open(notes).read().strip(), ""]
     for env in ENVS:
         lines += env_section(results, folder, env)
     return "\n".join(lines) + "\n"

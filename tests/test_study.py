@@ -14,7 +14,7 @@ from gralb_jax.errors import GralbError
 
 def _cell(folder, env, cell, seeds, returns):
     per_seed = [{"seed": s, "tasks": {k: {"return_mean": r[i], "return_std": 1.0, "episode_length": 150}
-                                      for i, k in enumerate("abc")}} for s, r in zip(seeds, returns)]
+                                      for i, k in enumerate("abc")}} for s, r in zip(seeds, returns, strict=True)]
     with open(os.path.join(folder, f"{env}__{cell}.json"), "w") as f:
         json.dump({"env": env, "cell": cell, "seeds": seeds, "eval_episodes": 4, "per_seed": per_seed}, f)
 
