@@ -14,7 +14,8 @@ def test_meta_training_reports_the_adaptation_step(hc):
     state = exp.trainer.init(jax.random.PRNGKey(0))
     state, m = jax.jit(exp.trainer.iteration)(state)
     m = jax.device_get(m)
-    psi = np.asarray(jax.tree.leaves(state.params["psi"]))
+    psi = np.asarray(jax.tree.leaves(exp.learner.step_sizes(state.params)))  # the sizes the step uses
+    assert psi.min() > 0  # the default sigmoid parameterisation
     assert float(m["psi_min"]) == psi.min() and float(m["psi_max"]) == psi.max()
     assert float(m["psi_min"]) <= float(m["psi_median"]) <= float(m["psi_max"])
     assert 0 <= float(m["window_worse_share"]) <= 1 and float(m["window_ratio_median"]) <= float(m["window_ratio_p99"])
