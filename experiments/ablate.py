@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from experiments import workers
-from experiments.figures import mean_ci, welch_ci
+from experiments.figures import folder_notes, mean_ci, welch_ci
 from gralb_jax import evaluation, experiment, runtime
 from gralb_jax.configs import apply_overrides, get_config, parse_overrides
 from gralb_jax.driver import train
@@ -170,9 +170,7 @@ def readme(out: str) -> str:
              "| ablation | what | validation return | err pre | err post | err post, partial windows | plan gap | "
              "failed episodes | psi min / median / max | window post/pre median, p99, worse share | clipped share | s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    notes_path = os.path.join(out, "notes.md")  # what holds for the whole folder (e.g. the defaults it ran under)
-    if os.path.exists(notes_path):
-        lines[2:2] = [open(notes_path).read().strip(), ""]
+    lines[2:2] = folder_notes(out)
     # {"name": text}: runs whose clock was disturbed (a process paused, a machine shared)
     remarks_path = os.path.join(out, "remarks.json")
     remarks = json.load(open(remarks_path)) if os.path.exists(remarks_path) else {}

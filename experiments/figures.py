@@ -427,6 +427,16 @@ def _remarks(folder: str) -> dict:
     return json.load(open(path)) if os.path.exists(path) else {}
 
 
+def folder_notes(folder: str) -> list[str]:
+    """README lines of `folder/notes.md` (what holds for the whole folder: the defaults it ran under, the reading
+    of its endpoints), then a blank line; none if the file does not exist."""
+    path = os.path.join(folder, "notes.md")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [f.read().strip(), ""]
+
+
 def readme(results: dict, folder: str, figures: list[str]) -> str:
     any_r = next(iter(results.values()))
     preset, seeds = any_r["preset"], len(any_r["seeds"])
@@ -444,9 +454,7 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
                   "paper's and say little about its claims at paper size; they are the first complete answer this "
                   "code can give on a CPU, and a check that every part of the pipeline runs. The paper-size cells "
                   "are `python -m experiments.reproduce --preset paper --seeds 5` on a GPU.", ""]
-    notes = os.path.join(folder, "notes.md")  # what holds for the whole folder (e.g. the defaults it ran under)
-    if os.path.exists(notes):
-        lines += [open(notes).read().strip(), ""]
+    lines += folder_notes(folder)
     lines += ["Reproduce: `" + f"python -m experiments.reproduce --preset {preset} --seeds {seeds} "
               f"--eval-episodes {any_r.get('eval_episodes', cfg['eval_episodes'])} --out {out_arg}` (skips the cells "
               f"that exist), then `python -m experiments.figures {out_arg}`.", "",

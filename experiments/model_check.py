@@ -284,8 +284,7 @@ def comparisons(result: dict) -> list[tuple[str, str, bool]]:
             out.append((a, b, paired))
     for name in models:  # each run's step against no step, on the same checkpoint
         for other in (f"{name}:pre", f"{name}:de"):
-            if other in models and (name, other, True) not in out and (other, name, True) not in out \
-                    and not (name == "grbal" and other == "grbal:pre"):
+            if other in models and (name, other, True) not in out and (other, name, True) not in out:
                 out.append((name, other, True) if other.endswith(":pre") else (other, name, True))
     if "reference" in models:  # ablation runs: each change against the reference meta-model
         out += [(name, "reference", False) for name in models if name.startswith("ref_") and ":" not in name

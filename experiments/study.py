@@ -18,7 +18,7 @@ import numpy as np
 from scipy import stats
 
 from experiments import model_check
-from experiments.figures import load, mean_ci, seed_values, welch_ci
+from experiments.figures import folder_notes, load, mean_ci, seed_values, welch_ci
 from gralb_jax import runtime
 from gralb_jax.errors import GralbError
 
@@ -111,29 +111,24 @@ def env_section(results: dict, folder: str, env: str) -> list[str]:
                      + f" | {mm:.1f} ± {mh:.1f} | {ssd:.1f} | {esd:.1f} |")
     lines += ["", "Mean ± 95% t half-width over seeds; seed SD: of a task's per-seed means; episode SD: within a seed.",
               "", "| endpoint | difference [95% interval] | interval | reading |", "| --- | --- | --- | --- |"]
-    d = welch_ci(task_mean(g, letters), task_mean(m, letters))
-    lines.append(f"| **primary**: GrBAL - MB, mean of the tasks | {_ci(*d)} | Welch over seeds | "
-                 f"{_verdict(d[1], d[2], 'GrBAL', 'MB')} |")
+    def row(label, a, b, names, paired=False):
+        d = (paired_ci if paired else welch_ci)(a, b)
+        how = ("paired t (same checkpoints)" if "mean" in label else "paired t") if paired else "Welch over seeds"
+        lines.append(f"| {label} | {_ci(*d)} | {how} | {_verdict(d[1], d[2], *names)} |")
+
+    row("**primary**: GrBAL - MB, mean of the tasks", task_mean(g, letters), task_mean(m, letters), ("GrBAL", "MB"))
     for k in letters:
-        d = welch_ci(seed_values(g, k), seed_values(m, k))
-        lines.append(f"| GrBAL - MB, ({k}) | {_ci(*d)} | Welch over seeds | {_verdict(d[1], d[2], 'GrBAL', 'MB')} |")
+        row(f"GrBAL - MB, ({k})", seed_values(g, k), seed_values(m, k), ("GrBAL", "MB"))
     if "mbde" in cells:
         de = cells["mbde"]
         if de["seeds"] != m["seeds"]:
             raise GralbError(f"{env}: the mbde cell's seeds {de['seeds']} are not the mb cell's {m['seeds']}")
-        d = paired_ci(task_mean(de, letters), task_mean(m, letters))
-        lines.append(f"| MB+DE - MB, mean of the tasks | {_ci(*d)} | paired t (same checkpoints) | "
-                     f"{_verdict(d[1], d[2], 'MB+DE', 'MB')} |")
+        row("MB+DE - MB, mean of the tasks", task_mean(de, letters), task_mean(m, letters), ("MB+DE", "MB"), True)
         for k in letters:
-            d = paired_ci(seed_values(de, k), seed_values(m, k))
-            lines.append(f"| MB+DE - MB, ({k}) | {_ci(*d)} | paired t | {_verdict(d[1], d[2], 'MB+DE', 'MB')} |")
-        d = welch_ci(task_mean(g, letters), task_mean(de, letters))
-        lines.append(f"| GrBAL - MB+DE, mean of the tasks | {_ci(*d)} | Welch over seeds | "
-                     f"{_verdict(d[1], d[2], 'GrBAL', 'MB+DE')} |")
+            row(f"MB+DE - MB, ({k})", seed_values(de, k), seed_values(m, k), ("MB+DE", "MB"), True)
+        row("GrBAL - MB+DE, mean of the tasks", task_mean(g, letters), task_mean(de, letters), ("GrBAL", "MB+DE"))
     if "rebal" in cells:
-        d = welch_ci(task_mean(cells["rebal"], letters), task_mean(m, letters))
-        lines.append(f"| ReBAL - MB, mean of the tasks | {_ci(*d)} | Welch over seeds | "
-                     f"{_verdict(d[1], d[2], 'ReBAL', 'MB')} |")
+        row("ReBAL - MB, mean of the tasks", task_mean(cells["rebal"], letters), task_mean(m, letters), ("ReBAL", "MB"))
     sa, sb = np.std(task_mean(g, letters), ddof=1), np.std(task_mean(m, letters), ddof=1)
     lines += ["", f"Realised design: the seed SD of the mean of the tasks is {sa:.1f} (GrBAL) and {sb:.1f} (MB); with "
               f"{len(g['seeds'])} and {len(m['seeds'])} seeds the primary endpoint detects a difference of "
@@ -161,9 +156,7 @@ def readme(folder: str) -> str:
              "The design, the endpoints and the decision rules are fixed in `PREREGISTRATION.md` (committed before any "
              "of these runs). Reproduce: the commands there, then `python -m experiments.study " +
              os.path.relpath(folder) + "`.", ""]
-    notes = os.path.join(folder, "notes.md")  # the reading of the endpoints, written once they are in
-    if os.path.exists(notes):
-        lines += [open(notes).read().strip(), ""]
+    lines += folder_notes(folder)  # the reading of the endpoints, written once they are in
     for env in ENVS:
         lines += env_section(results, folder, env)
     return "\n".join(lines) + "\n"

@@ -444,7 +444,8 @@ RULES: dict[str, tuple] = {
 # Fields that only some algorithms use; a user override of one elsewhere gets a one-line warning.
 APPLIES_TO = {
     "psi_lr": ("grbal",), "learn_psi": ("grbal",), "first_order": ("grbal",), "psi_param": ("grbal",),
-    "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"), "epoch_unit": ("grbal", "rebal"),
+    "psi_max": ("grbal",), "psi_shape": ("grbal",), "clip_apart": ("grbal",), "partial_windows": ("grbal", "rebal"),
+    "epoch_unit": ("grbal", "rebal"),
     "rnn_hidden": ("rebal",), "rnn_cell": ("rebal",), "hidden_sizes": ("grbal", "mb", "mbde"),
     "inner_lr": ("grbal", "mb", "mbde"), "adapt_min": ("grbal", "rebal", "mbde"), "adapt_guard": ("grbal", "rebal", "mbde"),
     **{k: MODEL_FREE for k in ("budget", "policy_hidden_sizes", "discount", "gae_lambda")},
