@@ -41,10 +41,11 @@ VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float3
 def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, seed: int = 0, out_path=None) -> dict:
     """Rows per variant (see the module docstring); written to out_path after each one, if given."""
 
-    exp, state = experiment.load(checkpoint)
+    exp, seeds_state = experiment.load(checkpoint)
     cfg, env = exp.cfg, exp.env
     if cfg.algo == "rebal":
         raise SystemExit("the precision study is for MLP checkpoints (grbal, mb)")
+    state = jax.tree.map(lambda x: x[0], seeds_state)  # the run's first seed
     n = int(state.data.num_transitions())
     if n == 0:
         raise SystemExit(f"{checkpoint}: the checkpoint holds no data to measure prediction error on")
@@ -80,7 +81,8 @@ def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, se
                 dev = np.abs(pred - ref_pred) / np.asarray(state.norm.delta_std)
                 row.update(pred_dev_max=float(dev.max()), pred_dev_mean=float(dev.mean()))
             if letters:
-                res = experiment.evaluate(vexp, state, letters, episodes, jax.random.PRNGKey(seed + 1), T)
+                res, = experiment.evaluate(vexp, jax.tree.map(lambda x: x[:1], seeds_state), letters, episodes,
+                                           jax.random.PRNGKey(seed + 1)[None], T)
                 row["returns"] = {k: v["return_mean"] for k, v in res.items() if not k.startswith("_")}
                 row["err_post"] = {k: v["err_post"] for k, v in res.items() if not k.startswith("_")}
         out["rows"].append(row)

@@ -366,12 +366,12 @@ def bench_c_mujoco(env_name, env, rows):
 def timed_iterations(trainer, n: int, key=None):
     """Compile collection and meta-training apart (ahead of time), then run n iterations of Alg. 1.
 
-    key: the init key (default PRNGKey(0); a seed batch takes one key per seed).
+    key: the init keys [S, 2] of the trainer's seeds (default: PRNGKey(0) as the one seed).
     Returns (compile_s, [(collect_s, meta_train_s, train_steps)] per iteration, {"collect": compiled,
     "meta_train": compiled, "state": final state}). A compiled program raises on any change of shape
     or sharding, so finishing means nothing recompiled.
     """
-    state = trainer.init(jax.random.PRNGKey(0) if key is None else key)
+    state = trainer.init(jax.random.PRNGKey(0)[None] if key is None else key)
     t0 = time.perf_counter()
     opts = runtime.compiler_options(False)
     collect = jax.jit(trainer.collect).lower(state).compile(compiler_options=opts)

@@ -119,7 +119,6 @@ def run_ablation(name: str, env: str, preset: str, seeds: int, base: dict, out: 
                                        {k: str(v) for k, v in _resolve(over, exp.cfg).items()})
     table = evaluation.validation_tasks(exp.env, validation)
     res = experiment.evaluate(exp, state, table, episodes, experiment.init_keys(exp.cfg, offset=7), None)
-    res = res if exp.seed_axis else [res]
     rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl")) if line.strip()]
     last = rows[-1]
 

@@ -164,11 +164,8 @@ def score_run(exp, state, data, scale, M: int, K: int) -> dict:
         variants["mbde"] = (experiment.for_test_time(exp, "mbde"), True)
     out = {}
     for name, (e, adapt) in variants.items():
-        fn = make_scorer(e.learner, M, K, scale, adapt)
-        if e.seed_axis:
-            fn = jax.vmap(fn, in_axes=(0, 0, None, None))
-        err = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, past, future)), np.float64)
-        out[name] = err if e.seed_axis else err[None]
+        fn = jax.vmap(make_scorer(e.learner, M, K, scale, adapt), in_axes=(0, 0, None, None))
+        out[name] = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, past, future)), np.float64)
     return out
 
 

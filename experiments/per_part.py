@@ -17,7 +17,7 @@ import numpy as np
 from gralb_jax import experiment
 from gralb_jax.envs.ant import LEG_GEOMS
 from gralb_jax.errors import GralbError
-from gralb_jax.evaluation import run_tasks
+from gralb_jax.evaluation import rollouts
 
 
 def parts(env):
@@ -34,9 +34,11 @@ def per_part(checkpoint: str, episodes: int, seed: int, test_planner: bool) -> d
     cfg, env = exp.cfg, exp.env
     labelled = parts(env)
     tasks = [t for _, t in labelled for _ in range(episodes)]
-    roll = run_tasks(env, exp.learner, experiment.planner_config(cfg, test=test_planner), cfg.M, cfg.K, state.params,
-                     state.norm, tasks, jax.random.PRNGKey(seed), cfg.episode_length)
-    ret = np.asarray(roll.reward.sum(-1)).reshape(len(labelled), episodes)
+    if cfg.num_seeds != 1:
+        raise GralbError(f"{checkpoint} holds {cfg.num_seeds} seeds; per_part reads a single-seed run")
+    roll = rollouts(env, exp.learner, experiment.planner_config(cfg, test=test_planner), cfg.M, cfg.K, state.params,
+                    state.norm, tasks, jax.random.PRNGKey(seed)[None], cfg.episode_length)
+    ret = np.asarray(roll.reward[0].sum(-1)).reshape(len(labelled), episodes)
     return {label: {"return_mean": float(r.mean()), "return_std": float(r.std())} for (label, _), r in zip(labelled, ret, strict=True)}
 
 

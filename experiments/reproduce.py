@@ -166,7 +166,6 @@ def run_random(env_name: str, preset: str, seeds: int, seed: int, eval_episodes:
     t0 = time.perf_counter()
     res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T,
                               detail=True, explore=True)
-    res = res if exp.seed_axis else [res]
     result = {**_header(exp, "random"), "algo": "random", "eval_episodes": cfg.eval_episodes,
               "wall_s": {"final_eval": time.perf_counter() - t0}, "curve": [], "per_seed": _per_seed(exp, res)}
     _write(os.path.join(out, f"{env_name}__random.json"), result)
@@ -201,7 +200,6 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
             return row
         for v, fn in per_iter.items():
             res = fn(experiment.init_keys(cfg, offset=10_000 + it), state)
-            res = res if exp.seed_axis else [res]
             row[f"test_return{'_' + v if v else ''}"] = {k: [r[k]["return_mean"] for r in res] for k in letters}
         return row
 
@@ -215,7 +213,6 @@ def run_trained(env_name: str, cell: str, preset: str, seeds: int, seed: int, ev
         t1 = time.perf_counter()
         res = experiment.evaluate(e, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T,
                                   detail=True)
-        res = res if e.seed_axis else [res]
         file_cell = v or ("mb" if cell == "mbde" else cell)
         key = f"test_return{'_' + v if v else ''}"
         result = {**_header(e, file_cell), "algo": e.cfg.algo, "eval_episodes": cfg.eval_episodes,

@@ -50,7 +50,8 @@ def evaluation(d):
         env = res.get("config", {}).get("env") or stem.rsplit("_", 1)[0]
         # the column is the file's name past the env ("grbal", "mbde", "grbal_fixedpsi", ...)
         label = stem[len(env) + 1:] if stem.startswith(env + "_") else stem
-        by_env.setdefault(env, {})[label] = res["results"]
+        results = res["results"]  # a list over seeds (older files: one dict); the table shows the first seed
+        by_env.setdefault(env, {})[label] = results[0] if isinstance(results, list) else results
     known = ("grbal", "rebal", "mb", "mbde")
     for env, algos in by_env.items():
         names = [a for a in known if a in algos] + sorted(a for a in algos if a not in known)

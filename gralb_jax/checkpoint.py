@@ -17,6 +17,9 @@ import orbax.checkpoint as ocp
 from gralb_jax.errors import GralbError
 
 CHECKSUM_FILE = "gralb_sha256.json"
+# Every state carries a leading seed axis [S]. Checkpoints written before that (no "state_layout" in their
+# metadata) of a single-seed run hold the state without it; `restore` adds it.
+STATE_LAYOUT = "seeds"
 
 
 def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
@@ -62,7 +65,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
          after_commit=None) -> None:
     """Save `state` as `step` with the config and `extra` as metadata, then its checksums. after_commit():
     called between orbax's commit and the checksums (the fault tests stop a process there)."""
-    meta = {"config": cfg_dict, **(extra or {})}
+    meta = {"config": cfg_dict, "state_layout": STATE_LAYOUT, **(extra or {})}
     mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
                                             meta=ocp.args.JsonSave(meta)))
     mngr.wait_until_finished()
@@ -146,12 +149,34 @@ def _check_finite(state, where: str) -> None:
             raise GralbError(f"corrupt checkpoint {where}: {jax.tree_util.keystr(path)} holds non-finite values")
 
 
+def _unbatched(meta: dict) -> bool:
+    """Whether a checkpoint holds a single-seed state without the seed axis (written before every state
+    carried one)."""
+    config = meta.get("config") or {}
+    return meta.get("state_layout") != STATE_LAYOUT and config.get("num_seeds", 1) == 1
+
+
 def restore(workdir: str, abstract_state, step: int | None = None):
     """Restore the state saved at `step` (latest if None) into the structure of `abstract_state`
-    (arrays or ShapeDtypeStructs), placed as those leaves are, after checking its checksums and that
-    every array is finite."""
+    (arrays or ShapeDtypeStructs, leaves [S, ...]), placed as those leaves are, after checking its
+    checksums and that every array is finite. A single-seed checkpoint saved without the seed axis is
+    restored with it added."""
     step, meta = read_meta(workdir, step)
     verify(workdir, step)
+    if _unbatched(meta):
+        lead = {np.shape(x)[0] for x in jax.tree.leaves(abstract_state)}
+        if lead != {1}:
+            raise GralbError(f"checkpoint {_step_dir(workdir, step)} holds one seed without a seed axis; restore "
+                             f"it with num_seeds=1")
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), abstract_state)
+        step, state, meta = _restore(workdir, one, step, meta)
+        batched = jax.tree.map(lambda x, a: jax.device_put(jnp.asarray(x)[None], _target(a).sharding), state,
+                               abstract_state)
+        return step, batched, meta
+    return _restore(workdir, abstract_state, step, meta)
+
+
+def _restore(workdir: str, abstract_state, step: int, meta: dict):
     mngr = manager(workdir)
     target = _without_empty(jax.tree.map(_target, abstract_state))
     try:

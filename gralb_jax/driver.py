@@ -22,12 +22,8 @@ from gralb_jax.errors import GralbError
 
 
 def _host(metrics) -> dict:
-    """Scalars as floats; with a seed axis, [S] arrays as lists of floats."""
-    def value(v):
-        v = np.asarray(v)
-        return float(v) if v.ndim == 0 else [float(x) for x in v]
-
-    return {k: value(v) for k, v in jax.device_get(metrics).items()}
+    """Per-seed metrics [S] as lists of floats."""
+    return {k: [float(x) for x in np.ravel(v)] for k, v in jax.device_get(metrics).items()}
 
 
 def _mean(v) -> float:
@@ -40,17 +36,11 @@ def _compile(fn, state, options: dict):
     return compiled, time.perf_counter() - t0
 
 
-# GRALB_JAX_FAULT="ITERATION:POINT" ends the process (exit status 137, as a kill -9) at POINT of that
-# iteration's save: before_save, after_commit (orbax committed, no checksums yet), after_save, mid_row (half
-# the metrics row written), after_row. The fault tests use it to stop a real training process there.
-FAULT_POINTS = ("before_save", "after_commit", "after_save", "mid_row", "after_row")
-
-
-def _fault(point: str, iteration: int) -> None:
-    spec = os.environ.get("GRALB_JAX_FAULT", "")
-    if spec and spec == f"{iteration}:{point}":
-        sys.stdout.flush()
-        os._exit(137)
+# The points of an iteration's save at which `train` calls its `on_event(point, iteration, **context)`:
+# before_save, after_commit (orbax committed, no checksums yet), after_save, before_row (context: the open
+# metrics file `log` and the row's `line`, not yet written), after_row. The fault tests stop a real
+# training process at each of them (tests/fault_train.py).
+SAVE_POINTS = ("before_save", "after_commit", "after_save", "before_row", "after_row")
 
 
 def _reconcile_metrics(path: str, start: int, restored_row: dict | None) -> None:
@@ -80,7 +70,7 @@ def _restore_extended(workdir, step, saved: Config, state):
     """Restore checkpoint `step` onto this run's devices; a run resumed with more iterations than it was
     started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
     target = state
-    axis = 1 if saved.num_seeds > 1 else 0  # the dataset's path axis, after the seed axis if there is one
+    axis = 1  # the dataset's path axis, after the seed axis
     old_cap = experiment.trainer_config(saved).capacity
     grow = saved.env not in OFFLINE_ENVS and hasattr(state, "data") and old_cap != state.data.obs.shape[axis]
     if grow:
@@ -102,10 +92,10 @@ def _restore_extended(workdir, step, saved: Config, state):
 
 
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
-          time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None):
+          time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None, on_event=None):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
 
-    With num_seeds > 1 every seed trains in the same program (a leading seed axis on the state) and each
+    Every seed trains in the same program (a leading seed axis [S] on the state, S = num_seeds) and each
     metric of a row is a list over the seeds (row["seeds"]).
     stop_after: end after this many iterations of this call (as if killed after a checkpoint).
     time_budget_s: start no iteration that would end past this many seconds of the loop (a shortened
@@ -113,7 +103,9 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     log_fn(row): called with each iteration's metrics row.
     on_iteration(iteration, state, exp) -> dict: called after each iteration's checkpoint (e.g. an
       evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
+    on_event(point, iteration, **context): called at each of `SAVE_POINTS`.
     """
+    event = on_event or (lambda point, iteration, **context: None)
     exp = experiment.build(cfg, collect_sim_data=collect_sim)
     trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
@@ -166,7 +158,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                     state, metrics = iteration(state)
                     metrics = _host(metrics)
                     timing = {"iteration_s": time.perf_counter() - t0}
-                row = {"iteration": it, **({"seeds": list(exp.seeds)} if exp.seed_axis else {}), **metrics, **timing,
+                row = {"iteration": it, "seeds": list(exp.seeds), **metrics, **timing,
                        **(compile_s if it == start else {})}
                 if "params_finite" in metrics and min(np.ravel(metrics["params_finite"])) < 1.0:
                     raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
@@ -175,18 +167,15 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
                     t_hook = time.perf_counter()
                     row.update(on_iteration(it, state, exp) or {})
                     row["hook_s"] = time.perf_counter() - t_hook
-                _fault("before_save", it)
+                event("before_save", it)
                 ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra},
-                          after_commit=lambda it=it: _fault("after_commit", it))
-                _fault("after_save", it)
+                          after_commit=lambda it=it: event("after_commit", it))
+                event("after_save", it)
                 line = json.dumps(row) + "\n"
-                if os.environ.get("GRALB_JAX_FAULT") == f"{it}:mid_row":
-                    log.write(line[: len(line) // 2])
-                    log.flush()
-                    _fault("mid_row", it)
+                event("before_row", it, log=log, line=line)
                 log.write(line)
                 log.flush()
-                _fault("after_row", it)
+                event("after_row", it)
                 for k, v in row.items():
                     if isinstance(v, list) and k != "seeds":
                         for s, x in zip(exp.seeds, v, strict=True):

@@ -56,14 +56,13 @@ def main(argv=None):
     letters = evaluation.validation_tasks(exp.env, args.validation) if args.validation else \
         evaluation.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval_episodes
-    keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)]) \
-        if exp.seed_axis else jax.random.PRNGKey(args.seed)
+    keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)])
     res = experiment.evaluate(exp, state, letters, episodes, keys, T)
     print(experiment.format_tables(exp, res))
     workdir, _ = experiment.workdir_of(args.checkpoint)
     out = args.out or os.path.join(workdir, f"eval_{cfg.algo}.json" if args.algo else "eval.json")
     with open(out, "w") as f:
-        json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
+        json.dump({"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res}, f, indent=1)
     print(f"wrote {out}")
 
 

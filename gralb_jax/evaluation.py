@@ -51,25 +51,22 @@ def task_table(env: envs.Env, letters: list[str], episode_length: int, validatio
 
 
 def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, tasks: list,
-                  episode_length: int, seed_axis: bool = False, compiler_options: dict | None = None):
-    """`run(key, params, norm, explore) -> Rollout` of Algorithm 2 on every task of `tasks` (one episode
-    each), compiled on its first call and reused after: leaves [len(tasks), T, ...], or [S, len(tasks),
-    T, ...] with `seed_axis` (params, norm and key then carry a leading [S] axis, and seed s's episodes
-    use the keys a single-seed call with key[s] uses). explore: uniform random actions instead of the
-    planner (the random-policy anchor)."""
+                  episode_length: int, compiler_options: dict | None = None):
+    """`run(keys, params, norm, explore) -> Rollout` of Algorithm 2 on every task of `tasks` (one episode
+    each) for every seed: keys [S, 2], params and norm with a leading [S] axis; leaves [S, len(tasks), T,
+    ...], seed s's episodes from the split of keys[s]. Compiled on its first call and reused after.
+    explore: uniform random actions instead of the planner (the random-policy anchor)."""
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
     one = online.make_batched_rollout(env, learner, planner_cfg, M, K, episode_length)
     n = len(tasks)
-    if seed_axis:
-        def program(keys, p, nm, b, e):
-            return jax.vmap(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
-    else:
-        def program(k, p, nm, b, e):
-            return one(jax.random.split(k, n), p, nm, b, e)
+
+    def program(keys, p, nm, b, e):
+        return jax.vmap(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
+
     compiled = {}
 
-    def run(key, params, norm, explore: bool = False):
-        args = (key, params, norm, batch, jnp.bool_(explore))
+    def run(keys, params, norm, explore: bool = False):
+        args = (keys, params, norm, batch, jnp.bool_(explore))
         if "fn" not in compiled:
             compiled["fn"] = jax.jit(program).lower(*args).compile(compiler_options=compiler_options or {})
         return jax.device_get(compiled["fn"](*args))
@@ -78,41 +75,33 @@ def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M
 
 
 def rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm, tasks: list,
-             key, episode_length: int, compiler_options: dict | None = None, seed_axis: bool = False,
-             explore: bool = False):
-    """One call of `make_rollouts`' program: the host Rollout."""
-    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, episode_length, seed_axis, compiler_options)
-    return run(key, params, norm, explore)
+             keys, episode_length: int, compiler_options: dict | None = None, explore: bool = False):
+    """One call of `make_rollouts`' program: the host Rollout, leaves [S, len(tasks), T, ...]."""
+    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, episode_length, compiler_options)
+    return run(keys, params, norm, explore)
+
+
+def _per_seed(tree, s: int):
+    return jax.tree.map(lambda x: x[s], tree)
 
 
 def make_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, letters: list[str],
-                   episodes: int, episode_length: int, seed_axis: bool = False, compiler_options: dict | None = None,
-                   detail: bool = False):
-    """`evaluate_fn(key, params, norm, explore=False)`: the results of `evaluate` (or, with `seed_axis`, of
-    `evaluate_seeds`) from one program compiled once, for evaluating a run after every iteration."""
+                   episodes: int, episode_length: int, compiler_options: dict | None = None, detail: bool = False):
+    """`evaluate_fn(keys, params, norm, explore=False)`: the results of `evaluate` from one program compiled
+    once, for evaluating a run after every iteration."""
     T = episode_length
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
-    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, T, seed_axis, compiler_options)
+    run = make_rollouts(env, learner, planner_cfg, M, K, tasks, T, compiler_options)
 
-    def evaluate_fn(key, params, norm, explore: bool = False):
+    def evaluate_fn(keys, params, norm, explore: bool = False):
         t0 = time.perf_counter()
-        roll = run(key, params, norm, explore)
+        roll = run(keys, params, norm, explore)
         seconds = time.perf_counter() - t0
-        stats = lambda r: summarise(env, r, table, episodes, T, detail, M, K, planner_cfg.horizon)  # noqa: E731
-        if not seed_axis:
-            return {**stats(roll), "_seconds": seconds}
-        return [{**stats(jax.tree.map(lambda x, s=s: x[s], roll)), "_seconds": seconds}
-                for s in range(roll.reward.shape[0])]
+        return [{**summarise(env, _per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
+                 "_seconds": seconds} for s in range(roll.reward.shape[0])]
 
     return evaluate_fn
-
-
-def run_tasks(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
-              tasks: list, key, episode_length: int, compiler_options: dict | None = None):
-    """Algorithm 2 on every task of `tasks` (one episode each) in one vmapped call; the Rollout, on
-    the host, with leaves [len(tasks), T, ...]."""
-    return rollouts(env, learner, planner_cfg, M, K, params, norm, tasks, key, episode_length, compiler_options)
 
 
 def _masked_per_step(e, w):
@@ -198,30 +187,22 @@ def summarise(env: envs.Env, roll, tasks: dict, episodes: int, episode_length: i
 
 
 def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
-             letters, episodes: int, key, episode_length: int, compiler_options: dict | None = None,
-             detail: bool = False, explore: bool = False) -> dict:
-    """Every (task, episode) pair in one vmapped call; {letter: stats} and "_seconds". letters: test task
+             letters, episodes: int, keys, episode_length: int, compiler_options: dict | None = None,
+             detail: bool = False, explore: bool = False) -> list[dict]:
+    """Every (seed, task, episode) in one compiled program: params, norm and keys carry a leading [S] axis;
+    a list of S {letter: stats} dicts, each with "_seconds" (the whole program's). letters: test task
     letters, or a `task_table` (validation tasks, say)."""
-    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, False, compiler_options,
-                          detail)(key, params, norm, explore)
-
-
-def evaluate_seeds(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
-                   letters: list[str], episodes: int, keys, episode_length: int, compiler_options: dict | None = None,
-                   detail: bool = False, explore: bool = False) -> list[dict]:
-    """`evaluate` for every seed of a seed batch (params, norm, keys with a leading [S] axis) in one
-    compiled program: a list of S {letter: stats} dicts, each with "_seconds" (the whole program's)."""
-    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, True, compiler_options,
+    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, compiler_options,
                           detail)(keys, params, norm, explore)
 
 
 # ---- the model-free baselines ------------------------------------------------------------------
 
 def make_policy_evaluator(env: envs.Env, policy: pg.Policy, letters, episodes: int, episode_length: int,
-                          adapt_rollouts: int = 0, seed_axis: bool = False, compiler_options: dict | None = None,
-                          detail: bool = False):
-    """`evaluate_fn(key, params, obs_norm)`: a policy's results on test tasks (or a `task_table`), in the form
-    of `evaluate`'s, from one program compiled once. Each episode acts with the policy's mean action.
+                          adapt_rollouts: int = 0, compiler_options: dict | None = None, detail: bool = False):
+    """`evaluate_fn(keys, params, obs_norm)`: a policy's results on test tasks (or a `task_table`) for every
+    seed (keys [S, 2], params and obs_norm with a leading [S] axis), in the form of `evaluate`'s, from one
+    program compiled once. Each episode acts with the policy's mean action.
 
     adapt_rollouts = R > 0 (MAML-RL): each episode is preceded by R rollouts of the stochastic policy on the
     same task (its whole schedule, switches included), the inner policy-gradient step on them, and the
@@ -246,20 +227,17 @@ def make_policy_evaluator(env: envs.Env, policy: pg.Policy, letters, episodes: i
     def program(key, params, obs_norm):
         return jax.vmap(one, in_axes=(0, None, None, 0))(jax.random.split(key, n), params, obs_norm, batch)
 
-    if seed_axis:
-        program = jax.vmap(program)
     compiled = {}
 
-    def evaluate_fn(key, params, obs_norm):
+    def evaluate_fn(keys, params, obs_norm):
         t0 = time.perf_counter()
         if "fn" not in compiled:
-            compiled["fn"] = jax.jit(program).lower(key, params, obs_norm).compile(compiler_options=compiler_options or {})
-        paths, ret_pre = jax.device_get(compiled["fn"](key, params, obs_norm))
+            compiled["fn"] = jax.jit(jax.vmap(program)).lower(keys, params, obs_norm).compile(
+                compiler_options=compiler_options or {})
+        paths, ret_pre = jax.device_get(compiled["fn"](keys, params, obs_norm))
         seconds = time.perf_counter() - t0
-        if not seed_axis:
-            return {**summarise_paths(env, paths, ret_pre, table, episodes, T, detail), "_seconds": seconds}
-        return [{**summarise_paths(env, jax.tree.map(lambda x, s=s: x[s], paths), ret_pre[s], table, episodes, T,
-                                   detail), "_seconds": seconds} for s in range(paths.reward.shape[0])]
+        return [{**summarise_paths(env, _per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
+                 "_seconds": seconds} for s in range(paths.reward.shape[0])]
 
     return evaluate_fn
 
@@ -298,5 +276,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "evaluate_seeds", "format_table", "make_evaluator", "make_rollouts",
-           "resolve_tasks", "rollouts", "run_tasks", "summarise"]
+__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "format_table", "make_evaluator", "make_rollouts",
+           "resolve_tasks", "rollouts", "summarise"]

@@ -3,11 +3,13 @@ them. Every entry point (train, eval, render, the robot, the benchmarks) builds 
 this is the only module that reads a `Config` into the library's small typed configs.
 
     exp = build(get_config("ant_crippled", "grbal", "small"))   # env, learner, trainer
-    exp, state = load("runs/ant_crippled_grbal_small_s0")       # and the trained TrainState
-    results = evaluate(exp, state, letters=["h", "j"], episodes=2, key=jax.random.PRNGKey(1))
+    exp, state = load("runs/ant_crippled_grbal_small_s0")       # and the trained TrainState, leaves [S, ...]
+    results = evaluate(exp, state, ["h", "j"], 2, init_keys(exp.cfg, offset=1))   # one {letter: stats} per seed
 
-The model-free baselines (algo trpo, maml) build a `PolicyTrainer` and its `Policy` in place of the
-trainer and the learner, and evaluate their policy on the same test tasks.
+Every run carries a leading seed axis [S] (S = num_seeds, 1 included): its trainer is a `SeedBatch`,
+its states, checkpoints and results are per seed. The model-free baselines (algo trpo, maml, ppo) build
+a policy trainer and its policy in place of the trainer and the learner, and evaluate their policy on
+the same test tasks.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ class Experiment:
     cfg: Config
     env: envs.EnvSpec
     learner: Learner | Policy  # the model's update rule, or a model-free algorithm's policy
-    trainer: Trainer | PolicyTrainer | SeedBatch
+    trainer: SeedBatch  # the algorithm's trainer over a leading seed axis [S] (S = num_seeds, 1 included)
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -47,11 +49,6 @@ class Experiment:
     @property
     def model_free(self) -> bool:
         return self.cfg.algo in MODEL_FREE
-
-    @property
-    def seed_axis(self) -> bool:
-        """Whether the train state carries a leading seed axis (num_seeds > 1)."""
-        return self.cfg.num_seeds > 1
 
 
 # ---- Config -> the library's configs -------------------------------------------------------------
@@ -128,9 +125,8 @@ def seeds_of(cfg: Config) -> tuple[int, ...]:
 
 
 def init_keys(cfg: Config, offset: int = 0):
-    """The PRNG key of each seed (a stacked [S] array with a seed axis, else one key)."""
-    keys = [jax.random.PRNGKey(s + offset) for s in seeds_of(cfg)]
-    return jax.numpy.stack(keys) if cfg.num_seeds > 1 else keys[0]
+    """The PRNG keys [S, 2] of cfg's seeds: PRNGKey(seed + offset) for each."""
+    return jax.numpy.stack([jax.random.PRNGKey(s + offset) for s in seeds_of(cfg)])
 
 
 # ---- building and loading ------------------------------------------------------------------------
@@ -148,7 +144,7 @@ def _sample_task(cfg: Config, env: envs.Env):
 
 
 def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, arrays=None,
-                 num_paths: int | None = None) -> Trainer:
+                 num_paths: int | None = None) -> SeedBatch:
     """Algorithm 1 for cfg: on-policy collection in the env, or (offline envs) meta-training on `arrays`
     (obs, act, next_obs) [N, T, ...], or on `num_paths` paths' worth of structure (restoring)."""
     if cfg.model_dtype == "float16":
@@ -164,7 +160,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec, learner: Learner, mesh=None, ar
         trainer = OfflineTrainer(env, learner, tcfg, arrays=arrays, num_paths=num_paths, mesh=mesh)
     else:
         trainer = Trainer(env, learner, tcfg, mesh=mesh, sample_task=_sample_task(cfg, env))
-    return SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer
+    return SeedBatch(trainer, cfg.num_seeds)
 
 
 def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = False, mesh=None) -> Experiment:
@@ -174,10 +170,10 @@ def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = Fa
     env = envs.make(cfg.env)
     if cfg.algo == "ppo":
         trainer = PPOTrainer(env, ppo_config(cfg), mesh=mesh)
-        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)
+        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds))
     if cfg.algo in MODEL_FREE:
         trainer = PolicyTrainer(env, policy_trainer_config(cfg), mesh=mesh, sample_task=_sample_task(cfg, env))
-        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds) if cfg.num_seeds > 1 else trainer)
+        return Experiment(cfg, env, trainer.policy, SeedBatch(trainer, cfg.num_seeds))
     learner = make_learner(cfg, env)
     if not env.offline:
         return Experiment(cfg, env, learner, make_trainer(cfg, env, learner, mesh))
@@ -242,25 +238,17 @@ def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | No
     return dataclasses.replace(exp, cfg=cfg, learner=learner)
 
 
-def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: int, key,
-             episode_length: int | None = None, detail: bool = False, explore: bool = False):
-    """Algorithm 2 with cfg's test-time planner on test tasks `letters`: {letter: stats}, or with a seed
-    axis a list of them, one per seed (key then holds a key per seed, e.g. `init_keys(cfg, offset=1)`)."""
-    if not isinstance(exp.env, envs.Env):
-        raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
-    cfg = exp.cfg
-    if exp.model_free:
-        return make_evaluator(exp, letters, episodes, episode_length, detail)(key, state)
-    args = (exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, state.params, state.norm, letters,
-            episodes, key, episode_length or eval_episode_length(cfg), compiler_options(cfg))
-    if exp.seed_axis:
-        return evaluation.evaluate_seeds(*args, detail=detail, explore=explore)
-    return evaluation.evaluate(*args, detail=detail, explore=explore)
+def evaluate(exp: Experiment, state: TrainState, letters: list[str], episodes: int, keys,
+             episode_length: int | None = None, detail: bool = False, explore: bool = False) -> list[dict]:
+    """Algorithm 2 with cfg's test-time planner on test tasks `letters` for every seed of the state (its
+    leading [S] axis): a list of S {letter: stats}, seed s's episodes from keys[s] (e.g. `init_keys(cfg,
+    offset=1)`)."""
+    return make_evaluator(exp, letters, episodes, episode_length, detail)(keys, state, explore)
 
 
 def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_length: int | None = None,
                    detail: bool = False):
-    """`evaluate_fn(key, state, explore=False)`: `evaluate` from one program compiled once (for an
+    """`evaluate_fn(keys, state, explore=False)`: `evaluate` from one program compiled once (for an
     evaluation after every iteration)."""
     if not isinstance(exp.env, envs.Env):
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
@@ -268,13 +256,12 @@ def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_l
     if exp.model_free:
         R = cfg.num_envs // cfg.num_tasks if cfg.algo == "maml" else 0
         pfn = evaluation.make_policy_evaluator(exp.env, exp.learner, letters, episodes,
-                                               episode_length or eval_episode_length(cfg), R, exp.seed_axis,
-                                               compiler_options(cfg), detail)
-        return lambda key, state, explore=False: pfn(key, state.params, state.obs_norm)
+                                               episode_length or eval_episode_length(cfg), R, compiler_options(cfg),
+                                               detail)
+        return lambda keys, state, explore=False: pfn(keys, state.params, state.obs_norm)
     fn = evaluation.make_evaluator(exp.env, exp.learner, planner_config(cfg, test=True), cfg.M, cfg.K, letters,
-                                   episodes, episode_length or eval_episode_length(cfg), exp.seed_axis,
-                                   compiler_options(cfg), detail)
-    return lambda key, state, explore=False: fn(key, state.params, state.norm, explore)
+                                   episodes, episode_length or eval_episode_length(cfg), compiler_options(cfg), detail)
+    return lambda keys, state, explore=False: fn(keys, state.params, state.norm, explore)
 
 
 def table_title(cfg: Config) -> str:
@@ -282,10 +269,8 @@ def table_title(cfg: Config) -> str:
 
 
 def format_tables(exp: Experiment, results) -> str:
-    """The evaluation table of `evaluate`'s results, one per seed of a seed batch."""
+    """The evaluation tables of `evaluate`'s results, one per seed."""
     title = table_title(exp.cfg)
-    if not exp.seed_axis:
-        return evaluation.format_table(title, results)
     return "\n".join(evaluation.format_table(f"{title} seed={seed}", r) for seed, r in zip(exp.seeds, results, strict=True))
 
 
@@ -294,10 +279,11 @@ def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None 
     exp, state = load(checkpoint)
     if not exp.env.offline or exp.env.name != "millirobot":
         raise GralbError(f"{checkpoint} was trained on {exp.cfg.env}; the bridge runs millirobot checkpoints")
-    if exp.seed_axis:
+    if exp.cfg.num_seeds != 1:
         raise GralbError(f"{checkpoint} holds {exp.cfg.num_seeds} seeds; a robot runs one: train it with num_seeds=1")
     exp = for_test_time(exp, algo)
-    return ModelPolicy(exp.learner, state.params, state.norm, planner_config(exp.cfg, test=True), exp.cfg.M,
+    params, norm = jax.tree.map(lambda x: x[0], (state.params, state.norm))
+    return ModelPolicy(exp.learner, params, norm, planner_config(exp.cfg, test=True), exp.cfg.M,
                        trajectory, seed)
 
 

@@ -34,8 +34,9 @@ def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
         cfg = exp.cfg
         if exp.env.name != env.name:
             raise GralbError(f"checkpoint was trained on {cfg.env}, not on this env")
-        if exp.seed_axis:
+        if cfg.num_seeds != 1:
             raise GralbError(f"{checkpoint} holds {cfg.num_seeds} seeds; render a single-seed run")
+        state = jax.tree.map(lambda x: x[0], state)
         # Re-run the episode with qpos recorded: the rollouts return observations only, so replay their actions.
         if exp.model_free:  # the policy's mean action (MAML-RL: its unadapted policy)
             roll = jax.jit(make_policy_rollout(env, exp.learner, steps), static_argnums=4)

@@ -16,7 +16,8 @@ from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides
 from gralb_jax.driver import train
 
 
-def main(argv=None):
+def main(argv=None, on_event=None):
+    """The command line; on_event is `driver.train`'s (the fault tests install one)."""
     p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="hc_disabled", help=f"one of {list(ENVS)}")
     p.add_argument("--algo", default="grbal", help=f"one of {list(ALGOS)}")
@@ -36,7 +37,7 @@ def main(argv=None):
     workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
     state, history, exp = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
-                                time_budget_s=args.time_budget, collect_sim=args.collect_sim)
+                                time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event)
     for row in history:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
     if args.no_eval:
@@ -49,7 +50,7 @@ def main(argv=None):
     res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T)
     print(experiment.format_tables(exp, res))
     with open(os.path.join(workdir, "eval.json"), "w") as f:
-        json.dump({"config": cfg.to_dict(), "results": res}, f, indent=1)
+        json.dump({"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res}, f, indent=1)
 
 
 if __name__ == "__main__":

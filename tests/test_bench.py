@@ -75,8 +75,8 @@ def test_summarize_names_columns_by_file_and_env(tmp_path):
     summarize = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(summarize)
     cell = lambda r, e0, e1: {"return_mean": r, "return_std": 1.0, "err_pre": e0, "err_post": e1}
-    files = {"ant_crippled_mbde": ("ant_crippled", {"h": cell(2.0, 0.5, 0.4), "_seconds": 3.0}),
-             "ant_crippled_grbal": ("ant_crippled", {"h": cell(9.0, 0.3, 0.2), "_seconds": 3.0}),
+    files = {"ant_crippled_mbde": ("ant_crippled", [{"h": cell(2.0, 0.5, 0.4), "_seconds": 3.0}]),
+             "ant_crippled_grbal": ("ant_crippled", [{"h": cell(9.0, 0.3, 0.2), "_seconds": 3.0}, {"h": cell(0, 0, 0)}]),
              "hc_disabled_grbal_fixedpsi": ("hc_disabled", {"b": cell(4.0, 0.2, 0.1)})}
     for stem, (env, results) in files.items():
         (tmp_path / f"{stem}_eval.json").write_text(json.dumps({"config": {"env": env}, "results": results}))

@@ -26,11 +26,10 @@ ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval",
 
 
 def _train_cli(workdir, *extra, fault=None):
+    """`python -m gralb_jax.train`, or with fault="ITERATION:POINT" the same stopped there (fault_train.py)."""
     env = dict(os.environ, PYTHONPATH=ROOT)
-    env.pop("GRALB_JAX_FAULT", None)
-    if fault:
-        env["GRALB_JAX_FAULT"] = fault
-    return subprocess.run([sys.executable, "-m", "gralb_jax.train", *ARGS, "--workdir", workdir, *extra],
+    cmd = [os.path.join(ROOT, "tests", "fault_train.py"), fault] if fault else ["-m", "gralb_jax.train"]
+    return subprocess.run([sys.executable, *cmd, *ARGS, "--workdir", workdir, *extra],
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
 
 

@@ -11,9 +11,9 @@ from gralb_jax.configs import get_config
 
 def test_meta_training_reports_the_adaptation_step(hc):
     exp = experiment.build(get_config("hc_disabled", "grbal", "tiny", epochs=3))
-    state = exp.trainer.init(jax.random.PRNGKey(0))
+    state = exp.trainer.init(jax.random.PRNGKey(0)[None])
     state, m = jax.jit(exp.trainer.iteration)(state)
-    m = jax.device_get(m)
+    state, m = jax.tree.map(lambda x: x[0], (state, jax.device_get(m)))  # the one seed
     psi = np.asarray(jax.tree.leaves(exp.learner.step_sizes(state.params)))  # the sizes the step uses
     assert psi.min() > 0  # the default sigmoid parameterisation
     assert float(m["psi_min"]) == psi.min() and float(m["psi_max"]) == psi.max()
@@ -23,15 +23,15 @@ def test_meta_training_reports_the_adaptation_step(hc):
     assert 0 <= float(m["clipped_share"]) <= 1 and float(m["inner_grad_norm_max"]) > 0
     # Clipping counted: a bound below every gradient's norm clips every step.
     tight = experiment.build(get_config("hc_disabled", "grbal", "tiny", epochs=3, max_grad_norm=1e-6))
-    _, m2 = jax.jit(tight.trainer.iteration)(tight.trainer.init(jax.random.PRNGKey(0)))
-    assert float(m2["clipped_share"]) == 1.0
+    _, m2 = jax.jit(tight.trainer.iteration)(tight.trainer.init(jax.random.PRNGKey(0)[None]))
+    assert m2["clipped_share"].tolist() == [1.0]
 
 
 def test_evaluation_reports_partial_windows_plan_gap_and_failures(hc, ant):
     exp = experiment.build(get_config("hc_disabled", "grbal", "tiny"))
-    state = exp.trainer.init(jax.random.PRNGKey(0))
+    state = exp.trainer.init(jax.random.PRNGKey(0)[None])
     cfg = exp.cfg
-    res = experiment.evaluate(exp, state, ["a"], 2, jax.random.PRNGKey(1), 24)["a"]
+    res = experiment.evaluate(exp, state, ["a"], 2, jax.random.PRNGKey(1)[None], 24)[0]["a"]
     for key in ("err_pre_partial", "err_post_partial", "plan_return_predicted", "plan_return_obtained",
                 "failed_episodes", "diverged_episodes"):
         assert key in res and np.isfinite(res[key]), key

@@ -39,9 +39,9 @@ def test_meta_training_counts_an_epoch_in_targets(hc):
     for unit, per in (("target", 4), ("window", 8)):
         cfg = get_config("hc_disabled", "grbal", "tiny", epoch_unit=unit, epochs=2)
         exp = experiment.build(cfg)
-        _, m = jax.jit(exp.trainer.iteration)(exp.trainer.init(jax.random.PRNGKey(0)))
+        _, m = jax.jit(exp.trainer.iteration)(exp.trainer.init(jax.random.PRNGKey(0)[None]))
         n = cfg.num_envs * cfg.episode_length
-        assert int(m["train_steps"]) == cfg.epochs * -(-(n // per) // cfg.batch_size), unit
+        assert int(m["train_steps"][0]) == cfg.epochs * -(-(n // per) // cfg.batch_size), unit
 
 
 def _hc_window(env, key, n=24):

@@ -339,14 +339,15 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "trpo", "--preset", "tiny", "--workdir", str(wd),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wd / "metrics.jsonl")]
-    assert [r["iteration"] for r in rows] == [0, 1] and rows[1]["env_steps"] == 2 * 4 * 24
-    res = json.load(open(wd / "eval.json"))["results"]
+    assert [r["iteration"] for r in rows] == [0, 1] and rows[1]["env_steps"] == [2 * 4 * 24]
+    res, = json.load(open(wd / "eval.json"))["results"]  # one seed
     assert set(res) >= {"a", "b", "c"} and all(np.isfinite(res[k]["return_mean"]) for k in "abc")
     # The picture of a trained policy: its mean actions, replayed here one step at a time.
     env = envs.make("hc_disabled")
     task = envs.test_task(env, "c", 6)
     qpos = render.rollout_qpos(env, task, 6, jax.random.PRNGKey(4), str(wd))
     exp, state = experiment.load(str(wd))
+    state = jax.tree.map(lambda x: x[0], state)
     step, dist = jax.jit(env.step), jax.jit(exp.learner.dist)
     s = env.reset(jax.random.split(jax.random.PRNGKey(4))[0], task)
     for t in range(6):
@@ -364,5 +365,5 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wp / "metrics.jsonl")]
-    assert [r["env_steps"] for r in rows] == [40, 80]
-    assert set(json.load(open(wp / "eval.json"))["results"]) >= {"h", "i", "j"}
+    assert [r["env_steps"] for r in rows] == [[40], [80]]
+    assert set(json.load(open(wp / "eval.json"))["results"][0]) >= {"h", "i", "j"}

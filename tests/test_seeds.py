@@ -1,14 +1,17 @@
-"""Seeds as a batch axis: seed i of an S-seed program computes what a single-seed run of seed i computes,
-for a collection, a training step and an evaluation; the second iteration compiles nothing; S = 1 is the
-plain run; checkpoints hold every seed and resume."""
+"""Seeds as a batch axis, always: seed i of an S-seed program computes what a one-seed run of seed i
+computes, for a collection, a training step and an evaluation; the second iteration compiles nothing; one
+seed is the single-seed trainer's computation with the axis added; checkpoints hold every seed and resume,
+and a checkpoint written without the seed axis restores with it."""
 
 import jax
 import numpy as np
 import pytest
 
+from gralb_jax import checkpoint as ckpt
 from gralb_jax import experiment
 from gralb_jax.configs import get_config
 from gralb_jax.driver import train
+from gralb_jax.errors import GralbError
 from gralb_jax.meta_train import SeedBatch, Trainer
 
 SEEDS = 2
@@ -59,14 +62,15 @@ def test_seed_i_of_a_batch_equals_the_single_seed_run(runs):
     for i, (_, col, st, ms) in enumerate(singles):
         pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)
         # A collection (iteration 0, random actions): the same paths, statistics and key.
-        _close(pick(collected.data), col.data, what=f"collected data, seed {i}")
-        _close(pick(collected.norm), col.norm, what=f"normaliser, seed {i}")
+        _close(pick(collected.data), pick(col.data, 0), what=f"collected data, seed {i}")
+        _close(pick(collected.norm), pick(col.norm, 0), what=f"normaliser, seed {i}")
         # Two iterations, the second one planning with the model trained in the first.
-        _close(pick(state.params), st.params, rtol=1e-3, atol=1e-4, what=f"params, seed {i}")
-        _close(pick(state.opt_state), st.opt_state, rtol=1e-3, atol=1e-4, what=f"optimiser state, seed {i}")
+        _close(pick(state.params), pick(st.params, 0), rtol=1e-3, atol=1e-4, what=f"params, seed {i}")
+        _close(pick(state.opt_state), pick(st.opt_state, 0), rtol=1e-3, atol=1e-4, what=f"optimiser state, seed {i}")
         for it in range(2):
             for k in ("return", "train_loss_pre", "train_loss_post", "train_steps", "data_size"):
-                np.testing.assert_allclose(history[it][k][i], ms[it][k], rtol=2e-3, atol=1e-4, err_msg=f"{k} {it} {i}")
+                np.testing.assert_allclose(history[it][k][i], ms[it][k][0], rtol=2e-3, atol=1e-4,
+                                           err_msg=f"{k} {it} {i}")
     # The seeds really differ: their own tasks and data.
     obs = np.asarray(collected.data.obs)
     assert not np.allclose(obs[0], obs[1])
@@ -83,18 +87,50 @@ def test_evaluation_of_every_seed_in_one_program(runs):
     res = experiment.evaluate(batch, state, ["a", "c"], 2, keys, 24, detail=True)
     assert len(res) == SEEDS
     for i, (one, _, st, _) in enumerate(singles):
-        alone = experiment.evaluate(one, st, ["a", "c"], 2, jax.random.PRNGKey(i + 1), 24, detail=True)
+        alone, = experiment.evaluate(one, st, ["a", "c"], 2, experiment.init_keys(one.cfg, offset=1), 24, detail=True)
         for letter in ("a", "c"):
             np.testing.assert_allclose(res[i][letter]["returns"], alone[letter]["returns"], rtol=2e-3, atol=2e-3)
             np.testing.assert_allclose(res[i][letter]["err_post"], alone[letter]["err_post"], rtol=2e-3, atol=1e-5)
             assert len(res[i][letter]["err_pre_t"]) == 24 and sum(res[i][letter]["hist_post"]) > 0
 
 
-def test_one_seed_is_the_plain_run():
+def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():
     exp = experiment.build(_cfg())
-    assert isinstance(exp.trainer, Trainer) and not exp.seed_axis
-    state = exp.trainer.init(experiment.init_keys(exp.cfg))
-    assert state.data.obs.ndim == 3 and state.iteration.shape == ()
+    assert isinstance(exp.trainer, SeedBatch) and isinstance(exp.trainer.trainer, Trainer)
+    keys = experiment.init_keys(exp.cfg)
+    assert keys.shape == (1, 2)
+    state = exp.trainer.init(keys)
+    assert state.data.obs.shape[:2] == (1, exp.cfg.num_iterations * exp.cfg.num_envs) and state.iteration.shape == (1,)
+    plain = exp.trainer.trainer.init(keys[0])
+    _close(jax.tree.map(lambda x: x[0], state), plain, rtol=0, atol=0, what="init")
+    batched, m = jax.jit(exp.trainer.collect)(state)
+    single, m1 = jax.jit(exp.trainer.trainer.collect)(plain)
+    _close(jax.tree.map(lambda x: x[0], batched.data), single.data, what="collection")
+    assert {k: np.shape(v) for k, v in m.items()} == {k: (1, *np.shape(v)) for k, v in m1.items()}
+
+
+def test_a_checkpoint_without_the_seed_axis_restores_with_it(tmp_path, monkeypatch):
+    """A single-seed checkpoint written before every state carried the seed axis (no state layout in its
+    metadata, the state without the axis) loads, migrated; one that claims several seeds is refused."""
+    exp = experiment.build(_cfg())
+    plain = exp.trainer.trainer.init(experiment.init_keys(exp.cfg)[0])
+    wd = str(tmp_path / "old")
+    monkeypatch.setattr(ckpt, "STATE_LAYOUT", None)  # save as the old layout did
+    mngr = ckpt.manager(wd)
+    ckpt.save(mngr, 1, plain, exp.cfg.to_dict(), {})
+    mngr.close()
+    monkeypatch.undo()
+    _, loaded = experiment.load(wd)
+    assert loaded.data.obs.shape[0] == 1 and loaded.iteration.shape == (1,)
+    _close(jax.tree.map(lambda x: x[0], loaded), plain, rtol=0, atol=0, what="migrated state")
+    res, = experiment.evaluate(exp, loaded, ["a"], 1, experiment.init_keys(exp.cfg, offset=1), 24)
+    assert np.isfinite(res["a"]["return_mean"])
+    # Resuming it writes the new layout.
+    _, rest, _ = train(exp.cfg, wd, resume=True, progress=False)
+    assert [h["iteration"] for h in rest] == [1] and ckpt.read_meta(wd)[1]["state_layout"] == ckpt.STATE_LAYOUT
+    with pytest.raises(GralbError, match="without a seed axis"):
+        ckpt.restore(str(tmp_path / "old"), jax.eval_shape(experiment.build(_cfg(num_seeds=2)).trainer.init,
+                                                           experiment.init_keys(_cfg(num_seeds=2))), 1)
 
 
 def test_checkpoint_holds_every_seed_and_resumes(tmp_path):
@@ -107,7 +143,7 @@ def test_checkpoint_holds_every_seed_and_resumes(tmp_path):
     assert [h["iteration"] for h in rest] == [1]
     _close(resumed.params, straight.params, rtol=1e-4, atol=1e-5, what="resumed params")
     exp, loaded = experiment.load(wd)
-    assert exp.seed_axis and loaded.data.obs.shape[0] == 2
+    assert exp.seeds == (0, 1) and loaded.data.obs.shape[0] == 2
     _close(loaded.params, resumed.params, rtol=0, atol=0)
     # More iterations: each seed's dataset grows along the path axis, after the seed axis.
     grown, more, _ = train(cfg.replace(num_iterations=3), wd, resume=True, progress=False)

@@ -70,7 +70,7 @@ def test_four_devices_agree_with_one_and_their_checkpoint_restores_on_one(tmp_pa
     leaves = jax.tree.leaves(restored.params)
     assert all(len(x.sharding.device_set) == 1 for x in leaves)
     np.testing.assert_allclose([float(np.asarray(x).sum()) for x in leaves], four["params"], rtol=1e-6)
-    res = experiment.evaluate(exp, restored, ["a"], 1, jax.random.PRNGKey(0))
+    res, = experiment.evaluate(exp, restored, ["a"], 1, experiment.init_keys(exp.cfg))
     assert np.isfinite(res["a"]["return_mean"])
 
 

@@ -19,6 +19,11 @@ from gralb_jax.experiment import make_trainer, planner_config
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def seed0(tree):
+    """The first seed's slice of a tree with the leading seed axis."""
+    return jax.tree.map(lambda x: x[0], tree)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     cfg = get_config("hc_disabled", "grbal", "tiny")
@@ -37,14 +42,14 @@ def test_iteration_compiles_once(hc):
         return trainer.iteration(state)
 
     f = jax.jit(counted)
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = trainer.init(jax.random.PRNGKey(0)[None])
     sizes = []
     for _ in range(3):
         state, m = f(state)
-        sizes.append(int(m["data_size"]))
+        sizes.append(int(m["data_size"][0]))
     assert len(traces) == 1
     assert sizes == [cfg.num_envs * cfg.episode_length * (i + 1) for i in range(3)]
-    assert int(state.iteration) == 3
+    assert state.iteration.tolist() == [3]
 
 
 def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
@@ -55,7 +60,7 @@ def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
     assert experiment.compiler_options(cfg) == {} == runtime.compiler_options(False)
     assert "WHILE" in experiment.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
     trainer = experiment.build(cfg).trainer
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = trainer.init(jax.random.PRNGKey(0)[None])
     outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=experiment.compiler_options(c))(state)
             for c in (cfg, on)]
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
@@ -65,15 +70,15 @@ def test_train_chunk_runs_the_same_steps(hc):
     """Meta-training in trips of train_chunk steps plus a remainder gives the unchunked result."""
     cfg = get_config("hc_disabled", "grbal", "tiny", num_iterations=2, epochs=7)
     trainer = experiment.build(cfg).trainer
-    state, _ = jax.jit(trainer.collect)(trainer.init(jax.random.PRNGKey(0)))
+    state, _ = jax.jit(trainer.collect)(trainer.init(jax.random.PRNGKey(0)[None]))
     results = {}
     for k in (1, 3):
         chunked = make_trainer(cfg.replace(train_chunk=k), hc, trainer.learner)
         results[k] = jax.jit(chunked.meta_train)(state)
-    steps = int(results[1][1]["train_steps"])
+    steps = int(results[1][1]["train_steps"][0])
     assert steps % 3 != 0 and steps > 3, steps  # both the chunks and the remainder run
-    assert float(results[1][1]["train_loss_pre"]) > 0  # the steps did run
-    assert int(results[3][1]["train_steps"]) == steps
+    assert float(results[1][1]["train_loss_pre"][0]) > 0  # the steps did run
+    assert int(results[3][1]["train_steps"][0]) == steps
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7),
                  results[1], results[3])
     with pytest.raises(GralbError, match="train_chunk"):
@@ -83,14 +88,15 @@ def test_train_chunk_runs_the_same_steps(hc):
 def test_training_metrics_and_files(trained):
     cfg, workdir, state, history = trained
     assert [h["iteration"] for h in history] == list(range(cfg.num_iterations))
-    for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "iteration_s", "collect_err_post",
+    for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "collect_err_post",
                 "collect_err_pre_median", "collect_err_post_median"):
-        assert np.isfinite(history[-1][key])
-    assert "compile_s" in history[0]
+        assert np.isfinite(history[-1][key]).all() and len(history[-1][key]) == 1  # a list over the one seed
+    assert np.isfinite(history[-1]["iteration_s"])
+    assert "compile_s" in history[0] and history[0]["seeds"] == [cfg.seed]
     lines = open(os.path.join(workdir, "metrics.jsonl")).read().splitlines()
     assert len(lines) == cfg.num_iterations and json.loads(lines[0])["iteration"] == 0
     assert any(f.startswith("events") for f in os.listdir(os.path.join(workdir, "tb")))
-    assert history[0]["explore"] == 1.0 and history[1]["explore"] == 0.0
+    assert history[0]["explore"] == [1.0] and history[1]["explore"] == [0.0]
 
 
 def test_checkpoint_round_trip_gives_identical_actions(trained):
@@ -107,6 +113,7 @@ def test_checkpoint_round_trip_gives_identical_actions(trained):
         return planners.plan(jax.random.PRNGKey(1), pcfg, fn, env.reward, obs, adapted.carry,
                              planners.init_plan(pcfg, env.action_size))[0]
 
+    state, restored = seed0(state), seed0(restored)
     np.testing.assert_array_equal(np.asarray(act(state.params, state.norm)), np.asarray(act(restored.params, restored.norm)))
     assert int(restored.data.num_paths) == int(state.data.num_paths)
 
@@ -135,8 +142,8 @@ def test_resume_with_more_iterations_grows_the_dataset(trained, tmp_path):
     extended, history, _ = train(cfg3, workdir, resume=True, progress=False)
     assert [h["iteration"] for h in history] == [2]
     straight, _, _ = train(cfg3, str(tmp_path / "straight"), progress=False)
-    assert extended.data.capacity == straight.data.capacity == 3 * cfg.num_envs
-    assert int(extended.data.num_paths) == int(straight.data.num_paths) == 3 * cfg.num_envs
+    assert seed0(extended.data).capacity == seed0(straight.data).capacity == 3 * cfg.num_envs
+    assert extended.data.num_paths.tolist() == straight.data.num_paths.tolist() == [3 * cfg.num_envs]
     jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5),
                  extended.params, straight.params)
     # Two compiled programs (capacity 2 x and 3 x num_envs): physics rollouts agree to float noise.
@@ -159,7 +166,9 @@ def test_cli_train_then_eval(tmp_path):
     r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner=rs")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
-    res = json.load(open(os.path.join(wd, "eval_mbde.json")))["results"]
+    out = json.load(open(os.path.join(wd, "eval_mbde.json")))
+    assert out["seeds"] == [0]
+    res, = out["results"]
     assert set(k for k in res if not k.startswith("_")) == {"b", "c"} and res["b"]["episodes"] == 2
 
 
