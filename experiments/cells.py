@@ -45,6 +45,8 @@ _KIND = {
     "maml": ("maml", "converged", "MAML-RL (converged)", "tab:brown"),
     "ppo": ("ppo", "converged", "brax PPO (converged)", "tab:gray"),
 }
+LABELS = {kind: v[2] for kind, v in _KIND.items()}
+COLORS = {kind: v[3] for kind, v in _KIND.items()}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,11 +84,11 @@ class Cell:
 
     @property
     def label(self) -> str:
-        return _KIND[self.kind][2]
+        return LABELS[self.kind]
 
     @property
     def color(self) -> str:
-        return _KIND[self.kind][3]
+        return COLORS[self.kind]
 
     @property
     def file(self) -> str:
@@ -144,4 +146,4 @@ def cells_of(env_name: str, kinds=KINDS) -> list[Cell]:
     return out
 
 
-__all__ = ["Cell", "ENV_ORDER", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]
+__all__ = ["COLORS", "Cell", "ENV_ORDER", "LABELS", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]

@@ -23,7 +23,7 @@ import warnings
 import numpy as np
 from scipy import stats
 
-from experiments.reproduce import ALGO_CELLS, GRID_ENVS, cell_files, cells_of
+from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of
 from gralb_jax import runtime
 from gralb_jax.evaluation import HIST_EDGES
 
@@ -32,24 +32,17 @@ ALGOS = ("grbal", "rebal", "mb", "mbde")
 BARS = ALGOS + ("trpo",)
 # Fig. 3's dotted lines: the model-free baselines at their converged budget.
 CONVERGED = ("trpo_converged", "maml", "ppo")
-LABELS = {"grbal": "GrBAL", "rebal": "ReBAL", "mb": "MB", "mbde": "MB+DE", "random": "random", "oracle": "MB oracle",
-          "trpo": "TRPO", "trpo_converged": "TRPO (converged)", "maml": "MAML-RL (converged)",
-          "ppo": "brax PPO (converged)"}
-COLORS = {"grbal": "tab:red", "rebal": "tab:orange", "mb": "tab:blue", "mbde": "tab:green", "trpo": "tab:purple",
-          "trpo_converged": "tab:purple", "maml": "tab:brown", "ppo": "tab:gray"}
-ENV_ORDER = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
-FIG7_RANGES = ("none", "narrow", "train", "wide")
 # Test tasks whose MB oracle the paper says GrBAL beats (pier (g), fast-adapting ant (j)).
 ABOVE_ORACLE = ("g", "j")
 
 
 def load(folder: str) -> dict:
-    """{(env, cell): result} of every results file in folder."""
+    """{(env, cell name): result} of every results file in folder."""
     out = {}
     for path in sorted(glob.glob(os.path.join(folder, "*__*.json"))):
         with open(path) as f:
             r = json.load(f)
-        out[(r["env"], r["cell"])] = r
+        out[(r["env"], Cell.parse(r["env"], r["cell"]).name)] = r
     return out
 
 
@@ -94,14 +87,14 @@ def verdict(lo: float, hi: float) -> str:
 def tasks_of(results: dict, env: str) -> list[str]:
     letters = set()
     for (e, cell), r in results.items():
-        if e == env and not cell.startswith("fig7_"):
+        if e == env and Cell.parse(e, cell).kind != "fig7":
             for s in r["per_seed"]:
                 letters |= set(s["tasks"])
     return sorted(letters)
 
 
 def oracle_of(results: dict, env: str, letter: str):
-    return results.get((env, f"mb_oracle_{letter}"))
+    return results.get((env, Cell(env, "oracle", letter).name))
 
 
 def normalised(results: dict, env: str, letter: str, result: dict):
@@ -232,8 +225,9 @@ def _task_panels(results: dict, path: str, title: str, draw) -> bool:
     return True
 
 
-def fig8(results: dict, path: str, edges) -> bool:
+def fig8(results: dict, path: str) -> bool:
     """Histograms of the K-step error before and after adaptation, per task, GrBAL and ReBAL."""
+    edges = HIST_EDGES  # the bins every results file's histograms count in (evaluation.HIST_EDGES)
     centers = 0.5 * (edges[1:] + edges[:-1])
 
     def draw(ax, r, a, letter):
@@ -266,7 +260,8 @@ def fig9(results: dict, path: str) -> bool:
 
 def fig7(results: dict, path: str) -> bool:
     """The arm trained with GrBAL on forces from different ranges, tested on (k), (l), (m)."""
-    cells = [(r, results[("arm_force", f"fig7_{r}")]) for r in FIG7_RANGES if ("arm_force", f"fig7_{r}") in results]
+    names = [(r, Cell("arm_force", "fig7", r).name) for r in FIG7_RANGES]
+    cells = [(r, results[("arm_force", n)]) for r, n in names if ("arm_force", n) in results]
     if not cells:
         return False
     plt = _plt()
@@ -281,6 +276,10 @@ def fig7(results: dict, path: str) -> bool:
     ax.set_xticklabels([f"({x})" for x in letters])
     ax.set_ylabel("return (mean over seeds, 95% t)")
     return _save(plt, fig, ax, "Fig. 7: GrBAL on the arm, training forces from different ranges", path)
+
+
+# Every figure of a results folder: file name -> fn(results, path) -> whether it drew (False: no cell for it).
+FIGURES = {"fig3.png": fig3, "fig4.png": fig4, "fig7.png": fig7, "fig8.png": fig8, "fig9.png": fig9}
 
 
 # ---- the README ----------------------------------------------------------------------------------
@@ -301,7 +300,7 @@ def table(results: dict) -> list[str]:
     for env in ENV_ORDER:
         for letter in tasks_of(results, env):
             cell = {}
-            for name, key in (("random", (env, "random")), ("oracle", (env, f"mb_oracle_{letter}")),
+            for name, key in (("random", (env, "random")), ("oracle", (env, Cell(env, "oracle", letter).name)),
                               *((a, (env, a)) for a in BARS)):
                 r = results.get(key)
                 cell[name] = seed_values(r, letter) if r is not None else np.zeros(0)
@@ -400,10 +399,10 @@ def missing(results: dict, preset: str, seeds: int) -> list[str]:
     """Cells of the grid with no results file, and the command that fills them."""
     out = []
     for env in GRID_ENVS:
-        for cell in cells_of(env, ALGO_CELLS):
-            for f in cell_files(cell):
-                if (env, f) not in results:
-                    out.append(f"{env}__{f}")
+        for cell in cells_of(env):
+            for f in cell.files:
+                if tuple(f[: -len(".json")].split("__")) not in results:
+                    out.append(f[: -len(".json")])
     return out
 
 
@@ -499,12 +498,7 @@ def main(argv=None):
         print(f"error: no results files (*__*.json) in {args.folder}", file=sys.stderr)
         raise SystemExit(2)
     runtime.quiet()
-    made = []
-    for name, fn in (("fig3.png", fig3), ("fig4.png", fig4), ("fig7.png", fig7), ("fig8.png", fig8), ("fig9.png", fig9)):
-        path = os.path.join(args.folder, name)
-        ok = fn(results, path, HIST_EDGES) if fn is fig8 else fn(results, path)
-        if ok:
-            made.append(name)
+    made = [name for name, fn in FIGURES.items() if fn(results, os.path.join(args.folder, name))]
     with open(os.path.join(args.folder, "README.md"), "w") as f:
         f.write(readme(results, args.folder, made))
     print(f"wrote {', '.join(made)} and README.md in {args.folder} from {len(results)} cells")

@@ -42,6 +42,7 @@ from scipy import stats
 
 from gralb_jax import envs, evaluation, experiment, planners, runtime
 from gralb_jax.errors import GralbError
+from gralb_jax.numerics import over_seeds
 from gralb_jax.transitions import Transitions
 from gralb_jax.update_rules import adapt_or_keep
 
@@ -164,7 +165,7 @@ def score_run(exp, state, data, scale, M: int, K: int) -> dict:
         variants["mbde"] = (experiment.for_test_time(exp, "mbde"), True)
     out = {}
     for name, (e, adapt) in variants.items():
-        fn = jax.vmap(make_scorer(e.learner, M, K, scale, adapt), in_axes=(0, 0, None, None))
+        fn = over_seeds(make_scorer(e.learner, M, K, scale, adapt), in_axes=(0, 0, None, None))
         out[name] = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, past, future)), np.float64)
     return out
 

@@ -1,10 +1,14 @@
-"""Configs: one default per (env, algorithm) with named presets `small` (CPU) and `paper`.
+"""Configs: one default per (env, algorithm) with named presets `small` (CPU), `paper` and `tiny` (tests).
 
-`paper` holds the appendix values (Tables 3-4 of the paper): LR, inner LR, epochs, K, M, batch
+`paper` holds the appendix values (Tables 3-5 of the paper): LR, inner LR, epochs, K, M, batch
 size, tasks and time steps per iteration, T, n_A and H for training and testing. The paper does not
 give the number of iterations; `num_iterations` is set so that the data totals the "1.5-3 hours of
 real-world experience" of section 4.1 (HC: 10 x 64000 steps x 0.01 s = 1.8 h; ant: 12 x 24000 x
 0.02 s = 1.6 h for GrBAL). MPPI's temperature and noise are not given by the paper either.
+
+What differs between envs (their table rows, dt, the `small` T, M, K and inner LR) sits beside each env
+(`envs.base.EnvDefaults`, the env class's `default_config()`); this module holds what every env shares
+and lays the env's settings over it.
 """
 
 from __future__ import annotations
@@ -16,13 +20,11 @@ from typing import Any
 
 from gralb_jax.envs.registry import ENV_NAMES
 from gralb_jax.envs.registry import OFFLINE_ENVS as REGISTERED_OFFLINE_ENVS
+from gralb_jax.envs.registry import defaults as env_defaults
 from gralb_jax.errors import GralbError, did_you_mean
 
 # The env names are the registry's; OFFLINE_ENVS train from recorded data instead of collecting in MJX.
 ENVS, OFFLINE_ENVS = ENV_NAMES, REGISTERED_OFFLINE_ENVS
-# Hyperparameter tables are per robot (Table 3: every half-cheetah task; Table 4: ant).
-ROBOT = {"hc_disabled": "hc_disabled", "hc_slope": "hc_disabled", "hc_pier": "hc_disabled", "ant_crippled": "ant_crippled",
-         "arm_force": "arm_force", "millirobot": "millirobot"}
 # Model-based (Algorithm 1 with a dynamics model and a planner) and model-free (a policy) algorithms.
 MODEL_BASED = ("grbal", "rebal", "mb", "mbde")
 MODEL_FREE = ("trpo", "maml", "ppo")
@@ -168,46 +170,12 @@ class Config:
         return cls(**d)
 
 
-_PAPER = {
-    # Table 3 (half-cheetah)
-    ("hc_disabled", "grbal"): dict(lr=1e-3, inner_lr=0.01, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
-    ("hc_disabled", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
-    ("hc_disabled", "mb"): dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=64, num_envs=64, episode_length=1000),
-    # Table 4 (ant)
-    ("ant_crippled", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=10, M=16, batch_size=500, num_tasks=32, num_envs=48, episode_length=500),
-    ("ant_crippled", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=500, num_tasks=32, num_envs=64, episode_length=500),
-    ("ant_crippled", "mb"): dict(lr=1e-3, epochs=70, K=10, M=16, batch_size=500, num_tasks=10, num_envs=20, episode_length=500),
-    # Table 5 (7-DoF arm)
-    ("arm_force", "grbal"): dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
-    ("arm_force", "rebal"): dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
-    ("arm_force", "mb"): dict(lr=1e-3, epochs=70, K=32, M=16, batch_size=10000, num_tasks=10, num_envs=20, episode_length=500),
-    # Real millirobot (Appendix C): random-policy data only; the paper gives no table, these follow
-    # Table 3's GrBAL column at the robot's 10 Hz.
-    ("millirobot", "grbal"): dict(lr=1e-3, inner_lr=0.01, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
-    ("millirobot", "rebal"): dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
-    ("millirobot", "mb"): dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
-}
-_PAPER_ENV = {
-    "hc_disabled": dict(num_iterations=10, train_num_samples=1000, train_horizon=10, test_num_samples=2500, test_horizon=15),
-    "ant_crippled": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
-    "arm_force": dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000, test_horizon=15),
-    # 30 minutes per terrain (Appendix C); random shooting as on the real robot.
-    "millirobot": dict(num_iterations=4, planner="rs", test_num_samples=1000, test_horizon=10,
-                       dataset="data/millirobot_paper", dataset_minutes=30.0),
-}
 # Reference model sizes: MLP 3 x 512; LSTM 256.
 _PAPER_MODEL = dict(hidden_sizes=(512, 512, 512), rnn_hidden=256, rnn_cell="lstm", eval_episodes=4)
 
 # CPU-friendly: `make train ENV=ant_crippled` finishes in a few minutes on 2 cores.
 _SMALL = dict(num_iterations=8, num_envs=16, num_tasks=8, epochs=20, batch_size=64, hidden_sizes=(64, 64),
               train_num_samples=128, train_horizon=8, test_num_samples=256, test_horizon=10, eval_episodes=2)
-_SMALL_ENV = {
-    "hc_disabled": dict(episode_length=150, M=16, K=16, inner_lr=0.01),
-    "ant_crippled": dict(episode_length=150, M=16, K=10, inner_lr=1e-3),
-    "arm_force": dict(episode_length=150, M=16, K=16, inner_lr=1e-3),
-    "millirobot": dict(episode_length=50, M=16, K=16, inner_lr=0.01, num_iterations=4, epochs=10, planner="rs",
-                       test_num_samples=500, test_horizon=8, dataset="data/millirobot_small", dataset_minutes=8.0),
-}
 # A config for tests: compiles and runs in seconds on a CPU.
 _TINY = dict(
     num_iterations=2, episode_length=24, num_envs=2, num_tasks=2, epochs=1, batch_size=8, M=4, K=4,
@@ -217,24 +185,11 @@ _TINY = dict(
 
 # The model-free baselines: Tables 3-5's TRPO rows (KL bound 0.05, 50000 steps and 50 tasks per
 # iteration at the robot's T); MAML-RL takes the same rollouts per task before and after its inner step.
-_PAPER_MODEL_FREE = {
-    "hc_disabled": dict(num_envs=50, num_tasks=50, episode_length=1000, eval_episodes=4),
-    "ant_crippled": dict(num_envs=100, num_tasks=50, episode_length=500, eval_episodes=4),
-    "arm_force": dict(num_envs=100, num_tasks=50, episode_length=500, eval_episodes=4),
-}
 _SMALL_MODEL_FREE = dict(num_envs=32, num_tasks=16)
 _TINY_MODEL_FREE = dict(num_envs=4, num_tasks=2, policy_hidden_sizes=(16,), cg_iters=4)
 # brax's PPO: the settings of brax's training notebook for its halfcheetah, ant and pusher (the 7-DoF arm
 # closest to ours), with brax's default networks (policy 4 x 32, value 5 x 256) and our envs' T.
 _PPO = dict(policy_hidden_sizes=(32, 32, 32, 32), value_hidden_sizes=(256, 256, 256, 256, 256), gae_lambda=0.95, lr=3e-4)
-_PAPER_PPO = {
-    "hc_disabled": dict(num_envs=2048, batch_size=512, unroll_length=20, num_minibatches=32, updates_per_batch=8,
-                        discount=0.95, entropy_cost=1e-3, reward_scaling=1.0, episode_length=1000, eval_episodes=4),
-    "ant_crippled": dict(num_envs=4096, batch_size=2048, unroll_length=5, num_minibatches=32, updates_per_batch=4,
-                         discount=0.97, entropy_cost=1e-2, reward_scaling=10.0, episode_length=500, eval_episodes=4),
-    "arm_force": dict(num_envs=2048, batch_size=512, unroll_length=30, num_minibatches=16, updates_per_batch=8,
-                      discount=0.95, entropy_cost=1e-2, reward_scaling=5.0, episode_length=500, eval_episodes=4),
-}
 _SMALL_PPO = dict(num_envs=64, batch_size=32, unroll_length=10, num_minibatches=8, updates_per_batch=4)
 _TINY_PPO = dict(num_envs=4, batch_size=4, unroll_length=5, num_minibatches=2, updates_per_batch=1,
                  policy_hidden_sizes=(16,), value_hidden_sizes=(16,))
@@ -243,7 +198,6 @@ _TINY_PPO = dict(num_envs=4, batch_size=4, unroll_length=5, num_minibatches=2, u
 # the converged budget is SMALL_CONVERGED_FACTOR x the model-based runs' data (a CPU-sized stand-in).
 CONVERGED_HOURS = 48.0
 SMALL_CONVERGED_FACTOR = 25
-DT = {"hc_disabled": 0.01, "ant_crippled": 0.02, "arm_force": 0.02}  # env.dt of each robot (tests check)
 
 
 def budget_steps(env: str, preset: str, budget: str) -> int:
@@ -256,7 +210,7 @@ def budget_steps(env: str, preset: str, budget: str) -> int:
     if budget != "converged":
         raise GralbError(f"unknown budget {budget!r}; choose from {list(BUDGETS)}")
     if preset == "paper":
-        return int(round(CONVERGED_HOURS * 3600 / DT[ROBOT[env]]))
+        return int(round(CONVERGED_HOURS * 3600 / env_defaults(env).dt))
     return SMALL_CONVERGED_FACTOR * low
 
 
@@ -279,20 +233,18 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
     fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
     if algo in MODEL_FREE:
         return _model_free_config(env, algo, preset, overrides)
+    d = env_defaults(env)
     if preset == "paper":
         # MB+DE trains as MB and adapts at test time with GrBAL's M and inner LR (unused by MB).
-        robot = ROBOT[env]
-        table = dict(_PAPER[(robot, "mb" if algo == "mbde" else algo)])
+        table = dict(d.paper_tables["mb" if algo == "mbde" else algo])
         if algo in ("mb", "mbde"):
-            g = _PAPER[(robot, "grbal")]
+            g = d.paper_tables["grbal"]
             table.update(M=g["M"], inner_lr=g["inner_lr"])
-        fields.update(_PAPER_ENV[robot], **_PAPER_MODEL, **table)
+        fields.update(d.paper, **_PAPER_MODEL, **table)
     elif preset == "small":
-        fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]])
+        fields.update(_SMALL, **d.small)
     else:
-        fields.update(_TINY)
-        if env in OFFLINE_ENVS:
-            fields.update(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs")
+        fields.update(_TINY, **d.tiny)
     if preset != "tiny" and algo in ("grbal", "rebal"):
         fields["batch_size"] = windows_per_batch(fields["batch_size"], fields["K"])
     cfg = Config(**fields)
@@ -302,21 +254,20 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
 def _model_free_config(env: str, algo: str, preset: str, overrides: dict) -> Config:
     if env in OFFLINE_ENVS:
         raise GralbError(f"{algo} learns a policy by acting in a simulated env; {env} has only recorded data")
+    d = env_defaults(env)
     fields: dict[str, Any] = dict(env=env, algo=algo, preset=preset)
     if preset == "paper":
-        fields.update(_PAPER_MODEL_FREE[ROBOT[env]])
+        fields.update(d.paper_model_free)
     elif preset == "small":
-        fields.update(_SMALL, **_SMALL_ENV[ROBOT[env]], **_SMALL_MODEL_FREE)
+        fields.update(_SMALL, **d.small, **_SMALL_MODEL_FREE)
     else:
         fields.update(_TINY, **_TINY_MODEL_FREE)
     if algo == "ppo":
         fields.update(_PPO)
         if preset == "paper":
-            fields.update(_PAPER_PPO[ROBOT[env]], discount=_PAPER_PPO[ROBOT[env]]["discount"])
+            fields.update(d.paper_ppo)
         elif preset == "small":
-            fields.update(_SMALL_PPO, discount=_PAPER_PPO[ROBOT[env]]["discount"],
-                          entropy_cost=_PAPER_PPO[ROBOT[env]]["entropy_cost"],
-                          reward_scaling=_PAPER_PPO[ROBOT[env]]["reward_scaling"])
+            fields.update(_SMALL_PPO, **{k: d.paper_ppo[k] for k in ("discount", "entropy_cost", "reward_scaling")})
         else:
             fields.update(_TINY_PPO)
     cfg = apply_overrides(Config(**fields), overrides)

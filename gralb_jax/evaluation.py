@@ -14,6 +14,7 @@ from gralb_jax import dataset as ds_lib
 from gralb_jax import envs, online, planners
 from gralb_jax import policy_gradient as pg
 from gralb_jax.errors import GralbError
+from gralb_jax.numerics import over_seeds
 
 # log10 bin edges of the K-step error histograms (Fig. 8): 1e-4 .. 1e4; values outside go to the ends.
 HIST_EDGES = np.linspace(-4.0, 4.0, 41)
@@ -61,7 +62,7 @@ def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M
     n = len(tasks)
 
     def program(keys, p, nm, b, e):
-        return jax.vmap(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
+        return over_seeds(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
 
     compiled = {}
 
@@ -232,7 +233,7 @@ def make_policy_evaluator(env: envs.Env, policy: pg.Policy, letters, episodes: i
     def evaluate_fn(keys, params, obs_norm):
         t0 = time.perf_counter()
         if "fn" not in compiled:
-            compiled["fn"] = jax.jit(jax.vmap(program)).lower(keys, params, obs_norm).compile(
+            compiled["fn"] = jax.jit(over_seeds(program)).lower(keys, params, obs_norm).compile(
                 compiler_options=compiler_options or {})
         paths, ret_pre = jax.device_get(compiled["fn"](keys, params, obs_norm))
         seconds = time.perf_counter() - t0

@@ -22,7 +22,7 @@ from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
 from gralb_jax import sharding as shd
 from gralb_jax.models.normalizer import Normalizer
-from gralb_jax.numerics import all_finite
+from gralb_jax.numerics import all_finite, over_seeds
 
 # Windows of the data drawn after each meta-training phase to measure the adaptation step (metrics).
 DIAGNOSTIC_WINDOWS = 256
@@ -273,7 +273,8 @@ class OfflineTrainer(Trainer):
 class SeedBatch:
     """S seeds of one Trainer as one compiled program: every leaf of the train state (parameters, psi,
     optimiser state, dataset, normaliser, key) carries a leading [S] axis, and init, collect, meta_train
-    and iteration are the single-seed functions vmapped over it. Seed i samples its own tasks and data
+    and iteration are the single-seed functions mapped over it (`numerics.over_seeds`: vmapped, or for
+    one seed the single-seed program itself). Seed i samples its own tasks and data
     from its own key, so it computes what a single-seed run from key i computes."""
 
     def __init__(self, trainer: Trainer, num_seeds: int):
@@ -283,15 +284,15 @@ class SeedBatch:
 
     def init(self, keys) -> TrainState:
         """keys [S] -> the S seeds' initial states."""
-        state = jax.vmap(self.trainer.init)(keys)
+        state = over_seeds(self.trainer.init)(keys)
         return shd.place(state, keys, self.mesh)
 
     def collect(self, state: TrainState):
-        return jax.vmap(self.trainer.collect)(state)
+        return over_seeds(self.trainer.collect)(state)
 
     def meta_train(self, state: TrainState):
-        return jax.vmap(self.trainer.meta_train)(state)
+        return over_seeds(self.trainer.meta_train)(state)
 
     def iteration(self, state: TrainState):
-        return jax.vmap(self.trainer.iteration)(state)
+        return over_seeds(self.trainer.iteration)(state)
 

@@ -51,7 +51,9 @@ def test_importing_every_module_changes_nothing_and_prints_nothing():
 
 def test_one_list_of_env_and_algorithm_names():
     assert configs.ENVS == envs.ENV_NAMES == tuple(envs.REGISTRY)
-    assert set(configs.ROBOT) == set(envs.ENV_NAMES)
+    for name in envs.ENV_NAMES:  # every registered env carries its presets' settings
+        d = envs.registry.defaults(name)
+        assert {"grbal", "rebal", "mb"} <= set(d.paper_tables) and {"episode_length", "M", "K"} <= set(d.small)
     assert configs.OFFLINE_ENVS == ("millirobot",)
     assert configs.ALGOS == configs.MODEL_BASED + configs.MODEL_FREE
     for algo in configs.MODEL_BASED:

@@ -7,6 +7,7 @@ import os
 import numpy as np
 
 from experiments import figures, reproduce
+from experiments.cells import Cell, cells_of
 
 
 def test_grid_cells_results_and_figures(tmp_path):
@@ -15,7 +16,7 @@ def test_grid_cells_results_and_figures(tmp_path):
     assert ran == ["hc_disabled__random", "hc_disabled__mb"]
     assert reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb", "mbde"], out, progress=False,
                               log=lambda *_: None) == []  # every file exists: nothing runs again
-    reproduce.run_trained("hc_disabled", "mb_oracle_a", "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
+    reproduce.run_trained(Cell("hc_disabled", "oracle", "a"), "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
     files = sorted(f for f in os.listdir(out) if f.endswith(".json"))
     assert files == ["hc_disabled__mb.json", "hc_disabled__mb_oracle_a.json", "hc_disabled__mbde.json",
                      "hc_disabled__random.json"]
@@ -33,7 +34,7 @@ def test_grid_cells_results_and_figures(tmp_path):
     assert mb["versions"]["jax"] and mb["card"]
 
     # A model-free cell: TRPO with MB's data, through the same driver, hook and results file.
-    reproduce.run_trained("hc_disabled", "trpo", "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
+    reproduce.run_trained(Cell("hc_disabled", "trpo"), "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
     trpo = json.load(open(os.path.join(out, "hc_disabled__trpo.json")))
     assert trpo["algo"] == "trpo" and trpo["budget"] == "low_data" and len(trpo["per_seed"]) == 2
     assert trpo["env_steps_per_iteration"] == 4 * 24 and [c["env_steps"] for c in trpo["curve"]] == [96, 192]
@@ -124,3 +125,34 @@ def test_model_check_scores_the_grids_models_on_one_recorded_set(tmp_path):
             errs = [float(np.mean(np.square((np.asarray(exp.learner.predict(model.theta, norm, (), f.obs[i], f.act[i])[0])
                                              - np.asarray(f.next_obs[i]))[live] / scale[live]))) for i in range(e - mid)]
             np.testing.assert_allclose(got[n, e - 1], np.mean(errs), rtol=2e-5)
+
+
+def test_one_cell_type_names_parses_and_configures_every_cell():
+    """Every cell of the grid: its name parses back to it, its files are the ones figures look for, and its
+    config is the algorithm's preset with the cell's change (the oracle's task and data, Fig. 7's range, the
+    model-free budget)."""
+    import pytest
+
+    from experiments.cells import FIG7_RANGES, GRID_ENVS, ORACLE_DATA
+    from gralb_jax.configs import get_config
+    from gralb_jax.errors import GralbError
+
+    names = set()
+    for env in GRID_ENVS:
+        for cell in cells_of(env):
+            assert Cell.parse(env, cell.name) == cell and cell.file == f"{env}__{cell.name}.json"
+            names.add(cell.name)
+    assert {"mb_oracle_a", "mb_oracle_g", "mb_oracle_m", "fig7_wide", "trpo_converged", "random"} <= names
+    assert "mbde" not in names and Cell("hc_disabled", "mb").files == ("hc_disabled__mb.json", "hc_disabled__mbde.json")
+    assert [c.name for c in cells_of("hc_disabled", ["mbde"])] == ["mbde"]  # mbde alone runs (as mb)
+    mb = get_config("hc_disabled", "mb", "tiny", num_seeds=2, seed=3, split_timing=True)
+    oracle = Cell("hc_disabled", "oracle", "b").config("tiny", 2, 3)
+    assert oracle == mb.replace(train_task="b", num_envs=ORACLE_DATA * mb.num_envs)
+    assert Cell("arm_force", "fig7", "narrow").config("tiny", 1, 0).train_force_range == FIG7_RANGES["narrow"]
+    trpo = Cell("ant_crippled", "trpo").config("tiny", 1, 0, eval_episodes=3)
+    assert trpo.algo == "trpo" and trpo.budget == "low_data" and trpo.eval_episodes == 3
+    assert Cell("hc_disabled", "mbde").config("tiny", 1, 0).algo == "mb"  # trains as mb
+    for bad in (("hc_disabled", "grball", ""), ("hc_disabled", "oracle", ""), ("arm_force", "fig7", "huge"),
+                ("hc_disabled", "mb", "a")):
+        with pytest.raises(GralbError):
+            Cell(*bad)

@@ -302,10 +302,11 @@ def test_model_free_configs_follow_the_tables():
     assert ppo.num_iterations * 327680 == pytest.approx(48 * 3600 / 0.01, rel=0.05)
 
 
-def test_model_free_dt_table_matches_the_envs(hc, ant):
-    from gralb_jax.configs import DT
-
-    assert DT["hc_disabled"] == pytest.approx(hc.dt) and DT["ant_crippled"] == pytest.approx(ant.dt)
+def test_each_envs_default_dt_is_its_step():
+    """The dt of an env's defaults (the converged budget counts in it, read without building the env) is the
+    built env's step."""
+    for name in envs.ENV_NAMES:
+        assert envs.registry.defaults(name).dt == pytest.approx(envs.make(name).dt), name
 
 
 @pytest.mark.parametrize("field,value,message", [

@@ -77,6 +77,27 @@ class ArmEnv(base.MJXEnv):
             m.qpos0[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]] = v
         return m
 
+    @classmethod
+    def default_config(cls) -> base.EnvDefaults:
+        """Table 5; brax PPO with its notebook's pusher settings (the 7-DoF arm closest to this one)."""
+        return base.EnvDefaults(
+            dt=DT,
+            small=dict(episode_length=150, M=16, K=16, inner_lr=1e-3),
+            paper=dict(num_iterations=12, train_num_samples=1000, train_horizon=15, test_num_samples=1000,
+                       test_horizon=15),
+            paper_tables={
+                "grbal": dict(lr=1e-3, inner_lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32,
+                              num_envs=48, episode_length=500),
+                "rebal": dict(lr=1e-3, epochs=50, K=32, M=16, batch_size=1500, num_tasks=32, num_envs=48,
+                              episode_length=500),
+                "mb": dict(lr=1e-3, epochs=70, K=32, M=16, batch_size=10000, num_tasks=10, num_envs=20,
+                           episode_length=500),
+            },
+            paper_model_free=dict(num_envs=100, num_tasks=50, episode_length=500, eval_episodes=4),
+            paper_ppo=dict(num_envs=2048, batch_size=512, unroll_length=30, num_minibatches=16, updates_per_batch=8,
+                           discount=0.95, entropy_cost=1e-2, reward_scaling=5.0, episode_length=500, eval_episodes=4),
+        )
+
     def default_params(self):
         return _down(0.0)
 

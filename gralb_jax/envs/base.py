@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import dataclasses
 import io
 import sys
 from typing import Any
@@ -96,11 +97,33 @@ class EnvState:
     task: Task
 
 
+@dataclasses.dataclass(frozen=True)
+class EnvDefaults:
+    """An env's settings of the presets, as config fields (`configs.get_config` lays them over the
+    settings every env shares), so that adding an env touches its own file and the registry.
+
+    dt: seconds of one env step (the model-free budget's two days of experience are counted in it).
+    small: the `small` preset (the CPU size): T, M, K, the inner step size, and any other field.
+    paper: the `paper` preset's fields of every model-based algorithm (iterations, the planners' n_A and H).
+    paper_tables: `paper`, per algorithm (grbal, rebal, mb): the appendix table's row (Tables 3-5).
+    paper_model_free: `paper` TRPO and MAML-RL (the tables' TRPO rows); paper_ppo: brax PPO's settings.
+    tiny: the `tiny` preset (the tests' size) beyond the shared one.
+    """
+
+    dt: float
+    small: dict
+    paper: dict
+    paper_tables: dict
+    paper_model_free: dict = dataclasses.field(default_factory=dict)
+    paper_ppo: dict = dataclasses.field(default_factory=dict)
+    tiny: dict = dataclasses.field(default_factory=dict)
+
+
 class EnvSpec(abc.ABC):
     """What the learning code asks of any robot: its name, sizes, control period and the reward of a
-    transition computed from observations alone (the planner scores predicted observations with it).
-    An env trained from recorded data (`offline = True`, the millirobot) provides no more than this
-    and `read_dataset`."""
+    transition computed from observations alone (the planner scores predicted observations with it),
+    and its presets' settings (`default_config`). An env trained from recorded data (`offline = True`,
+    the millirobot) provides no more than this and `read_dataset`."""
 
     name: str = "base"
     offline: bool = False
@@ -125,6 +148,11 @@ class EnvSpec(abc.ABC):
     @abc.abstractmethod
     def reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
         """Scalar reward of (obs [O], action [A], next_obs [O])."""
+
+    @classmethod
+    def default_config(cls) -> EnvDefaults:
+        """The env's settings of the presets (read without building the env); a registered env has them."""
+        raise GralbError(f"{cls.__name__} has no preset settings: define default_config() to register it")
 
 
 class Env(EnvSpec):

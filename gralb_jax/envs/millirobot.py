@@ -17,7 +17,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax.envs.base import EnvSpec
+from gralb_jax.envs.base import EnvDefaults, EnvSpec
 from gralb_jax.errors import GralbError
 
 # The robot's 24-dimensional state (paper, Appendix C), in this order.
@@ -152,6 +152,24 @@ class MillirobotSpec(EnvSpec):
     @staticmethod
     def read_dataset(folder: str, chunk: int):
         return read_dataset(folder, chunk)
+
+    @classmethod
+    def default_config(cls) -> EnvDefaults:
+        """Appendix C: random-policy data only, 30 minutes per terrain, random shooting as on the real robot.
+        The paper gives no table; these follow Table 3's GrBAL column at the robot's 10 Hz."""
+        return EnvDefaults(
+            dt=CONTROL_DT,
+            small=dict(episode_length=50, M=16, K=16, inner_lr=0.01, num_iterations=4, epochs=10, planner="rs",
+                       test_num_samples=500, test_horizon=8, dataset="data/millirobot_small", dataset_minutes=8.0),
+            paper=dict(num_iterations=4, planner="rs", test_num_samples=1000, test_horizon=10,
+                       dataset="data/millirobot_paper", dataset_minutes=30.0),
+            paper_tables={
+                "grbal": dict(lr=1e-3, inner_lr=0.01, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+                "rebal": dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+                "mb": dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+            },
+            tiny=dict(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs"),
+        )
 
 
 __all__ = ["ACTION_SIZE", "CONTROL_DT", "MillirobotSpec", "OBS_SIZE", "SCHEMA", "SETPOINT_LIMITS", "STATE_FIELDS",

@@ -8,7 +8,7 @@ from typing import Callable
 
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.arm import ArmEnv
-from gralb_jax.envs.base import Env, EnvSpec
+from gralb_jax.envs.base import Env, EnvDefaults, EnvSpec
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
 from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
@@ -28,6 +28,13 @@ OFFLINE_ENVS = tuple(name for name, (factory, _) in REGISTRY.items() if getattr(
 SIMULATED_ENVS = tuple(name for name in ENV_NAMES if name not in OFFLINE_ENVS)
 
 _CACHE: dict = {}
+
+
+def defaults(name: str) -> EnvDefaults:
+    """The presets' settings of the env registered as `name` (without building it)."""
+    if name not in REGISTRY:
+        raise GralbError(f"unknown env {name!r}{did_you_mean(name, REGISTRY)}; choose from {list(REGISTRY)}")
+    return REGISTRY[name][0].default_config()
 
 
 def make(name: str) -> EnvSpec:
