@@ -33,6 +33,13 @@ def _train_cli(workdir, *extra, fault=None):
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
 
 
+def _train_here(workdir, *extra):
+    """`python -m gralb_jax.train` run in this process (the same main), for the runs no fault stops."""
+    from gralb_jax import train as train_cli
+
+    train_cli.main([*ARGS, "--workdir", workdir, *extra])
+
+
 def _rows(workdir):
     return [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
 
@@ -40,8 +47,7 @@ def _rows(workdir):
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory):
     wd = str(tmp_path_factory.mktemp("straight"))
-    r = _train_cli(wd)
-    assert r.returncode == 0, r.stderr[-2000:]
+    _train_here(wd)
     return wd
 
 
@@ -50,8 +56,7 @@ def test_a_stop_at_any_point_of_the_save_loses_nothing(point, straight, tmp_path
     wd = str(tmp_path / point)
     r = _train_cli(wd, fault=f"1:{point}")
     assert r.returncode == 137, (r.returncode, r.stderr[-2000:])
-    r = _train_cli(wd, "--resume")
-    assert r.returncode == 0, r.stderr[-2000:]
+    _train_here(wd, "--resume")
     rows = _rows(wd)
     assert [row["iteration"] for row in rows] == [0, 1, 2], [row["iteration"] for row in rows]
     assert all(np.isfinite(row["train_loss_post"]) for row in rows)

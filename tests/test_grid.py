@@ -5,18 +5,26 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 from experiments import figures, reproduce
 from experiments.cells import Cell, cells_of
 
 
-def test_grid_cells_results_and_figures(tmp_path):
-    out = str(tmp_path / "grid")
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    """A tiny grid of two seeds on hc_disabled: the random anchor and the MB cell (which writes MB+DE's)."""
+    out = str(tmp_path_factory.mktemp("grid"))
     ran = reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb"], out, progress=False, log=lambda *_: None)
+    return out, ran
+
+
+def test_grid_cells_results_and_figures(grid):
+    out, ran = grid
     assert ran == ["hc_disabled__random", "hc_disabled__mb"]
     assert reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb", "mbde"], out, progress=False,
                               log=lambda *_: None) == []  # every file exists: nothing runs again
-    reproduce.run_trained(Cell("hc_disabled", "oracle", "a"), "tiny", 2, 0, None, 1, out, False, log=lambda *_: None)
+    reproduce.run_trained(Cell("hc_disabled", "oracle", "a"), "tiny", 2, 0, None, 0, out, False, log=lambda *_: None)
     files = sorted(f for f in os.listdir(out) if f.endswith(".json"))
     assert files == ["hc_disabled__mb.json", "hc_disabled__mb_oracle_a.json", "hc_disabled__mbde.json",
                      "hc_disabled__random.json"]
@@ -29,6 +37,7 @@ def test_grid_cells_results_and_figures(tmp_path):
         assert mb["wall_s"][key] >= 0
     assert set(mb["per_seed"][0]["tasks"]) == {"a", "b", "c"} and set(oracle["per_seed"][1]["tasks"]) == {"a"}
     assert oracle["oracle_task"] == "a" and oracle["config"]["num_envs"] == 3 * mb["config"]["num_envs"]
+    assert oracle["curve"] == [] and oracle["iteration_episodes"] == 0  # no per-iteration evaluation
     # The same models, evaluated with and without the test-time step: the same training curve.
     assert [c["return"] for c in mb["curve"]] == [c["return"] for c in mbde["curve"]]
     assert mb["versions"]["jax"] and mb["card"]
@@ -65,23 +74,19 @@ def test_statistics_against_closed_forms():
     assert figures.verdict(-0.1, 0.5).startswith("not shown")
 
 
-def test_model_check_scores_the_grids_models_on_one_recorded_set(tmp_path):
+def test_model_check_scores_the_grids_models_on_one_recorded_set(grid, tmp_path):
     """The model check on a tiny grid's MB cell: MB and MB+DE scored on the same recorded transitions, the set
     regenerated bit-identically from its seed, a damaged set refused, and the scores equal to a loop over
     windows by hand."""
     import jax
     import jax.numpy as jnp
-    import pytest
 
     from experiments import model_check as mc
     from gralb_jax import experiment
     from gralb_jax.errors import GralbError
     from gralb_jax.update_rules import adapt_or_keep
 
-    out = str(tmp_path / "grid")
-    reproduce.run_grid("tiny", 2, ["hc_disabled"], ["mb"], out, progress=False, log=lambda *_: None,
-                       iteration_episodes=0)
-    assert json.load(open(os.path.join(out, "hc_disabled__mb.json")))["curve"] == []  # no per-iteration evaluation
+    out, _ = grid
     small = dict(num_samples=8, horizon=3, noise_std=0.5, temperature=0.1, action_noise=0.3)
     path = str(tmp_path / "set.npz")
     res = mc.check("hc_disabled", os.path.join(out, "runs"), {"mb"}, ["test", "validation"], 1, 2, 0, path,
@@ -131,8 +136,6 @@ def test_one_cell_type_names_parses_and_configures_every_cell():
     """Every cell of the grid: its name parses back to it, its files are the ones figures look for, and its
     config is the algorithm's preset with the cell's change (the oracle's task and data, Fig. 7's range, the
     model-free budget)."""
-    import pytest
-
     from experiments.cells import FIG7_RANGES, GRID_ENVS, ORACLE_DATA
     from gralb_jax.configs import get_config
     from gralb_jax.errors import GralbError

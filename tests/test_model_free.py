@@ -4,6 +4,7 @@ linear-Gaussian policy, learning on a toy point-goal env, and the CLI on a real 
 
 from __future__ import annotations
 
+import importlib
 import json
 import subprocess
 import sys
@@ -328,15 +329,20 @@ def test_maml_needs_whole_rollouts_per_task_and_a_simulator():
 def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     """`train` with a checkpoint per iteration, `--resume` to more iterations and the evaluation on the test
     tasks; MAML-RL's (two seeds) reports the adaptation rollouts' return as well; PPO's checkpoint holds env
-    states."""
-    def run(*args):
-        out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=900)
-        assert out.returncode == 0, out.stderr[-2000:]
-        return out
+    states. The first run is a real process (what a user runs); the others call the same main in this one,
+    which shares its imports and built envs."""
+    def run(*args, process=False):
+        if process:
+            out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=900)
+            assert out.returncode == 0, out.stderr[-2000:]
+            return out.stdout
+        assert args[0] == "-m"
+        importlib.import_module(args[1]).main(list(args[2:]))
+        return ""
 
     wd = tmp_path / "trpo"
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "trpo", "--preset", "tiny", "--workdir", str(wd),
-        "--no-progress", "--no-eval", "num_iterations=1")
+        "--no-progress", "--no-eval", "num_iterations=1", process=True)
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "trpo", "--preset", "tiny", "--workdir", str(wd),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wd / "metrics.jsonl")]
@@ -358,7 +364,7 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     out = run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir",
               str(wm), "--no-progress", "num_seeds=2")
     res = json.load(open(wm / "eval.json"))["results"]
-    assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out.stdout
+    assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out
     # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
     wp = tmp_path / "ppo"
     run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
