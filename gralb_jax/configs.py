@@ -22,6 +22,7 @@ from gralb_jax.envs.registry import ENV_NAMES
 from gralb_jax.envs.registry import OFFLINE_ENVS as REGISTERED_OFFLINE_ENVS
 from gralb_jax.envs.registry import defaults as env_defaults
 from gralb_jax.errors import GralbError, did_you_mean
+from gralb_jax.planners import PLANNERS
 
 # The env names are the registry's; OFFLINE_ENVS train from recorded data instead of collecting in MJX.
 ENVS, OFFLINE_ENVS = ENV_NAMES, REGISTERED_OFFLINE_ENVS
@@ -377,7 +378,7 @@ RULES: dict[str, tuple] = {
     "model_inputs": ("choice", ("all", "bounded")), "hidden_sizes": ("sizes",), "rnn_hidden": ("int", 1),
     "rnn_cell": ("choice", ("gru", "lstm")), "train_task": ("letter",), "train_force_range": ("range",),
     "dataset": ("path",), "dataset_minutes": ("float", 0.0), "M": ("int", 1), "K": ("int", 1),
-    "inner_lr": ("float>", 0.0), "adapt_min": ("int", 0), "adapt_guard": ("bool",), "planner": ("choice", ("mppi", "rs")),
+    "inner_lr": ("float>", 0.0), "adapt_min": ("int", 0), "adapt_guard": ("bool",), "planner": ("choice", PLANNERS),
     "train_num_samples": ("int", 1), "train_horizon": ("int", 1), "test_num_samples": ("int", 1),
     "test_horizon": ("int", 1), "mppi_temperature": ("float>", 0.0),
     "mppi_temperature_scale": ("choice", ("absolute", "std")), "mppi_noise_std": ("float>", 0.0),
@@ -495,8 +496,6 @@ def validate(cfg: Config) -> None:
         raise GralbError(f"adapt_min={cfg.adapt_min} must be between 0 and M = {cfg.M}")
     if cfg.num_seeds < 1:
         raise GralbError(f"num_seeds must be at least 1, got {cfg.num_seeds}")
-    if cfg.planner not in ("mppi", "rs"):
-        raise GralbError(f"unknown planner {cfg.planner!r}; choose from ['mppi', 'rs']")
     if cfg.mppi_temperature_scale not in ("absolute", "std"):
         raise GralbError(f"unknown mppi_temperature_scale {cfg.mppi_temperature_scale!r}; choose from ['absolute', 'std']")
     if not cfg.mppi_temperature > 0:

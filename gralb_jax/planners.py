@@ -4,6 +4,11 @@ A planner sees only observations. `step_fn(carry, obs, act) -> (next_obs, carry)
 model and `reward_fn(obs, act, next_obs)` the env's reward on predicted observations. Rollouts of
 all candidate action sequences are one `lax.scan` over the horizon, vmapped over samples; vmap
 the planner over environments so each plans with its own adapted model.
+
+`PLANNERS` is the registry of planner kinds: `kind(key, cfg, rollout_fn, obs0, carry0, mean) -> (action
+[A], next mean [H, A], best predicted return)` with `rollout_fn(obs0, carry0, actions [N, H, A]) ->
+returns [N]`. A new planner (CEM, say) is one such function and one line here; the configs' `planner`
+field and `PlannerConfig.kind` accept every registered name.
 """
 
 from __future__ import annotations
@@ -15,14 +20,13 @@ import jax.numpy as jnp
 
 from gralb_jax.errors import GralbError
 
-PLANNERS = ("mppi", "rs")
 ROLLOUTS = ("scan", "fused")
 TEMPERATURE_SCALES = ("absolute", "std")
 
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    kind: str = "mppi"  # 'mppi' or 'rs' (random shooting)
+    kind: str = "mppi"  # a name of PLANNERS: 'mppi', or 'rs' (random shooting)
     num_samples: int = 1000  # n_A
     horizon: int = 10  # H
     temperature: float = 0.1  # MPPI lambda: in units of return, or of the returns' std (below)
@@ -98,20 +102,19 @@ def init_plan(cfg: PlannerConfig, action_size: int):
     return jnp.zeros((cfg.horizon, action_size), jnp.float32)
 
 
-def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean, rollout_fn=None):
-    """One control step. mean [H, A] is the warm start; returns (action [A], next mean [H, A], best return).
-
-    rollout_fn(obs0, carry0, actions [N, H, A]) -> returns [N] replaces the scan rollout of step_fn and
-    reward_fn (e.g. `fused_rollout.make_mlp_rollout`, one kernel over the horizon).
-    """
+def random_shooting(key, cfg: PlannerConfig, rollout_fn, obs0, carry0, mean):
+    """The first action of the best of n_A uniform random action sequences; the warm start is unused."""
     H, A = mean.shape
-    if rollout_fn is None:
-        rollout_fn = lambda o, c, acts: rollout_returns(step_fn, reward_fn, o, c, acts, cfg.unroll)
-    if cfg.kind == "rs":
-        acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
-        ret, any_ok = _finite_or_worst(rollout_fn(obs0, carry0, acts))
-        best = jnp.argmax(ret)
-        return jnp.where(any_ok, acts[best, 0], 0.0), mean, ret[best]
+    acts = jax.random.uniform(key, (cfg.num_samples, H, A), minval=-1.0, maxval=1.0)
+    ret, any_ok = _finite_or_worst(rollout_fn(obs0, carry0, acts))
+    best = jnp.argmax(ret)
+    return jnp.where(any_ok, acts[best, 0], 0.0), mean, ret[best]
+
+
+def mppi(key, cfg: PlannerConfig, rollout_fn, obs0, carry0, mean):
+    """MPPI: num_iterations refinements of the mean by softmax-weighted noisy candidates, then the first
+    action and the mean shifted by one step (zeros appended) as the next warm start."""
+    H, A = mean.shape
 
     def iterate(mean, k):
         eps = cfg.noise_std * jax.random.normal(k, (cfg.num_samples, H, A))
@@ -127,6 +130,20 @@ def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean, rollou
     # has a fixed cost per trip and splits the step's command buffer (benchmarks/README.md).
     mean, best = jax.lax.scan(iterate, mean, jax.random.split(key, cfg.num_iterations), unroll=True)
     action = mean[0]
-    # Warm start for the next step: shift by one, append zeros.
     next_mean = jnp.concatenate([mean[1:], jnp.zeros_like(mean[:1])], axis=0)
     return action, next_mean, best[-1]
+
+
+PLANNERS = {"mppi": mppi, "rs": random_shooting}
+
+
+def plan(key, cfg: PlannerConfig, step_fn, reward_fn, obs0, carry0, mean, rollout_fn=None):
+    """One control step of planner cfg.kind. mean [H, A] is the warm start; returns (action [A], next mean
+    [H, A], best return).
+
+    rollout_fn(obs0, carry0, actions [N, H, A]) -> returns [N] replaces the scan rollout of step_fn and
+    reward_fn (e.g. `fused_rollout.make_mlp_rollout`, one kernel over the horizon).
+    """
+    if rollout_fn is None:
+        rollout_fn = lambda o, c, acts: rollout_returns(step_fn, reward_fn, o, c, acts, cfg.unroll)
+    return PLANNERS[cfg.kind](key, cfg, rollout_fn, obs0, carry0, mean)

@@ -269,3 +269,26 @@ def test_fused_rollout_rejects_a_mismatched_model():
         fused(jnp.zeros((6,)), (), jnp.zeros((8, 4, 3)))
     with pytest.raises(GralbError, match="MLPDynamics"):
         make_mlp_rollout({"rnn": {}}, norm, _reward)(jnp.zeros((5,)), (), jnp.zeros((8, 4, 3)))
+
+
+def test_a_new_planner_is_one_function_and_one_registry_line(monkeypatch):
+    """A kind added to PLANNERS (here: hold the warm-start mean, a stand-in for CEM): the configs and
+    PlannerConfig take its name, and `plan` runs it on the rollouts it asks for; unknown names are refused
+    in one place, naming the registry's kinds."""
+    from gralb_jax import experiment
+    from gralb_jax.configs import get_config
+
+    def hold(key, cfg, rollout_fn, obs0, carry0, mean):
+        return mean[0], mean, rollout_fn(obs0, carry0, mean[None])[0]
+
+    monkeypatch.setitem(planners.PLANNERS, "hold", hold)
+    cfg = get_config("hc_disabled", "mb", "tiny", planner="hold", test_horizon=H)
+    pcfg = experiment.planner_config(cfg, test=True)
+    mean = jnp.full((H, 1), 0.25)
+    action, next_mean, best = planners.plan(jax.random.PRNGKey(0), pcfg, lq_step, lq_reward, X0, (), mean)
+    np.testing.assert_allclose(np.asarray(action), [0.25])
+    np.testing.assert_allclose(float(best), float(planners.rollout_returns(lq_step, lq_reward, X0, (), mean[None])[0]))
+    with pytest.raises(GralbError, match=r"unknown planner 'cem'.*'hold'"):
+        get_config("hc_disabled", "mb", "tiny", planner="cem")
+    with pytest.raises(GralbError, match="unknown planner 'cem'"):
+        planners.PlannerConfig(kind="cem")
