@@ -367,10 +367,10 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out
     # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
     wp = tmp_path / "ppo"
-    run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
+    run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
         "--no-progress", "--no-eval", "num_iterations=1")
-    run("-m", "gralb_jax.train", "--env", "ant_crippled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
+    run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wp / "metrics.jsonl")]
     assert [r["env_steps"] for r in rows] == [[40], [80]]
-    assert set(json.load(open(wp / "eval.json"))["results"][0]) >= {"h", "i", "j"}
+    assert set(json.load(open(wp / "eval.json"))["results"][0]) >= {"a", "b", "c"}
