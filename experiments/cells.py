@@ -83,28 +83,25 @@ class Cell:
         return _KIND[self.kind][1]
 
     @property
-    def label(self) -> str:
-        return LABELS[self.kind]
-
-    @property
-    def color(self) -> str:
-        return COLORS[self.kind]
+    def id(self) -> str:
+        """`<env>__<name>`: the results file's stem and the run's folder name."""
+        return f"{self.env}__{self.name}"
 
     @property
     def file(self) -> str:
-        return f"{self.env}__{self.name}.json"
+        return f"{self.id}.json"
 
     @property
-    def files(self) -> tuple[str, ...]:
-        """The results files the cell's run writes: the mb cell writes mbde's too (the same models)."""
+    def outputs(self) -> tuple["Cell", ...]:
+        """The cells whose results the cell's run writes: MB's and MB+DE's together (the same models)."""
         if self.kind in ("mb", "mbde"):
-            return (Cell(self.env, "mb").file, Cell(self.env, "mbde").file)
-        return (self.file,)
+            return (Cell(self.env, "mb"), Cell(self.env, "mbde"))
+        return (self,)
 
     @property
     def workdir(self) -> str:
-        """The run's folder under the results folder's runs/ (mbde runs as mb)."""
-        return f"{self.env}__{'mb' if self.kind == 'mbde' else self.name}"
+        """The run's folder under the results folder's runs/ (the first output's: mbde runs as mb)."""
+        return self.outputs[0].id
 
     @classmethod
     def parse(cls, env: str, name: str) -> "Cell":

@@ -42,7 +42,7 @@ def load(folder: str) -> dict:
     for path in sorted(glob.glob(os.path.join(folder, "*__*.json"))):
         with open(path) as f:
             r = json.load(f)
-        out[(r["env"], Cell.parse(r["env"], r["cell"]).name)] = r
+        out[(r["env"], r["cell"])] = r
     return out
 
 
@@ -400,9 +400,7 @@ def missing(results: dict, preset: str, seeds: int) -> list[str]:
     out = []
     for env in GRID_ENVS:
         for cell in cells_of(env):
-            for f in cell.files:
-                if tuple(f[: -len(".json")].split("__")) not in results:
-                    out.append(f[: -len(".json")])
+            out += [c.id for c in cell.outputs if (c.env, c.name) not in results]
     return out
 
 

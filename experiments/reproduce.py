@@ -112,7 +112,7 @@ def run_random(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: in
     result = {**_header(exp, cell), "algo": "random", "eval_episodes": cfg.eval_episodes,
               "wall_s": {"final_eval": time.perf_counter() - t0}, "curve": [], "per_seed": _per_seed(exp, res)}
     _write(os.path.join(out, cell.file), result)
-    log(f"{cell.env}__{cell.name}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters))
+    log(f"{cell.id}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters))
 
 
 def _mean_return(result: dict, letter: str) -> float:
@@ -129,9 +129,7 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
     base = experiment.build(cfg)
     T = experiment.eval_episode_length(cfg)
     letters = [cfg.train_task] if cfg.train_task else evaluation.resolve_tasks(base.env, "", T)
-    variants = {cell if cell.kind != "mbde" else Cell(cell.env, "mb"): base}
-    if cell.kind in ("mb", "mbde"):
-        variants[Cell(cell.env, "mbde")] = experiment.for_test_time(base, "mbde")
+    variants = {c: experiment.for_test_time(base, "mbde") if c.kind == "mbde" else base for c in cell.outputs}
     curve_key = {c: "test_return" + ("_mbde" if c.kind == "mbde" else "") for c in variants}
     per_iter = {c: experiment.make_evaluator(e, letters, iteration_episodes, T) for c, e in variants.items()} \
         if iteration_episodes else {}
@@ -167,7 +165,7 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
         path = os.path.join(out, c.file)
         _write(path, result)
         written.append(path)
-        log(f"{c.env}__{c.name}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters) +
+        log(f"{c.id}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters) +
             f"  ({train_s:.0f} s training, {result['wall_s']['final_eval']:.0f} s evaluation)")
     return written
 
@@ -175,12 +173,12 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
 def run_cell(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: int | None, iteration_episodes: int,
              out: str, progress: bool, log=print) -> str:
     """One cell of the grid (trained, resumed or the random anchor); returns its name."""
-    log(f"== {cell.env}__{cell.name} ({seeds} seeds, {preset})")
+    log(f"== {cell.id} ({seeds} seeds, {preset})")
     if cell.kind == "random":
         run_random(cell, preset, seeds, seed, eval_episodes, out, log)
     else:
         run_trained(cell, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress, log)
-    return f"{cell.env}__{cell.name}"
+    return cell.id
 
 
 def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0, eval_episodes: int | None = None,
@@ -189,9 +187,9 @@ def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0,
     cells run."""
     os.makedirs(out, exist_ok=True)
     todo = [c for env_name in env_names for c in cells_of(env_name, kinds)
-            if not all(os.path.exists(os.path.join(out, f)) for f in c.files)]
+            if not all(os.path.exists(os.path.join(out, o.file)) for o in c.outputs)]
     progress = progress and jobs == 1  # bars of several processes would interleave
-    names = [f"{c.env}__{c.name}" for c in todo]
+    names = [c.id for c in todo]
     results = workers.run_jobs([(n, run_cell, (c, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress),
                                  {"log": log} if jobs == 1 else {}) for n, c in zip(names, todo, strict=True)], jobs, log)
     return [n for n in names if n in results]

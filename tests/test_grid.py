@@ -146,7 +146,8 @@ def test_one_cell_type_names_parses_and_configures_every_cell():
             assert Cell.parse(env, cell.name) == cell and cell.file == f"{env}__{cell.name}.json"
             names.add(cell.name)
     assert {"mb_oracle_a", "mb_oracle_g", "mb_oracle_m", "fig7_wide", "trpo_converged", "random"} <= names
-    assert "mbde" not in names and Cell("hc_disabled", "mb").files == ("hc_disabled__mb.json", "hc_disabled__mbde.json")
+    assert "mbde" not in names and [c.file for c in Cell("hc_disabled", "mb").outputs] == ["hc_disabled__mb.json",
+                                                                                     "hc_disabled__mbde.json"]
     assert [c.name for c in cells_of("hc_disabled", ["mbde"])] == ["mbde"]  # mbde alone runs (as mb)
     mb = get_config("hc_disabled", "mb", "tiny", num_seeds=2, seed=3, split_timing=True)
     oracle = Cell("hc_disabled", "oracle", "b").config("tiny", 2, 3)
