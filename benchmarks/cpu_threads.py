@@ -33,7 +33,7 @@ def worker(env: str, algo: str, seeds: int, iterations: int) -> float:
     from gralb_jax import experiment  # noqa: PLC0415
     from gralb_jax.configs import get_config  # noqa: PLC0415
 
-    cfg = get_config(env, algo, "small", num_seeds=seeds, num_iterations=iterations + 1)
+    cfg = get_config(env, algo, "small", num_seeds=seeds, **{"trainer.num_iterations": iterations + 1})
     exp = experiment.build(cfg)
     state = exp.trainer.init(experiment.init_keys(cfg))
     step = jax.jit(exp.trainer.iteration).lower(state).compile()

@@ -21,14 +21,14 @@ import numpy as np
 from benchmarks.run import BRAX_NAMES, write_json
 from gralb_jax import envs, experiment, runtime
 from gralb_jax.brax_adapter import BraxAdapter, brax_jax_compat
-from gralb_jax.configs import get_config, steps_per_iteration
+from gralb_jax.configs import get_config
 from gralb_jax.errors import GralbError
 
 ALGOS = ("trpo", "maml", "ppo")
 
 
 def ours(env_name: str, algo: str, preset: str, iterations: int, seeds: int) -> dict:
-    cfg = get_config(env_name, algo, preset, num_iterations=iterations + 1, num_seeds=seeds)
+    cfg = get_config(env_name, algo, preset, num_seeds=seeds, **{"trainer.num_iterations": iterations + 1})
     exp = experiment.build(cfg)
     state = exp.trainer.init(experiment.init_keys(cfg))
     t0 = time.perf_counter()
@@ -42,7 +42,7 @@ def ours(env_name: str, algo: str, preset: str, iterations: int, seeds: int) -> 
         state, m = step(state)
     jax.block_until_ready(state)
     seconds = time.perf_counter() - t0
-    steps = iterations * seeds * steps_per_iteration(cfg)
+    steps = iterations * seeds * cfg.steps_per_iteration
     return {"who": f"ours {algo}", "env": env_name, "seeds": seeds, "compile_s": compile_s, "seconds": seconds,
             "env_steps": steps, "steps_per_s": steps / seconds}
 
@@ -51,14 +51,14 @@ def brax_ppo(env, cfg, label: str, epochs: int) -> dict:
     """brax's ppo.train with cfg's PPO settings for `epochs` + 1 training epochs of one training step each."""
     from brax.training.agents.ppo import train as ppo  # noqa: PLC0415 (brax's trainer: only this benchmark)
 
-    per_step = steps_per_iteration(cfg)
+    per_step, t = cfg.steps_per_iteration, cfg.trainer
     sps = []
     with brax_jax_compat():
         ppo.train(environment=env, num_timesteps=(epochs + 1) * per_step, num_evals=epochs + 2,
-                  episode_length=cfg.episode_length, num_envs=cfg.num_envs, batch_size=cfg.batch_size,
-                  num_minibatches=cfg.num_minibatches, num_updates_per_batch=cfg.updates_per_batch,
-                  unroll_length=cfg.unroll_length, discounting=cfg.discount, learning_rate=cfg.lr,
-                  entropy_cost=cfg.entropy_cost, reward_scaling=cfg.reward_scaling, normalize_observations=True,
+                  episode_length=t.episode_length, num_envs=t.num_envs, batch_size=t.batch_size,
+                  num_minibatches=t.num_minibatches, num_updates_per_batch=t.num_updates_per_batch,
+                  unroll_length=t.unroll_length, discounting=t.discounting, learning_rate=t.learning_rate,
+                  entropy_cost=t.entropy_cost, reward_scaling=t.reward_scaling, normalize_observations=True,
                   num_eval_envs=1, run_evals=False, seed=0,
                   progress_fn=lambda step, m: sps.append(float(m["training/sps"])) if "training/sps" in m else None)
     later = sps[1:] or sps

@@ -52,14 +52,14 @@ def study(checkpoint: str, variants, windows: int, tasks: str, episodes: int, se
     algo = cfg.algo
     base = exp.learner
     win = ds_lib.sample_windows(state.data, jax.random.PRNGKey(seed), windows, base.train_window)
-    T = cfg.eval_episode_length or cfg.episode_length
+    T = experiment.eval_episode_length(cfg)
     letters = resolve_tasks(env, tasks, T) if tasks else []
     out = {"checkpoint": checkpoint, "env": cfg.env, "algo": algo, "windows": windows, "window": base.train_window,
            "device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(), "rows": []}
     ref_pred = None
     for name in variants:
         precision, dtype = VARIANTS[name]
-        vexp = experiment.for_test_time(exp, overrides={"model_dtype": dtype})
+        vexp = experiment.for_test_time(exp, overrides={"learner.model_dtype": dtype})
         learner = vexp.learner
         with jax.default_matmul_precision(None if precision == "default" else precision):
             def losses(params, norm, w):

@@ -176,7 +176,7 @@ SIZES = {
                   plan_batches=(1, 32), meta_batch=(8, 500), iteration=("paper", {}), physics_batches=(1, 1024, 8192),
                   physics_steps=100),
     "small": dict(matmul=1024, hidden=(128, 128), planner={"hc_disabled": (128, 5), "ant_crippled": (128, 5)},
-                  plan_batches=(1, 4), meta_batch=(2, 16), iteration=("small", dict(num_iterations=2, num_envs=4, epochs=2)),
+                  plan_batches=(1, 4), meta_batch=(2, 16), iteration=("small", {"trainer.num_iterations": 2, "trainer.num_envs": 4, "trainer.epochs": 2}),
                   physics_batches=(1, 16), physics_steps=20),
     "tiny": dict(matmul=256, hidden=(16,), planner={"hc_disabled": (8, 2)}, plan_batches=(1,), meta_batch=(2,),
                  iteration=("tiny", {}), physics_batches=(1,), physics_steps=3),
@@ -398,9 +398,9 @@ def bench_iteration(env_name, preset, rows, **overrides):
     # iteration 0 (random actions), then iteration 1 (planning): time the second
     compile_s, times, _ = timed_iterations(trainer, 2)
     c, tr, steps = times[-1]
-    rows.append({"bench": "alg1_iteration", "env": env_name, "preset": preset, "num_envs": cfg.num_envs,
-                 "episode_length": cfg.episode_length, "collect_s": c, "meta_train_s": tr, "train_steps": steps,
-                 "env_steps_per_s_collect": cfg.num_envs * cfg.episode_length / c, "compile_s": compile_s,
+    rows.append({"bench": "alg1_iteration", "env": env_name, "preset": preset, "num_envs": cfg.trainer.num_envs,
+                 "episode_length": cfg.trainer.episode_length, "collect_s": c, "meta_train_s": tr, "train_steps": steps,
+                 "env_steps_per_s_collect": cfg.steps_per_iteration / c, "compile_s": compile_s,
                  "overrides": {k: str(v) for k, v in overrides.items()}})
 
 
@@ -421,7 +421,7 @@ def main(argv=None):
     p.add_argument("--planner-envs", default=None,
                    help="comma-separated envs of the planner rows (default: hc_disabled,ant_crippled at their test settings)")
     p.add_argument("--iteration-overrides", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="config overrides for the Algorithm 1 iteration row, e.g. planner_unroll=15")
+                   help="config overrides for the Algorithm 1 iteration row, e.g. train_planner.unroll=15")
     args = p.parse_args(argv)
 
     try:

@@ -49,10 +49,11 @@ def count_collectives(compiled) -> dict:
 def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: dict | None = None) -> dict:
     ref = base or {}
     cfg0 = get_config(env_name, "grbal", preset)
-    over = dict(num_envs=cfg0.num_envs * n, num_tasks=cfg0.num_tasks * n, batch_size=cfg0.batch_size * n,
-                num_iterations=3)
+    t0 = cfg0.trainer
+    over = {"trainer.num_envs": t0.num_envs * n, "trainer.num_tasks": t0.num_tasks * n,
+            "trainer.batch_size": t0.batch_size * n, "trainer.num_iterations": 3}
     if epochs is not None:
-        over["epochs"] = epochs
+        over["trainer.epochs"] = epochs
     cfg = get_config(env_name, "grbal", preset, **over)
     mesh = data_mesh(jax.devices()[:n])
     trainer = experiment.build(cfg, mesh=mesh).trainer
@@ -61,11 +62,11 @@ def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: 
     collect, train, state = out["collect"], out["meta_train"], out["state"]
     c, tr, steps = times[1]
     row = {"bench": "weak_scaling", "env": env_name, "preset": preset, "devices": n,
-           "num_envs": cfg.num_envs, "batch_size": cfg.batch_size, "epochs": cfg.epochs,
-           "episode_length": cfg.episode_length, "train_steps": steps, "compile_s": compile_s,
+           "num_envs": cfg.trainer.num_envs, "batch_size": cfg.trainer.batch_size, "epochs": cfg.trainer.epochs,
+           "episode_length": cfg.trainer.episode_length, "train_steps": steps, "compile_s": compile_s,
            "collect_s": c, "meta_train_s": tr, "iteration_s": c + tr, "iteration2_s": sum(times[2][:2]),
-           "env_steps_per_s": cfg.num_envs * cfg.episode_length / c,
-           "windows_per_s": steps * cfg.batch_size / tr,
+           "env_steps_per_s": cfg.steps_per_iteration / c,
+           "windows_per_s": steps * cfg.trainer.batch_size / tr,
            "collectives_collect": count_collectives(collect), "collectives_meta_train": count_collectives(train),
            "data_shards": len(state.data.obs.sharding.device_set)}
     if ref:

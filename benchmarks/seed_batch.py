@@ -25,13 +25,13 @@ from gralb_jax.errors import GralbError
 def bench(env: str, algo: str, preset: str, seeds: list[int], iterations: int, overrides: dict, log=print) -> dict:
     rows = []
     for S in seeds:
-        cfg = get_config(env, algo, preset, num_seeds=S, num_iterations=iterations, **overrides)
+        cfg = get_config(env, algo, preset, num_seeds=S, **{"trainer.num_iterations": iterations, **overrides})
         exp = experiment.build(cfg)
         t0 = time.perf_counter()
         compile_s, times, _ = timed_iterations(exp.trainer, iterations, experiment.init_keys(cfg))
         row = {"seeds": S, "compile_s": compile_s, "collect_s": [t[0] for t in times],
                "meta_train_s": [t[1] for t in times], "train_steps": [t[2] for t in times],
-               "env_steps_per_iteration": S * cfg.num_envs * cfg.episode_length, "wall_s": time.perf_counter() - t0}
+               "env_steps_per_iteration": S * cfg.steps_per_iteration, "wall_s": time.perf_counter() - t0}
         rows.append(row)
         log(f"S={S}: compile {compile_s:.1f} s; last iteration collect {times[-1][0]:.2f} s, meta-train "
             f"{times[-1][1]:.2f} s ({times[-1][2]} steps)")

@@ -30,52 +30,52 @@ import numpy as np
 from experiments import workers
 from experiments.figures import folder_notes, mean_ci, welch_ci
 from gralb_jax import evaluation, experiment, runtime
-from gralb_jax.configs import apply_overrides, get_config, parse_overrides
+from gralb_jax.configs import Config, apply_overrides, get_config, parse_overrides
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
 # The reference code's meta-model: every observation entry an input, an epoch counted in windows of M + K,
 # the meta-batch holding about MB's batch in transitions ("reference_windows", filled in per preset), and a
 # free step size psi.
-REFERENCE = {"model_inputs": "all", "epoch_unit": "window", "batch_size": "reference_windows", "psi_param": "free"}
+REFERENCE = {"learner.model_inputs": "all", "trainer.epoch_unit": "window", "trainer.batch_size": "reference_windows", "learner.psi_param": "free"}
 # name -> (kind, algorithm, overrides, the run an eval ablation loads, what it tests). M-relative values
 # are filled in from the base config.
 ABLATIONS = {
     "grbal": ("train", "grbal", {}, None, "the base: the defaults (psi in (0, 1) per tensor, second order, joint clip)"),
-    "adapt_full_window": ("eval", "grbal", {"adapt_min": "M"}, "grbal", "adapt online only once M transitions exist"),
-    "partial_windows": ("train", "grbal", {"partial_windows": True}, None, "meta-train on partial past windows too"),
-    "fixed_psi_1e-3": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-3}, None, "psi fixed at 1e-3"),
-    "fixed_psi_1e-2": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-2}, None, "psi fixed at 1e-2"),
-    "fixed_psi_1e-1": ("train", "grbal", {"learn_psi": False, "inner_lr": 1e-1}, None, "psi fixed at 1e-1"),
-    "psi_free": ("train", "grbal", {"psi_param": "free"}, None, "a free psi (any sign, unbounded)"),
-    "psi_sigmoid": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0}, None, "psi in (0, 1) by a sigmoid"),
-    "clip_apart": ("train", "grbal", {"clip_apart": True}, None, "theta and psi clipped apart"),
-    "adapt_guard": ("eval", "grbal", {"adapt_guard": True}, "grbal", "keep the prior where the step raises its window's loss"),
-    "psi_per_parameter": ("train", "grbal", {"psi_shape": "parameter"}, None, "a step size per parameter"),
-    "first_order": ("train", "grbal", {"first_order": True}, None, "first-order meta-gradient"),
-    "meta_batch_10": ("train", "grbal", {"batch_size": 10}, None, "10 windows per meta-step (the reference run script)"),
-    "meta_batch_32": ("train", "grbal", {"batch_size": 32}, None, "32 windows per meta-step"),
-    "training_planner": ("eval", "grbal", {"test_num_samples": "train_num_samples", "test_horizon": "train_horizon"},
+    "adapt_full_window": ("eval", "grbal", {"learner.adapt_min": "learner.M"}, "grbal", "adapt online only once M transitions exist"),
+    "partial_windows": ("train", "grbal", {"trainer.partial_windows": True}, None, "meta-train on partial past windows too"),
+    "fixed_psi_1e-3": ("train", "grbal", {"learner.learn_psi": False, "learner.inner_lr": 1e-3}, None, "psi fixed at 1e-3"),
+    "fixed_psi_1e-2": ("train", "grbal", {"learner.learn_psi": False, "learner.inner_lr": 1e-2}, None, "psi fixed at 1e-2"),
+    "fixed_psi_1e-1": ("train", "grbal", {"learner.learn_psi": False, "learner.inner_lr": 1e-1}, None, "psi fixed at 1e-1"),
+    "psi_free": ("train", "grbal", {"learner.psi_param": "free"}, None, "a free psi (any sign, unbounded)"),
+    "psi_sigmoid": ("train", "grbal", {"learner.psi_param": "sigmoid", "learner.psi_max": 1.0}, None, "psi in (0, 1) by a sigmoid"),
+    "clip_apart": ("train", "grbal", {"trainer.clip_apart": True}, None, "theta and psi clipped apart"),
+    "adapt_guard": ("eval", "grbal", {"learner.adapt_guard": True}, "grbal", "keep the prior where the step raises its window's loss"),
+    "psi_per_parameter": ("train", "grbal", {"learner.psi_shape": "parameter"}, None, "a step size per parameter"),
+    "first_order": ("train", "grbal", {"learner.first_order": True}, None, "first-order meta-gradient"),
+    "meta_batch_10": ("train", "grbal", {"trainer.batch_size": 10}, None, "10 windows per meta-step (the reference run script)"),
+    "meta_batch_32": ("train", "grbal", {"trainer.batch_size": 32}, None, "32 windows per meta-step"),
+    "training_planner": ("eval", "grbal", {"planner.num_samples": "train_planner.num_samples", "planner.horizon": "train_planner.horizon"},
                          "grbal", "evaluate with the training planner"),
     "mb": ("train", "mb", {}, None, "MB"),
-    "mbde_1e-2": ("eval", "mbde", {"inner_lr": 1e-2}, "mb", "MB+DE, test-time step 1e-2"),
-    "mbde_1e-3": ("eval", "mbde", {"inner_lr": 1e-3}, "mb", "MB+DE, test-time step 1e-3"),
-    "mbde_1e-4": ("eval", "mbde", {"inner_lr": 1e-4}, "mb", "MB+DE, test-time step 1e-4"),
+    "mbde_1e-2": ("eval", "mbde", {"learner.inner_lr": 1e-2}, "mb", "MB+DE, test-time step 1e-2"),
+    "mbde_1e-3": ("eval", "mbde", {"learner.inner_lr": 1e-3}, "mb", "MB+DE, test-time step 1e-3"),
+    "mbde_1e-4": ("eval", "mbde", {"learner.inner_lr": 1e-4}, "mb", "MB+DE, test-time step 1e-4"),
     # GrBAL's meta-model, from the reference code's to the defaults, one change at a time.
     "reference": ("train", "grbal", REFERENCE, None, "the reference code's meta-model: all inputs, the per-window "
                   "epoch and meta-batch"),
-    "ref_batch": ("train", "grbal", {"model_inputs": "all", "psi_param": "free"}, None, "reference + MB's targets "
+    "ref_batch": ("train", "grbal", {"learner.model_inputs": "all", "learner.psi_param": "free"}, None, "reference + MB's targets "
                   "per step (windows per K), at the reference's gradient steps"),
-    "ref_inputs": ("train", "grbal", {**REFERENCE, "model_inputs": "bounded"}, None,
+    "ref_inputs": ("train", "grbal", {**REFERENCE, "learner.model_inputs": "bounded"}, None,
                    "reference + no absolute position input"),
-    "ref_sigmoid": ("train", "grbal", {**REFERENCE, "psi_param": "sigmoid", "psi_max": 1.0}, None,
+    "ref_sigmoid": ("train", "grbal", {**REFERENCE, "learner.psi_param": "sigmoid", "learner.psi_max": 1.0}, None,
                     "reference + psi in (0, 1) by a sigmoid"),
-    "ref_partial": ("train", "grbal", {**REFERENCE, "partial_windows": True}, None,
+    "ref_partial": ("train", "grbal", {**REFERENCE, "trainer.partial_windows": True}, None,
                     "reference + meta-training on partial past windows"),
-    "ref_all": ("train", "grbal", {"psi_param": "sigmoid", "psi_max": 1.0, "partial_windows": True}, None,
+    "ref_all": ("train", "grbal", {"learner.psi_param": "sigmoid", "learner.psi_max": 1.0, "trainer.partial_windows": True}, None,
                 "reference + all four changes"),
-    "ref_batch_inputs": ("train", "grbal", {"psi_param": "free"}, None, "reference + the meta-batch and the inputs"),
-    "mb_all_inputs": ("train", "mb", {"model_inputs": "all"}, None, "MB with the absolute position input"),
+    "ref_batch_inputs": ("train", "grbal", {"learner.psi_param": "free"}, None, "reference + the meta-batch and the inputs"),
+    "mb_all_inputs": ("train", "mb", {"learner.model_inputs": "all"}, None, "MB with the absolute position input"),
 }
 INSTRUMENTS = ("psi_min", "psi_median", "psi_max", "window_ratio_median", "window_ratio_p99", "window_worse_share",
                "clipped_share", "grad_norm_psi_max", "inner_grad_norm_max", "train_loss_pre", "train_loss_post")
@@ -83,16 +83,18 @@ INSTRUMENTS = ("psi_min", "psi_median", "psi_max", "window_ratio_median", "windo
 
 def reference_windows(cfg) -> int:
     """The meta-batch before the per-target reading: windows of M + K holding about MB's batch of transitions."""
-    w = max(1, round(get_config(cfg.env, "mb", cfg.preset).batch_size / (cfg.M + cfg.K)))
+    w = max(1, round(get_config(cfg.env, "mb", cfg.preset).trainer.batch_size / (cfg.learner.M + cfg.learner.K)))
     return w + (w % 2) if w > 1 else w
 
 
 def _resolve(overrides: dict, cfg) -> dict:
-    """Overrides with field names as values (e.g. "M") replaced by the base config's value."""
+    """Overrides with field names as values (e.g. "learner.M") replaced by the base config's value."""
+    names = cfg.flat()
+
     def value(v):
         if v == "reference_windows":
             return reference_windows(cfg)
-        return getattr(cfg, v) if isinstance(v, str) and hasattr(cfg, v) else v
+        return names[v] if isinstance(v, str) and v in names else v
 
     return {k: value(v) for k, v in overrides.items()}
 
@@ -194,7 +196,8 @@ PAPER_SYMPTOMS = {"psi_max": 3.39, "window_ratio_p99": 1e3}
 def findings(results: list[dict]) -> list[str]:
     """Whether this size shows the paper-size symptoms, and which ablations differ from their base."""
     by = {r["name"]: r for r in results}
-    grbal_like = [r for r in results if r["config"]["algo"] == "grbal" and r["kind"] == "train" and r["config"]["learn_psi"]]
+    grbal_like = [r for r in results if r["config"]["algo"] == "grbal" and r["kind"] == "train"
+                  and Config.from_dict(r["config"]).learner.learn_psi]
     psi = [p for r in grbal_like for row in r["psi_max_by_iteration"] if row for p in np.ravel(row)]
     p99 = [v for r in grbal_like for v in np.ravel(r["instruments"].get("window_ratio_p99", []))]
     clip = [v for r in grbal_like for v in np.ravel(r["instruments"].get("clipped_share", []))]
@@ -241,7 +244,7 @@ def main(argv=None):
     p.add_argument("--readme", action="store_true", help="only rewrite DIR/README.md from the results files there")
     p.add_argument("--jobs", type=int, default=workers.default_jobs(), help="ablations run at once, one process each "
                    "(default: one per core)")
-    p.add_argument("overrides", nargs="*", help="base config overrides, field=value")
+    p.add_argument("overrides", nargs="*", help="base config overrides, section.field=value")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(ABLATIONS)
     bad = [n for n in names if n not in ABLATIONS]

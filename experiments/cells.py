@@ -116,14 +116,15 @@ class Cell:
         """The Config the cell trains under (random and mbde train as mb)."""
         over: dict = dict(num_seeds=seeds, seed=seed)
         if eval_episodes:
-            over["eval_episodes"] = eval_episodes
+            over["eval.episodes"] = eval_episodes
         if self.budget:
             return get_config(self.env, self.algo, preset, budget=self.budget, **over)
-        cfg = get_config(self.env, "mb" if self.kind == "mbde" else self.algo, preset, split_timing=True, **over)
+        cfg = get_config(self.env, "mb" if self.kind == "mbde" else self.algo, preset, **{"execution.split_timing": True},
+                         **over)
         if self.kind == "oracle":
-            return cfg.replace(train_task=self.variant, num_envs=ORACLE_DATA * cfg.num_envs)
+            return cfg.replace(**{"data.train_task": self.variant, "trainer.num_envs": ORACLE_DATA * cfg.trainer.num_envs})
         if self.kind == "fig7":
-            return cfg.replace(train_force_range=FIG7_RANGES[self.variant])
+            return cfg.replace(**{"data.train_force_range": FIG7_RANGES[self.variant]})
         return cfg
 
 

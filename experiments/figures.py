@@ -25,6 +25,7 @@ from scipy import stats
 
 from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of
 from gralb_jax import runtime
+from gralb_jax.configs import Config
 from gralb_jax.evaluation import HIST_EDGES
 
 ALGOS = ("grbal", "rebal", "mb", "mbde")
@@ -320,7 +321,7 @@ FIG3_CELLS = ("grbal", "rebal", "mb") + CONVERGED
 
 def env_steps(result: dict) -> int:
     """Env steps one seed of a cell trained on."""
-    return int(result["config"]["num_iterations"] * result["env_steps_per_iteration"])
+    return int(Config.from_dict(result["config"]).trainer.num_iterations * result["env_steps_per_iteration"])
 
 
 def fig3_table(results: dict) -> list[str]:
@@ -437,7 +438,7 @@ def folder_notes(folder: str) -> list[str]:
 def readme(results: dict, folder: str, figures: list[str]) -> str:
     any_r = next(iter(results.values()))
     preset, seeds = any_r["preset"], len(any_r["seeds"])
-    cfg = any_r["config"]
+    cfg = Config.from_dict(any_r["config"])
     miss = missing(results, preset, seeds)
     out_arg = os.path.relpath(folder)
     lines = [f"# Results: the `{preset}` grid", "",
@@ -453,7 +454,7 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
                   "are `python -m experiments.reproduce --preset paper --seeds 5` on a GPU.", ""]
     lines += folder_notes(folder)
     lines += ["Reproduce: `" + f"python -m experiments.reproduce --preset {preset} --seeds {seeds} "
-              f"--eval-episodes {any_r.get('eval_episodes', cfg['eval_episodes'])} --out {out_arg}` (skips the cells "
+              f"--eval-episodes {any_r.get('eval_episodes', cfg.eval.episodes)} --out {out_arg}` (skips the cells "
               f"that exist), then `python -m experiments.figures {out_arg}`.", "",
               "Cells: `random` (uniform random actions: Fig. 4's 0), `grbal`, `rebal`, `mb`, `mbde` (the mb cell's "
               "models with the test-time gradient step), `mb_oracle_<task>` (MB trained on that test task alone, "

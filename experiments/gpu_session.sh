@@ -4,7 +4,7 @@
 # returns, the precision study, physics compilation) shares the machine.
 #   0. PROFILE=1: kernel-time profiles of the MPPI step (benchmarks/profile.py; PROFILE_ARGS to pass options), with
 #      the optimised HLO of each program under hlo/
-#      BENCH=S (BENCH_VARIANTS=dtype:unroll,... for the planner rows; BENCH_ITER_ARGS="field=value ..." for the
+#      BENCH=S (BENCH_VARIANTS=dtype:unroll,... for the planner rows; BENCH_ITER_ARGS="section.field=value ..." for the
 #      iteration row): `make bench`'s planner, meta-step and iteration parts (paper size; BENCH_PARTS to choose), at most S s
 #   1. timed, one at a time, per env in ENVS (default both): paper presets of GrBAL and MB, collection
 #      and meta-training timed apart (split_timing): ITERS iterations, or with TIME_BUDGET=S the
@@ -21,7 +21,7 @@
 # At the end, $OUT/00_results.tgz (with OUT set) holds every file (the device returns at most 8 files per call).
 # PRESET and SIZE (default paper) let the whole script run at tiny size on a CPU to check it.
 # Usage (on the GPU machine, wheels carried in .whl):
-#   [PROFILE=1] [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
+#   [PROFILE=1] [ENVS=...|none] [ALGOS="grbal mb"] [SEED=N] [TRAIN_ARGS="section.field=value ..."] [TRAIN=0] [TIME_BUDGET=S] [TRAIN_TIMEOUT=S] [BENCH=S] [PRECISION=1] [PHYSICS_ENVS=a,b|none] [OBS_PASS=B] \
 #     bash experiments/gpu_session.sh DEADLINE_S [ITERS] [EVAL_EPISODES]
 set -uo pipefail
 DEADLINE=$1; ITERS=${2:-2}; EPISODES=${3:-}
@@ -55,9 +55,9 @@ for ENVNAME in $TRAIN_ENVS; do
     WD=runs/gpu/${ENVNAME}_${ALGO}${TAG}; rm -rf "$WD"
     T=$(cap "${TRAIN_TIMEOUT:-$(( ${TIME_BUDGET:-160} + 120 ))}"); [ "$T" -le 5 ] && break 2
     echo "== $(( $(date +%s) - START )) s: train $ENVNAME $ALGO ${PRESET:-paper} (timeout $T s)"
-    if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(num_iterations=$ITERS); fi
+    if [ -n "${TIME_BUDGET:-}" ]; then LENGTH=(--time-budget "$TIME_BUDGET"); else LENGTH=(trainer.num_iterations=$ITERS); fi
     timeout "$T" python3 -m gralb_jax.train --env "$ENVNAME" --algo $ALGO --preset "${PRESET:-paper}" --workdir "$WD" \
-      --no-progress --no-eval split_timing=true "${LENGTH[@]}" ${EXTRA[@]+"${EXTRA[@]}"} 2>&1 | quiet | tail -6
+      --no-progress --no-eval execution.split_timing=true "${LENGTH[@]}" ${EXTRA[@]+"${EXTRA[@]}"} 2>&1 | quiet | tail -6
     cp "$WD/metrics.jsonl" "$OUTDIR/${ENVNAME}_${ALGO}${TAG}_metrics.jsonl" 2>/dev/null
   done
 done

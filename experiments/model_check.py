@@ -252,7 +252,7 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
     for name, (workdir, _) in runs.items():
         t0 = time.perf_counter()
         exp, state = experiment.load(workdir)
-        M, K = exp.cfg.M, exp.cfg.K
+        M, K = exp.cfg.learner.M, exp.cfg.learner.K
         for variant, err in score_run(exp, state, data, scale, M, K).items():
             key = f"{name}:pre" if variant == "grbal:pre" else ("mbde" if variant == "mbde" and name == "mb" else
                                                               f"{name}:de" if variant == "mbde" else name)

@@ -36,8 +36,9 @@ def per_part(checkpoint: str, episodes: int, seed: int, test_planner: bool) -> d
     tasks = [t for _, t in labelled for _ in range(episodes)]
     if cfg.num_seeds != 1:
         raise GralbError(f"{checkpoint} holds {cfg.num_seeds} seeds; per_part reads a single-seed run")
-    roll = rollouts(env, exp.learner, experiment.planner_config(cfg, test=test_planner), cfg.M, cfg.K, state.params,
-                    state.norm, tasks, jax.random.PRNGKey(seed)[None], cfg.episode_length)
+    planner = cfg.planner if test_planner else cfg.train_planner
+    roll = rollouts(env, exp.learner, planner, exp.learner.M, exp.learner.K, state.params, state.norm, tasks,
+                    jax.random.PRNGKey(seed)[None], cfg.trainer.episode_length)
     ret = np.asarray(roll.reward[0].sum(-1)).reshape(len(labelled), episodes)
     return {label: {"return_mean": float(r.mean()), "return_std": float(r.std())} for (label, _), r in zip(labelled, ret, strict=True)}
 

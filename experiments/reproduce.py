@@ -27,7 +27,7 @@ from experiments import workers
 from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, experiment, runtime
-from gralb_jax.configs import MODEL_FREE, PRESETS, steps_per_iteration
+from gralb_jax.configs import MODEL_FREE, PRESETS
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
@@ -54,11 +54,11 @@ def _per_seed(exp, results) -> list[dict]:
 def _header(exp, cell: Cell) -> dict:
     cfg = exp.cfg
     return {"cell": cell.name, "env": cfg.env, "algo": cell.algo if cell.kind == "mbde" else cfg.algo,
-            "preset": cfg.preset, "oracle_task": cfg.train_task or None,
-            "train_force_range": list(cfg.train_force_range) or None, "seeds": list(exp.seeds), "config": cfg.to_dict(),
+            "preset": cfg.preset, "oracle_task": (cfg.data.train_task or None) if cfg.data else None,
+            "train_force_range": (list(cfg.data.train_force_range) or None) if cfg.data else None, "seeds": list(exp.seeds), "config": cfg.to_dict(),
             "card": jax.devices()[0].device_kind, "devices": jax.device_count(), "versions": _versions(),
             "date": datetime.date.today().isoformat(), "dt": exp.env.dt,
-            "env_steps_per_iteration": steps_per_iteration(cfg)}
+            "env_steps_per_iteration": cfg.steps_per_iteration}
 
 
 def _write(path: str, obj: dict) -> None:
@@ -107,9 +107,9 @@ def run_random(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: in
     T = experiment.eval_episode_length(cfg)
     letters = evaluation.resolve_tasks(exp.env, "", T)
     t0 = time.perf_counter()
-    res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T,
+    res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T,
                               detail=True, explore=True)
-    result = {**_header(exp, cell), "algo": "random", "eval_episodes": cfg.eval_episodes,
+    result = {**_header(exp, cell), "algo": "random", "eval_episodes": cfg.eval.episodes,
               "wall_s": {"final_eval": time.perf_counter() - t0}, "curve": [], "per_seed": _per_seed(exp, res)}
     _write(os.path.join(out, cell.file), result)
     log(f"{cell.id}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters))
@@ -128,16 +128,17 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
     workdir = os.path.join(out, "runs", cell.workdir)
     base = experiment.build(cfg)
     T = experiment.eval_episode_length(cfg)
-    letters = [cfg.train_task] if cfg.train_task else evaluation.resolve_tasks(base.env, "", T)
+    oracle = cfg.data.train_task if cfg.data else ""
+    letters = [oracle] if oracle else evaluation.resolve_tasks(base.env, "", T)
     variants = {c: experiment.for_test_time(base, "mbde") if c.kind == "mbde" else base for c in cell.outputs}
     curve_key = {c: "test_return" + ("_mbde" if c.kind == "mbde" else "") for c in variants}
     per_iter = {c: experiment.make_evaluator(e, letters, iteration_episodes, T) for c, e in variants.items()} \
         if iteration_episodes else {}
-    every = max(1, cfg.num_iterations // CURVE_POINTS) if cfg.algo in MODEL_FREE else 1
+    every = max(1, cfg.trainer.num_iterations // CURVE_POINTS) if cfg.algo in MODEL_FREE else 1
 
     def hook(it, state, exp):
         row = {}
-        if not per_iter or ((it + 1) % every and it + 1 != cfg.num_iterations):
+        if not per_iter or ((it + 1) % every and it + 1 != cfg.trainer.num_iterations):
             return row
         for c, fn in per_iter.items():
             res = fn(experiment.init_keys(cfg, offset=10_000 + it), state)
@@ -152,12 +153,12 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
     written = []
     for c, e in variants.items():
         t1 = time.perf_counter()
-        res = experiment.evaluate(e, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T,
+        res = experiment.evaluate(e, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T,
                                   detail=True)
-        result = {**_header(e, c), "algo": e.cfg.algo, "eval_episodes": cfg.eval_episodes,
+        result = {**_header(e, c), "algo": e.cfg.algo, "eval_episodes": cfg.eval.episodes,
                   "iteration_episodes": iteration_episodes,
                   "wall_s": {**_wall(history), "final_eval": time.perf_counter() - t1, "process": train_s},
-                  "curve": _curve(history, curve_key[c], steps_per_iteration(cfg)), "per_seed": _per_seed(e, res)}
+                  "curve": _curve(history, curve_key[c], cfg.steps_per_iteration), "per_seed": _per_seed(e, res)}
         if cfg.algo in MODEL_FREE:
             result["budget"] = cfg.budget
         if c.kind == "mbde":

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import experiment
-from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config
+from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
 from gralb_jax.errors import GralbError
 
 
@@ -71,8 +71,8 @@ def _restore_extended(workdir, step, saved: Config, state):
     started with gets its dataset grown to the new capacity (num_iterations x num_envs paths)."""
     target = state
     axis = 1  # the dataset's path axis, after the seed axis
-    old_cap = experiment.trainer_config(saved).capacity
-    grow = saved.env not in OFFLINE_ENVS and hasattr(state, "data") and old_cap != state.data.obs.shape[axis]
+    grow = saved.env not in OFFLINE_ENVS and hasattr(state, "data") and saved.trainer.capacity != state.data.obs.shape[axis]
+    old_cap = saved.trainer.capacity if grow else None
     if grow:
         def saved_shape(x):
             shape = (*x.shape[:axis], old_cap, *x.shape[axis + 1:])
@@ -122,7 +122,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
 
     options = experiment.compiler_options(cfg)
     # offline envs have no collection to time apart, the model-free baselines one program per iteration
-    split = cfg.split_timing and not exp.env.offline and not exp.model_free
+    split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
     if split:
         collect, c1 = _compile(trainer.collect, state, options)
         abstract = jax.eval_shape(trainer.collect, state)[0]
@@ -135,8 +135,8 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))
     try:
-        end = cfg.num_iterations if stop_after is None else min(cfg.num_iterations, start + stop_after)
-        bar = tqdm(range(start, end), initial=start, total=cfg.num_iterations, disable=not progress,
+        end = cfg.trainer.num_iterations if stop_after is None else min(cfg.trainer.num_iterations, start + stop_after)
+        bar = tqdm(range(start, end), initial=start, total=cfg.trainer.num_iterations, disable=not progress,
                    desc=f"{cfg.env}/{cfg.algo}")
         loop_start = time.perf_counter()
         with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
@@ -210,13 +210,13 @@ def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):
         except GralbError as e:
             print(f"{e}; trying an older checkpoint" if i + 1 < len(steps) else str(e), file=sys.stderr)
             continue
-        keep = dict(num_iterations=cfg.num_iterations, **{f: getattr(cfg, f) for f in RESUME_FIELDS})
-        if saved.replace(**keep) != cfg:
-            diff = {k: (v, getattr(cfg, k)) for k, v in saved.to_dict().items() if cfg.to_dict()[k] != v}
+        mine, theirs = cfg.flat(), saved.flat()
+        diff = {k: (v, mine.get(k)) for k, v in theirs.items() if mine.get(k) != v and not matches(k, RESUME_FIELDS)}
+        if diff or set(mine) != set(theirs):
             raise GralbError(f"--resume with a config that differs from the checkpoint's: {diff}")
-        if cfg.num_iterations < step:
-            raise GralbError(f"--resume with num_iterations={cfg.num_iterations}: the checkpoint in {workdir} has "
-                             f"already run {step} iterations")
+        if cfg.trainer.num_iterations < step:
+            raise GralbError(f"--resume with trainer.num_iterations={cfg.trainer.num_iterations}: the checkpoint in "
+                             f"{workdir} has already run {step} iterations")
         try:
             start, restored, meta = _restore_extended(workdir, step, saved, state)
         except GralbError as e:

@@ -12,7 +12,7 @@ import os
 import jax
 
 from gralb_jax import evaluation, experiment, runtime
-from gralb_jax.configs import EVAL_FIELDS, apply_overrides, parse_overrides
+from gralb_jax.configs import EVAL_FIELDS, apply_overrides, matches, parse_overrides
 from gralb_jax.errors import GralbError
 
 
@@ -22,20 +22,20 @@ def main(argv=None):
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
     p.add_argument("--validation", type=int, default=0,
                    help="evaluate on N validation tasks (held-out draws from the training distribution) instead")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: config's eval_episodes)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: the config's eval.episodes)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
     p.add_argument("--seed", type=int, default=1, help="evaluation key (seed i of a seed batch: seed + i)")
     p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
-    p.add_argument("overrides", nargs="*", help=f"test-time config overrides, field=value, of {sorted(EVAL_FIELDS)}")
+    p.add_argument("overrides", nargs="*", help=f"test-time config overrides, section.field=value, of {', '.join(EVAL_FIELDS)}")
     args = p.parse_args(argv)
     runtime.setup()
     if args.episodes is not None and args.episodes < 1:
         raise GralbError("--episodes must be at least 1")
     overrides = parse_overrides(args.overrides)
-    bad = sorted(set(overrides) - set(EVAL_FIELDS))
+    bad = sorted(k for k in overrides if not matches(k, EVAL_FIELDS))
     if bad:
-        raise GralbError(f"eval cannot override {bad}: only test-time fields {sorted(EVAL_FIELDS)}")
+        raise GralbError(f"eval cannot override {bad}: only test-time fields {', '.join(EVAL_FIELDS)}")
     if not os.path.exists(os.path.abspath(args.checkpoint)):
         raise GralbError(f"checkpoint {args.checkpoint!r} does not exist")
     workdir, step = experiment.workdir_of(args.checkpoint)
@@ -46,16 +46,17 @@ def main(argv=None):
                          f"--grbal {args.checkpoint} [--mb MB_CHECKPOINT]")
     exp = experiment.for_test_time(exp, args.algo, overrides)
     cfg = exp.cfg
-    if cfg.matmul_precision != "default":  # the trained (or overridden) precision, before anything is traced
-        jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
+    precision = cfg.execution.matmul_precision
+    if precision != "default":  # the trained (or overridden) precision, before anything is traced
+        jax.config.update("jax_default_matmul_precision", precision)
     T = args.episode_length or experiment.eval_episode_length(cfg)
-    if not exp.model_free and T < cfg.M + cfg.K + 1:
-        raise GralbError(f"--episode-length must exceed M + K = {cfg.M + cfg.K}")
+    if not exp.model_free and T < cfg.learner.M + cfg.learner.K + 1:
+        raise GralbError(f"--episode-length must exceed learner.M + learner.K = {cfg.learner.M + cfg.learner.K}")
     if args.validation < 0 or (args.validation and args.tasks):
         raise GralbError("--validation takes a count >= 1 and replaces --tasks: choose one")
     letters = evaluation.validation_tasks(exp.env, args.validation) if args.validation else \
         evaluation.resolve_tasks(exp.env, args.tasks, T)
-    episodes = args.episodes or cfg.eval_episodes
+    episodes = args.episodes or cfg.eval.episodes
     keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)])
     res = experiment.evaluate(exp, state, letters, episodes, keys, T)
     print(experiment.format_tables(exp, res))

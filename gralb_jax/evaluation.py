@@ -86,7 +86,7 @@ def _per_seed(tree, s: int):
     return jax.tree.map(lambda x: x[s], tree)
 
 
-def make_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, letters: list[str],
+def make_model_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, letters: list[str],
                    episodes: int, episode_length: int, compiler_options: dict | None = None, detail: bool = False):
     """`evaluate_fn(keys, params, norm, explore=False)`: the results of `evaluate` from one program compiled
     once, for evaluating a run after every iteration."""
@@ -187,43 +187,40 @@ def summarise(env: envs.Env, roll, tasks: dict, episodes: int, episode_length: i
     return out
 
 
-def evaluate(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
+def evaluate_model(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, params, norm,
              letters, episodes: int, keys, episode_length: int, compiler_options: dict | None = None,
              detail: bool = False, explore: bool = False) -> list[dict]:
     """Every (seed, task, episode) in one compiled program: params, norm and keys carry a leading [S] axis;
     a list of S {letter: stats} dicts, each with "_seconds" (the whole program's). letters: test task
     letters, or a `task_table` (validation tasks, say)."""
-    return make_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, compiler_options,
+    return make_model_evaluator(env, learner, planner_cfg, M, K, letters, episodes, episode_length, compiler_options,
                           detail)(keys, params, norm, explore)
 
 
 # ---- the model-free baselines ------------------------------------------------------------------
 
-def make_policy_evaluator(env: envs.Env, policy: pg.Policy, letters, episodes: int, episode_length: int,
-                          adapt_rollouts: int = 0, compiler_options: dict | None = None, detail: bool = False):
+def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode_length: int,
+                          compiler_options: dict | None = None, detail: bool = False, prepare=None):
     """`evaluate_fn(keys, params, obs_norm)`: a policy's results on test tasks (or a `task_table`) for every
     seed (keys [S, 2], params and obs_norm with a leading [S] axis), in the form of `evaluate`'s, from one
     program compiled once. Each episode acts with the policy's mean action.
 
-    adapt_rollouts = R > 0 (MAML-RL): each episode is preceded by R rollouts of the stochastic policy on the
-    same task (its whole schedule, switches included), the inner policy-gradient step on them, and the
-    episode then runs the adapted policy; "return_pre_mean" is the return of those adaptation rollouts."""
+    prepare(key, params, obs_norm, task) -> (params, return_pre): what the algorithm does on the task before
+    the episode (MAML-RL: rollouts and its inner step; "return_pre_mean" is their return); None acts with
+    the trained params."""
     T = episode_length
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
     rollout = pg.make_policy_rollout(env, policy, T)
-    n, R = len(tasks), adapt_rollouts
+    n = len(tasks)
 
     def one(key, params, obs_norm, task):
         key_adapt, key_eval = jax.random.split(key)
-        pre = None
-        if R:
-            pre = jax.vmap(rollout, in_axes=(0, None, None, None))(jax.random.split(key_adapt, R), params, obs_norm,
-                                                                    task)
-            params = pg.adapt_on_paths(policy, params, obs_norm, pre, policy.cfg)
-        post = rollout(key_eval, params, obs_norm, task, True)
-        return post, (jnp.mean(jnp.sum(pre.reward, -1)) if R else jnp.float32(jnp.nan))
+        ret_pre = jnp.float32(jnp.nan)
+        if prepare is not None:
+            params, ret_pre = prepare(key_adapt, params, obs_norm, task)
+        return rollout(key_eval, params, obs_norm, task, True), ret_pre
 
     def program(key, params, obs_norm):
         return jax.vmap(one, in_axes=(0, None, None, 0))(jax.random.split(key, n), params, obs_norm, batch)
@@ -277,5 +274,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate", "format_table", "make_evaluator", "make_rollouts",
+__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate_model", "format_table", "make_model_evaluator", "make_rollouts",
            "resolve_tasks", "rollouts", "summarise"]

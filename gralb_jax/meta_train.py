@@ -21,6 +21,7 @@ from flax import struct
 from gralb_jax import dataset as ds_lib
 from gralb_jax import online, planners
 from gralb_jax import sharding as shd
+from gralb_jax.fields import Checked, setting
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.numerics import all_finite, over_seeds
 
@@ -39,37 +40,44 @@ class TrainState:
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainerConfig:
-    """What Algorithm 1 needs besides the env and the learner.
+class TrainerConfig(Checked):
+    """What Algorithm 1 needs besides the env, the learner (its M and K) and the training planner.
 
-    num_iterations x num_envs paths of episode_length steps is the dataset's capacity; M and K are the
-    windows of Algorithm 2's online adaptation and K-step errors during collection; planner is the
-    training planner (n_A, H of the tables' training columns).
+    num_iterations x num_envs paths of episode_length steps is the dataset's capacity.
     """
 
-    num_iterations: int = 3
-    episode_length: int = 100
-    num_envs: int = 8
-    num_tasks: int = 8
-    epochs: int = 5
-    batch_size: int = 64
-    lr: float = 1e-3
-    psi_lr: float = 1e-3
-    max_grad_norm: float = 10.0
-    M: int = 16
-    K: int = 16
-    train_chunk: int = 1
-    planner: planners.PlannerConfig = planners.PlannerConfig()
-    clip_apart: bool = False  # clip theta's and psi's meta-gradients each to max_grad_norm, not jointly
-    partial_windows: bool = False  # mask a random prefix (0 to M - 1) of each window's past M: train short windows
-    # One epoch: every stored transition once as one of a window's K targets ('target': windows counted
-    # per K, so GrBAL takes MB's steps at MB's targets per step) or once inside a window ('window': per M + K).
-    epoch_unit: str = "target"
+    num_iterations: int = setting(3, ("int", 1))
+    episode_length: int = setting(100, ("int", 2), "T")
+    num_envs: int = setting(8, ("int", 1), "rollouts per iteration (# TS/itr = num_envs * T)")
+    num_tasks: int = setting(8, ("int", 1), "tasks sampled per iteration; env i gets task i % num_tasks")
+    epochs: int = setting(5, ("int", 1))
+    batch_size: int = setting(64, ("int", 1), "per gradient step: windows of M + K (GrBAL/ReBAL) or transitions (MB)")
+    lr: float = setting(1e-3, ("float>", 0.0), "Adam's step size on theta")
+    psi_lr: float = setting(1e-3, ("float", 0.0), "eta, Algorithm 1 line 14: Adam's step size on psi",
+                           only=("grbal",))
+    max_grad_norm: float = setting(10.0, ("float>", 0.0))
+    clip_apart: bool = setting(False, ("bool",), "clip theta's and psi's meta-gradients each to max_grad_norm, "
+                               "not jointly", only=("grbal",))
+    partial_windows: bool = setting(False, ("bool",), "mask a random prefix (0 to M - 1) of each window's past M: "
+                                    "train short windows", only=("grbal", "rebal"))
+    # 'target': windows counted per K, so GrBAL takes MB's steps at MB's targets per step.
+    epoch_unit: str = setting("target", ("choice", ("target", "window")),
+                              "an epoch: each stored transition once as one of a window's K targets ('target') or "
+                              "once inside a window ('window')", only=("grbal", "rebal"))
+    # Meta-training steps per trip of the outer loop. The step count grows with the data, so the loop's
+    # length is only known on the device and the host reads its condition back after every trip; an
+    # inner loop of train_chunk steps has a known length. The same steps run in the same order either way.
+    train_chunk: int = setting(1, ("int", 1), "meta-training steps per trip of the outer loop")
 
     @property
     def capacity(self) -> int:
         """Paths the on-device dataset of an online run holds: every rollout of every iteration."""
         return self.num_iterations * self.num_envs
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Env steps one iteration collects."""
+        return self.num_envs * self.episode_length
 
 
 def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float,
@@ -91,8 +99,8 @@ def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float,
 
 
 class Trainer:
-    """The pure functions of Algorithm 1 for one env, learner and TrainerConfig: init, collect,
-    meta_train, iteration.
+    """The pure functions of Algorithm 1 for one env, learner (its M and K) and TrainerConfig: init, collect,
+    meta_train, iteration; `planner` is the training planner (n_A, H of the tables' training columns).
 
     mesh: devices to spread the env batch and the window batch over (default: all visible).
     sample_task(key) -> Task: the tasks collection runs on (default: the env's training distribution,
@@ -101,13 +109,15 @@ class Trainer:
 
     checkpoint_extra: dict = {}
 
-    def __init__(self, env, learner, cfg: TrainerConfig, mesh=None, sample_task=None):
-        self.cfg, self.env, self.learner = cfg, env, learner
+    def __init__(self, env, learner, cfg: TrainerConfig, planner: planners.PlannerConfig | None = None,
+                 mesh=None, sample_task=None):
+        planner = planner if planner is not None else planners.PlannerConfig()
+        self.cfg, self.env, self.learner, self.planner = cfg, env, learner, planner
         self.sample_task = sample_task if sample_task is not None else env.sample_train_task
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("num_envs", cfg.num_envs, self.mesh)
         shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
-        self.rollout = online.make_batched_rollout(env, learner, cfg.planner, cfg.M, cfg.K, cfg.episode_length)
+        self.rollout = online.make_batched_rollout(env, learner, planner, learner.M, learner.K, cfg.episode_length)
 
     def _optimizer(self, params) -> optax.GradientTransformation:
         return make_optimizer(params, self.cfg.lr, self.cfg.psi_lr, self.cfg.max_grad_norm, self.cfg.clip_apart)
@@ -155,7 +165,7 @@ class Trainer:
         cfg, learner = self.cfg, self.learner
         opt = self._optimizer(state.params)
         L = learner.train_window
-        counted = cfg.K if cfg.epoch_unit == "target" and L > 1 else L
+        counted = learner.K if cfg.epoch_unit == "target" and L > 1 else L
         num_steps = cfg.epochs * ds_lib.steps_per_epoch(state.data, cfg.batch_size, counted)
         key, key_train = jax.random.split(state.key)
 
@@ -169,7 +179,7 @@ class Trainer:
             windows = ds_lib.sample_windows(state.data, key_i, cfg.batch_size, L)
             if cfg.partial_windows and L > 1:
                 # Start-up windows, as an episode's first M steps present them to online adaptation.
-                cut = jax.random.randint(jax.random.fold_in(key_i, 1), (cfg.batch_size, 1), 0, cfg.M)
+                cut = jax.random.randint(jax.random.fold_in(key_i, 1), (cfg.batch_size, 1), 0, learner.M)
                 windows = windows.with_mask(jnp.where(jnp.arange(L)[None] < cut, 0.0, windows.mask))
             windows = shd.shard_leading(windows, self.mesh)
             (_, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, state.norm, windows)
@@ -279,7 +289,7 @@ class SeedBatch:
 
     def __init__(self, trainer: Trainer, num_seeds: int):
         self.trainer, self.num_seeds = trainer, num_seeds
-        self.cfg, self.env, self.learner, self.mesh = trainer.cfg, trainer.env, trainer.learner, trainer.mesh
+        self.cfg, self.env, self.mesh = trainer.cfg, trainer.env, trainer.mesh
         self.checkpoint_extra = trainer.checkpoint_extra
 
     def init(self, keys) -> TrainState:

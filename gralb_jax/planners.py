@@ -18,35 +18,30 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from gralb_jax.errors import GralbError
+from gralb_jax.fields import Checked, setting
 
 ROLLOUTS = ("scan", "fused")
 TEMPERATURE_SCALES = ("absolute", "std")
 
 
 @dataclasses.dataclass(frozen=True)
-class PlannerConfig:
-    kind: str = "mppi"  # a name of PLANNERS: 'mppi', or 'rs' (random shooting)
-    num_samples: int = 1000  # n_A
-    horizon: int = 10  # H
-    temperature: float = 0.1  # MPPI lambda: in units of return, or of the returns' std (below)
-    temperature_scale: str = "std"  # 'absolute' or 'std' (lambda = temperature x std of candidates' returns)
-    noise_std: float = 0.5  # MPPI exploration noise, in normalised action units
-    num_iterations: int = 1  # MPPI refinement iterations per control step
-    unroll: int = 1  # lax.scan unroll of the horizon loop (>= horizon: straight-line code, no loop)
-    # 'scan': the model's step in a lax.scan over the horizon; 'fused': MLP models only, the whole
-    # horizon in one Pallas kernel (gralb_jax.models.fused_rollout), built by the caller, who knows the model.
-    rollout: str = "scan"
+class PlannerConfig(Checked):
+    """A planner: its kind (a name of PLANNERS), n_A candidates over a horizon H, and MPPI's settings."""
 
-    def __post_init__(self):
-        if self.kind not in PLANNERS:
-            raise GralbError(f"unknown planner {self.kind!r}; choose from {list(PLANNERS)}")
-        if self.rollout not in ROLLOUTS:
-            raise GralbError(f"unknown planner rollout {self.rollout!r}; choose from {list(ROLLOUTS)}")
-        if self.temperature_scale not in TEMPERATURE_SCALES:
-            raise GralbError(f"unknown temperature scale {self.temperature_scale!r}; choose from {list(TEMPERATURE_SCALES)}")
-        if not self.temperature > 0:
-            raise GralbError(f"MPPI temperature must be positive, got {self.temperature}")
+    kind: str = setting("mppi", ("choice", lambda: PLANNERS), "'mppi', or 'rs' (random shooting)")
+    num_samples: int = setting(1000, ("int", 1), "n_A")
+    horizon: int = setting(10, ("int", 1), "H")
+    # MPPI's lambda as a fraction of the spread (std) of the candidates' predicted returns: the same
+    # setting means the same selectivity in every env, whatever its reward scale (README, Definitions).
+    temperature: float = setting(0.1, ("float>", 0.0), "MPPI's lambda: in units of return, or of the returns' std")
+    temperature_scale: str = setting("std", ("choice", TEMPERATURE_SCALES),
+                                     "'absolute', or 'std' (lambda = temperature x std of the candidates' returns)")
+    noise_std: float = setting(0.5, ("float", 0.0), "MPPI's exploration noise, in normalised action units")
+    num_iterations: int = setting(1, ("int", 1), "MPPI's refinement iterations per control step")
+    unroll: int = setting(1, ("int", 1), "unroll of the horizon's lax.scan (>= H: straight-line code, no loop)")
+    # 'fused' (MLP models only) is built by the caller, who knows the model (gralb_jax.models.fused_rollout).
+    rollout: str = setting("scan", ("choice", ROLLOUTS),
+                           "'scan': the model's step in a lax.scan over H; 'fused': the MLP's horizon as one Pallas kernel")
 
 
 def rollout_returns(step_fn, reward_fn, obs0, carry0, actions, unroll: int = 1):

@@ -15,27 +15,26 @@ import jax.numpy as jnp
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
+from gralb_jax.fields import Checked, setting
 from gralb_jax.models import policy as pol
+from gralb_jax.numerics import all_finite
 
 
 @dataclasses.dataclass(frozen=True)
-class PolicyConfig:
-    """The policy and the step of TRPO (and of MAML-RL's outer step).
+class PolicyConfig(Checked):
+    """The Gaussian MLP policy and the step of TRPO (and of MAML-RL's outer and inner steps)."""
 
-    max_kl: the bound on the mean KL(old || new) of a step (the tables' TRPO "LR", 0.05).
-    inner_lr: MAML-RL's step size of the inner policy-gradient step.
-    """
-
-    hidden_sizes: tuple = (64, 64)
-    init_std: float = 1.0
-    max_kl: float = 0.05
-    discount: float = 0.99
-    gae_lambda: float = 0.97
-    cg_iters: int = 10
-    cg_damping: float = 1e-2
-    backtrack_ratio: float = 0.8
-    max_backtracks: int = 15
-    inner_lr: float = 0.1
+    hidden_sizes: tuple = setting((64, 64), ("sizes",), "the Gaussian MLP policy's tanh layers")
+    init_std: float = setting(1.0, ("float>", 0.0), "the policy's initial action std")
+    max_kl: float = setting(0.05, ("float>", 0.0), "TRPO's bound on the mean KL(old || new) of a step (the "
+                            "tables' TRPO LR)")
+    discount: float = setting(0.99, ("unit>",))
+    gae_lambda: float = setting(0.97, ("unit",))
+    cg_iters: int = setting(10, ("int", 1), "conjugate-gradient iterations of the natural-gradient solve")
+    cg_damping: float = setting(1e-2, ("float", 0.0))
+    backtrack_ratio: float = setting(0.8, ("unit>",), "the line search's step shrink")
+    max_backtracks: int = setting(15, ("int", 1), "the line search's steps")
+    inner_lr: float = setting(0.1, ("float>", 0.0), "MAML-RL's inner policy-gradient step size")
 
 
 class Policy:
@@ -57,6 +56,35 @@ class Policy:
         """An action [A] at obs [O]: a sample, or the mean where `deterministic` (a traced bool)."""
         mean, log_std = self.dist(params, obs_norm, obs)
         return jnp.where(deterministic, mean, mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape))
+
+
+@struct.dataclass
+class PolicyState:
+    """A policy-gradient run's state (TRPO, MAML-RL)."""
+
+    params: dict
+    obs_norm: pol.ObsNormalizer
+    iteration: jax.Array  # int32, completed iterations
+    env_steps: jax.Array  # float32, env steps used so far (float: 2^31 would not hold long runs' counts)
+    key: jax.Array
+
+
+def init_state(policy: "Policy", key) -> PolicyState:
+    key_params, key = jax.random.split(key)
+    return PolicyState(policy.init(key_params), pol.ObsNormalizer.create(policy.obs_size), jnp.int32(0),
+                       jnp.float32(0.0), key)
+
+
+def finish_iteration(state: PolicyState, params, obs, key, steps: int, metrics: dict):
+    """(the state after an iteration's step to params that used `steps` env steps and saw observations obs
+    [N, O], the iteration's metrics): the observation normaliser refitted on obs, the counters advanced."""
+    env_steps = state.env_steps + jnp.float32(steps)
+    log_std = params["log_std"]
+    metrics = {**metrics, "env_steps": env_steps, "policy_std_mean": jnp.mean(jnp.exp(log_std)),
+               "entropy": pol.entropy(log_std), "params_finite": all_finite(params).astype(jnp.float32)}
+    new = state.replace(params=params, obs_norm=state.obs_norm.update(obs), iteration=state.iteration + 1,
+                        env_steps=env_steps, key=key)
+    return new, metrics
 
 
 @struct.dataclass
@@ -221,6 +249,6 @@ def adapt_on_paths(policy: Policy, params, obs_norm, paths: Paths, cfg: PolicyCo
     return inner_step(policy, params, obs_norm, paths, adv, cfg.inner_lr)
 
 
-__all__ = ["Paths", "Policy", "PolicyConfig", "adapt_on_paths", "behaviour", "centred", "conjugate_gradient", "discounted_returns",
+__all__ = ["Paths", "Policy", "PolicyConfig", "PolicyState", "finish_iteration", "init_state", "adapt_on_paths", "behaviour", "centred", "conjugate_gradient", "discounted_returns",
            "gae", "inner_step", "linear_baseline_advantages", "make_policy_rollout", "pg_objective",
            "surrogate_and_kl", "surrogate_terms", "trpo_step"]

@@ -39,10 +39,10 @@ def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
         state = jax.tree.map(lambda x: x[0], state)
         # Re-run the episode with qpos recorded: the rollouts return observations only, so replay their actions.
         if exp.model_free:  # the policy's mean action (MAML-RL: its unadapted policy)
-            roll = jax.jit(make_policy_rollout(env, exp.learner, steps), static_argnums=4)
+            roll = jax.jit(make_policy_rollout(env, exp.policy, steps), static_argnums=4)
             actions = jnp.clip(roll(key, state.params, state.obs_norm, task, True).act, -1.0, 1.0)
         else:  # Algorithm 2
-            roll = jax.jit(make_rollout(env, exp.learner, experiment.planner_config(cfg, test=True), cfg.M, cfg.K, steps))
+            roll = jax.jit(make_rollout(env, exp.learner, cfg.planner, exp.learner.M, exp.learner.K, steps))
             actions = roll(key, state.params, state.norm, task, jnp.bool_(False)).act
         key_reset = jax.random.split(key)[0]
     else:

@@ -1,7 +1,7 @@
 """Train GrBAL, ReBAL, MB or MB+DE (Algorithm 1), or a model-free baseline (TRPO, MAML-RL), and evaluate on
 the env's test tasks.
 
-    python -m gralb_jax.train --env ant_crippled --algo grbal --preset small [field=value ...]
+    python -m gralb_jax.train --env ant_crippled --algo grbal --preset small [section.field=value ...]
 """
 
 from __future__ import annotations
@@ -12,13 +12,24 @@ import os
 import jax
 
 from gralb_jax import evaluation, experiment, runtime
-from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides
+from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides, sections_of
 from gralb_jax.driver import train
+
+
+def sections_help() -> str:
+    """The config sections each algorithm's overrides may name."""
+    groups: dict[tuple, list[str]] = {}
+    for algo in ALGOS:
+        groups.setdefault(tuple(sections_of(algo)), []).append(algo)
+    lines = [f"{', '.join(algos)}: {', '.join(secs)}." for secs, algos in groups.items()]
+    return ("Overrides set one field of a config section as section.field=value, or the run's seed=, num_seeds= "
+            "and budget= (the model-free budget). The sections of each algorithm: " + " ".join(lines))
 
 
 def main(argv=None, on_event=None):
     """The command line; on_event is `driver.train`'s (the fault tests install one)."""
-    p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0],
+                               epilog=sections_help())
     p.add_argument("--env", default="hc_disabled", help=f"one of {list(ENVS)}")
     p.add_argument("--algo", default="grbal", help=f"one of {list(ALGOS)}")
     p.add_argument("--preset", default="small", help=f"one of {list(PRESETS)}")
@@ -29,10 +40,11 @@ def main(argv=None, on_event=None):
     p.add_argument("--time-budget", type=float, default=None, help="seconds; stop starting new iterations after it")
     p.add_argument("--collect-sim", action="store_true",
                    help="offline envs: if the dataset folder is empty, collect it from the simulated robot first")
-    p.add_argument("overrides", nargs="*", help="config overrides, field=value")
+    p.add_argument("overrides", nargs="*", help="config overrides, section.field=value (e.g. learner.M=8, "
+                   "trainer.num_iterations=4), or seed=, num_seeds=, budget=")
     args = p.parse_args(argv)
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
-    runtime.setup(cfg.matmul_precision)
+    runtime.setup(cfg.execution.matmul_precision)
     seeds = f"s{cfg.seed}" if cfg.num_seeds == 1 else f"s{cfg.seed}-{cfg.seed + cfg.num_seeds - 1}"
     workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
@@ -46,8 +58,8 @@ def main(argv=None, on_event=None):
         print(f"evaluate on the simulated robot: python -m gralb_jax.robot evaluate --grbal {workdir} --mb MB_WORKDIR")
         return
     T = experiment.eval_episode_length(cfg)
-    letters = evaluation.resolve_tasks(exp.env, cfg.eval_tasks, T)
-    res = experiment.evaluate(exp, state, letters, cfg.eval_episodes, experiment.init_keys(cfg, offset=1), T)
+    letters = evaluation.resolve_tasks(exp.env, cfg.eval.tasks, T)
+    res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T)
     print(experiment.format_tables(exp, res))
     with open(os.path.join(workdir, "eval.json"), "w") as f:
         json.dump({"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res}, f, indent=1)

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gralb_jax.configs import ALGOS
-from gralb_jax.errors import GralbError, did_you_mean
+from gralb_jax.errors import GralbError
+from gralb_jax.fields import Checked, FieldError, setting
 from gralb_jax.models.dynamics import init_mlp, init_recurrent
 from gralb_jax.models.fused_rollout import make_mlp_rollout
 from gralb_jax.models.normalizer import Normalizer
@@ -61,6 +61,10 @@ class Learner(NamedTuple):
     # `adapt_min` transitions, and with `adapt_guard` where the step raises the window's own loss.
     adapt_min: int = 0
     adapt_guard: bool = False
+    # The windows of Algorithm 1's collection and Algorithm 2: adapt on the last M transitions, score the
+    # K-step error (make_learner sets them; MB meta-trains on single transitions whatever they are).
+    M: int = 0
+    K: int = 0
 
 
 def input_keep(obs_size: int, action_size: int, drop_inputs) -> jax.Array | None:
@@ -265,45 +269,67 @@ def make_rebal(obs_size, action_size, hidden_size, cell, M, K, drop_inputs=()) -
     return Learner("rebal", init, adapt, loss, train_loss, predict, unadapted, M + K)
 
 
+MODEL_BASED = ("grbal", "rebal", "mb", "mbde")
+MODEL_DTYPES = ("float32", "bfloat16", "float16")
+
+
 @dataclasses.dataclass(frozen=True)
-class LearnerConfig:
-    """What `make_learner` needs: the algorithm, the model, M and K, and the adaptation step.
+class LearnerConfig(Checked):
+    """What `make_learner` needs: the algorithm, the model, M and K, and the adaptation step."""
 
-    inner_lr: GrBAL's initial psi, or MB+DE's fixed test-time step size. model_dtype: the MLP's compute
-    dtype (float32 weights either way).
-    """
+    algo: str = setting("grbal", ("choice", MODEL_BASED), "the update rule (set by the run's algorithm)", fixed=True)
+    hidden_sizes: tuple = setting((512, 512, 512), ("sizes",), "the MLP model's layers", only=("grbal", "mb", "mbde"))
+    M: int = setting(16, ("int", 1), "past transitions the model adapts on")
+    K: int = setting(16, ("int", 1), "future transitions the adapted model is scored on")
+    inner_lr: float = setting(0.01, ("float>", 0.0), "GrBAL's initial step size psi, or MB+DE's fixed one",
+                             only=("grbal", "mb", "mbde"))
+    first_order: bool = setting(False, ("bool",), "GrBAL: first-order meta-gradient", only=("grbal",))
+    learn_psi: bool = setting(True, ("bool",), "GrBAL: meta-learn the step size psi", only=("grbal",))
+    psi_param: str = setting("sigmoid", ("choice", ("free", "sigmoid")),
+                             "GrBAL's step size: psi_max * sigmoid(psi), positive and bounded ('sigmoid'), or "
+                             "psi itself, any sign ('free', Eq. 3 as the reference code has it)", only=("grbal",))
+    psi_max: float = setting(1.0, ("float>", 0.0), "the bound of psi_param=sigmoid", only=("grbal",))
+    psi_shape: str = setting("tensor", ("choice", ("tensor", "parameter")), "a step size per weight 'tensor' or "
+                             "per 'parameter'", only=("grbal",))
+    rnn_hidden: int = setting(256, ("int", 1), "ReBAL's recurrent width", only=("rebal",))
+    rnn_cell: str = setting("gru", ("choice", ("gru", "lstm")), "ReBAL's cell", only=("rebal",))
+    # float32 weights either way: bfloat16 (bf16 matmuls) or float16 (fp16 matmuls, TF32's 10-bit mantissa
+    # at bf16's speed; evaluation and planning only: meta-training has no loss scaling).
+    model_dtype: str = setting("float32", ("choice", MODEL_DTYPES), "compute dtype of the MLP model")
+    model_inputs: str = setting("bounded", ("choice", ("all", "bounded")),
+                                "the model's input: 'all' observation entries, or 'bounded' ones (without the "
+                                "env's absolute positions, kept for the reward)")
+    adapt_min: int = setting(0, ("int", 0), "online: keep the unadapted model on windows of fewer transitions",
+                            only=("grbal", "rebal", "mbde"))
+    adapt_guard: bool = setting(False, ("bool",), "online: keep the unadapted model where the step raises the "
+                                "window's own loss", only=("grbal", "rebal", "mbde"))
 
-    algo: str = "grbal"
-    hidden_sizes: tuple = (512, 512, 512)
-    M: int = 16
-    K: int = 16
-    inner_lr: float = 0.01
-    first_order: bool = False
-    learn_psi: bool = True
-    rnn_hidden: int = 256
-    rnn_cell: str = "gru"
-    model_dtype: str = "float32"
-    psi_param: str = "sigmoid"  # make_grbal's 'free' is Eq. 3's psi as is; the configs bound it (configs.Config)
-    psi_max: float = 1.0
-    psi_shape: str = "tensor"
-    adapt_min: int = 0
-    adapt_guard: bool = False
-    drop_inputs: tuple = ()  # observation entries left out of the model's input (absolute positions)
+    def check(self):
+        if self.algo == "grbal" and self.psi_param == "sigmoid" and not 0 < self.inner_lr < self.psi_max:
+            raise FieldError("psi_param", f"config field psi_param=sigmoid needs 0 < inner_lr ({self.inner_lr}) "
+                                          f"< psi_max ({self.psi_max})")
+        if self.adapt_min > self.M:
+            raise FieldError("adapt_min", f"config field adapt_min={self.adapt_min}: must be between 0 and M = "
+                                          f"{self.M}")
+        if self.model_dtype != "float32" and self.algo == "rebal":
+            raise FieldError("model_dtype", f"config field model_dtype={self.model_dtype}: for the MLP models "
+                                            "(grbal, mb, mbde), not rebal")
 
 
-def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int) -> Learner:
-    """The learner of cfg.algo (grbal, rebal, mb, mbde) for observations [obs_size], actions [action_size]."""
+def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int, unbounded_obs: tuple = ()) -> Learner:
+    """The learner of cfg.algo (grbal, rebal, mb, mbde) for observations [obs_size], actions [action_size];
+    with model_inputs='bounded' the observation entries `unbounded_obs` (an env's absolute positions) are
+    left out of the model's input. The learner carries cfg's M and K (the windows it adapts on and is scored
+    on: Algorithm 1's and Algorithm 2's)."""
     dtype = None if cfg.model_dtype == "float32" else jnp.dtype(cfg.model_dtype)  # None: the inputs' dtype
-    online = dict(adapt_min=cfg.adapt_min, adapt_guard=cfg.adapt_guard)
-    drop = tuple(cfg.drop_inputs)
+    online = dict(adapt_min=cfg.adapt_min, adapt_guard=cfg.adapt_guard, M=cfg.M, K=cfg.K)
+    drop = tuple(unbounded_obs) if cfg.model_inputs == "bounded" else ()
     if cfg.algo == "grbal":
         return make_grbal(obs_size, action_size, cfg.hidden_sizes, cfg.M, cfg.K, cfg.inner_lr, cfg.first_order,
                           cfg.learn_psi, dtype, cfg.psi_param, cfg.psi_max, cfg.psi_shape, drop)._replace(**online)
     if cfg.algo == "rebal":
         return make_rebal(obs_size, action_size, cfg.rnn_hidden, cfg.rnn_cell, cfg.M, cfg.K, drop)._replace(**online)
     if cfg.algo == "mb":
-        return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype, drop_inputs=drop)
-    if cfg.algo == "mbde":
-        return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
-                       dtype=dtype, drop_inputs=drop)._replace(**online)
-    raise GralbError(f"unknown algorithm {cfg.algo!r}{did_you_mean(cfg.algo, ALGOS)}; choose from {list(ALGOS)}")
+        return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype, drop_inputs=drop)._replace(M=cfg.M, K=cfg.K)
+    return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
+                   dtype=dtype, drop_inputs=drop)._replace(**online)

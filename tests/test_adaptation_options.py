@@ -106,10 +106,10 @@ def test_clipping_apart_keeps_thetas_update_when_psis_gradient_explodes():
 
 
 def test_partial_windows_train_on_short_pasts(hc):
-    cfg = get_config("hc_disabled", "grbal", "tiny", partial_windows=True, epochs=3)
+    cfg = get_config("hc_disabled", "grbal", "tiny", **{"trainer.partial_windows": True, "trainer.epochs": 3})
     exp = experiment.build(cfg)
     state, m = jax.jit(exp.trainer.iteration)(exp.trainer.init(jax.random.PRNGKey(0)[None]))
     assert np.isfinite(float(m["train_loss_post"][0]))
-    plain = experiment.build(cfg.replace(partial_windows=False))
+    plain = experiment.build(cfg.replace(**{"trainer.partial_windows": False}))
     _, m0 = jax.jit(plain.trainer.iteration)(plain.trainer.init(jax.random.PRNGKey(0)[None]))
     assert float(m["train_loss_post"][0]) != float(m0["train_loss_post"][0])  # the masks changed what was trained

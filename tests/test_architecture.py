@@ -7,10 +7,16 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
+from flax import struct
 
-from gralb_jax import configs, envs
+from gralb_jax import algorithms, configs, envs, evaluation, experiment, fields, sharding
+from gralb_jax.errors import GralbError
+from gralb_jax.models import policy as pol
 from gralb_jax.update_rules import LearnerConfig, make_learner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -53,7 +59,8 @@ def test_one_list_of_env_and_algorithm_names():
     assert configs.ENVS == envs.ENV_NAMES == tuple(envs.REGISTRY)
     for name in envs.ENV_NAMES:  # every registered env carries its presets' settings
         d = envs.registry.defaults(name)
-        assert {"grbal", "rebal", "mb"} <= set(d.paper_tables) and {"episode_length", "M", "K"} <= set(d.small)
+        assert {"grbal", "rebal", "mb"} <= set(d.paper_tables) and "episode_length" in d.small["trainer"]
+        assert {"M", "K"} <= set(d.small["learner"])
     assert configs.OFFLINE_ENVS == ("millirobot",)
     assert configs.ALGOS == configs.MODEL_BASED + configs.MODEL_FREE
     for algo in configs.MODEL_BASED:
@@ -79,12 +86,90 @@ def test_every_env_declares_the_contract(hc, ant):
     assert np.asarray(ids).dtype == np.int64
 
 
-def test_config_fields_are_grouped():
-    """Every field has a group; what --resume and eval may change follows from the groups."""
-    fields = dataclasses.fields(configs.Config)
-    assert all(f.metadata.get("group") in configs.GROUPS for f in fields)
-    assert sorted(sum((configs.fields_of(g) for g in configs.GROUPS), ())) == sorted(f.name for f in fields)
-    assert configs.RESUME_FIELDS == ("split_timing", "cuda_graph_loops", "train_chunk")
-    assert {"M", "K", "inner_lr", "test_num_samples", "planner_rollout", "model_dtype", "eval_episodes"} <= \
-        set(configs.EVAL_FIELDS)
-    assert not {"hidden_sizes", "algo", "env", "epochs", "lr", "learn_psi"} & set(configs.EVAL_FIELDS)
+def test_what_resume_and_eval_may_change():
+    """--resume may change how programs run (and extend the run); eval the test-time procedure, never the
+    model's training."""
+    names = set(configs.get_config("hc_disabled", "grbal", "tiny").flat())
+    resume = {n for n in names if configs.matches(n, configs.RESUME_FIELDS)}
+    assert resume == {"execution.split_timing", "execution.cuda_graph_loops",
+                      "trainer.train_chunk", "trainer.num_iterations"}
+    evals = {n for n in names if configs.matches(n, configs.EVAL_FIELDS)}
+    assert {"learner.M", "learner.K", "learner.inner_lr", "planner.num_samples", "planner.rollout",
+            "learner.model_dtype", "eval.episodes"} <= evals
+    assert not {"learner.hidden_sizes", "algo", "env", "trainer.epochs", "trainer.lr", "learner.learn_psi",
+                "train_planner.num_samples"} & evals
+
+
+# ---- a baseline of one's own: one module's worth of code and one registry line ---------------------
+
+@dataclasses.dataclass(frozen=True)
+class StillConfig(fields.Checked):
+    """The trainer section of a toy baseline whose policy holds every action at a learned constant."""
+
+    num_iterations: int = fields.setting(2, ("int", 1))
+    episode_length: int = fields.setting(24, ("int", 2), "T")
+    step: float = fields.setting(0.1, ("float>", 0.0), "how far each iteration moves the constant action")
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return 0  # it never acts in training
+
+
+@struct.dataclass
+class StillState:
+    params: dict
+    obs_norm: pol.ObsNormalizer
+    iteration: jax.Array
+    key: jax.Array
+
+
+class StillPolicy:
+    def act(self, params, obs_norm, obs, key, deterministic):
+        return params["action"]
+
+
+class StillTrainer:
+    checkpoint_extra: dict = {}
+
+    def __init__(self, env, cfg: StillConfig, mesh=None):
+        self.env, self.cfg, self.mesh = env, cfg, mesh if mesh is not None else sharding.data_mesh()
+
+    def init(self, key):
+        return StillState({"action": jnp.zeros((self.env.action_size,))}, pol.ObsNormalizer.create(self.env.observation_size),
+                          jnp.int32(0), key)
+
+    def iteration(self, state):
+        params = {"action": state.params["action"] + self.cfg.step}
+        return state.replace(params=params, iteration=state.iteration + 1), {"return": jnp.float32(0.0)}
+
+
+def _still_evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
+    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+
+
+STILL = algorithms.Algorithm(
+    "still", {"trainer": StillConfig}, lambda env_defaults, preset: {"trainer": {"episode_length": 8}},
+    lambda env, sections, mesh=None, **_: (StillPolicy(), StillTrainer(env, sections["trainer"], mesh)),
+    _still_evaluator, model_based=False, takes_data=False)
+
+
+def test_a_new_baseline_is_one_module_and_one_registry_line(monkeypatch, tmp_path, capsys):
+    """Registered with one line, a baseline (sections, presets, trainer, evaluator) gets the configs with its own
+    section and its checks, the command line, checkpoints, resume and the test-task evaluation."""
+    from gralb_jax import train as train_cli
+
+    monkeypatch.setitem(algorithms.ALGORITHMS, "still", STILL)
+    cfg = configs.get_config("hc_disabled", "still", "tiny", **{"trainer.step": "0.25"})
+    assert set(cfg.sections()) == {"trainer", "eval", "execution"} and cfg.trainer.step == 0.25
+    with pytest.raises(GralbError, match="trainer.step=-1.0: must be > 0"):
+        configs.get_config("hc_disabled", "still", "tiny", **{"trainer.step": "-1"})
+    wd = str(tmp_path / "still")
+    argv = ["--algo", "still", "--preset", "tiny", "--workdir", wd, "--no-progress", "--no-eval", "trainer.step=0.25"]
+    train_cli.main([*argv, "trainer.num_iterations=1"])
+    train_cli.main([*argv, "--resume"])
+    exp, state = experiment.load(wd)
+    assert exp.policy is not None and exp.learner is None and exp.cfg == cfg
+    np.testing.assert_allclose(np.asarray(state.params["action"]), 0.5)  # two iterations, one of them resumed
+    res, = experiment.evaluate(exp, state, ["a"], 1, experiment.init_keys(exp.cfg, offset=1), 4)
+    assert res["a"]["episodes"] == 1 and np.isfinite(res["a"]["return_mean"])

@@ -22,7 +22,7 @@ from gralb_jax.errors import GralbError
 from gralb_jax.numerics import all_finite
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "num_iterations=3"]
+ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "trainer.num_iterations=3"]
 
 
 def _train_cli(workdir, *extra, fault=None):
@@ -80,7 +80,7 @@ def test_a_damaged_checkpoint_is_refused_and_resume_falls_back(straight, tmp_pat
     _flip_bytes(max(data_files, key=os.path.getsize))
     with pytest.raises(GralbError, match=r"corrupt checkpoint: .*checkpoints/3/state/.* fails its checksum"):
         experiment.load(wd)
-    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=3)
+    cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 3})
     state, history, _ = train(cfg, wd, resume=True, progress=False)
     err = capsys.readouterr().err
     assert "fails its checksum; trying an older checkpoint" in err and "the newest that passes its checks" in err
@@ -116,7 +116,7 @@ def test_non_finite_parameters_end_training_before_their_checkpoint(straight, tm
     wd = str(tmp_path / "diverge")
     shutil.copytree(straight, wd)
     _, meta = ckpt.read_meta(wd)
-    cfg = Config.from_dict(meta["config"]).replace(num_iterations=4)
+    cfg = Config.from_dict(meta["config"]).replace(**{"trainer.num_iterations": 4})
     iteration = meta_train.Trainer.iteration
 
     def diverging(self, state):

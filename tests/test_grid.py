@@ -36,7 +36,7 @@ def test_grid_cells_results_and_figures(grid):
     for key in ("compile", "collection", "meta_training", "per_iteration_eval", "final_eval"):
         assert mb["wall_s"][key] >= 0
     assert set(mb["per_seed"][0]["tasks"]) == {"a", "b", "c"} and set(oracle["per_seed"][1]["tasks"]) == {"a"}
-    assert oracle["oracle_task"] == "a" and oracle["config"]["num_envs"] == 3 * mb["config"]["num_envs"]
+    assert oracle["oracle_task"] == "a" and oracle["config"]["trainer"]["num_envs"] == 3 * mb["config"]["trainer"]["num_envs"]
     assert oracle["curve"] == [] and oracle["iteration_episodes"] == 0  # no per-iteration evaluation
     # The same models, evaluated with and without the test-time step: the same training curve.
     assert [c["return"] for c in mb["curve"]] == [c["return"] for c in mbde["curve"]]
@@ -111,7 +111,7 @@ def test_model_check_scores_the_grids_models_on_one_recorded_set(grid, tmp_path)
     # The scorer against a loop over end steps by hand (MB+DE adapts, so the windows' bounds matter).
     exp, state = experiment.load(os.path.join(out, "runs", "hc_disabled__mb"))
     exp = experiment.for_test_time(exp, "mbde")
-    M, K = exp.cfg.M, exp.cfg.K
+    M, K = exp.cfg.learner.M, exp.cfg.learner.K
     data["obs"][0, 0, 0] -= 1.0
     scale = mc.delta_scale(data)
     assert not np.isfinite(scale[18]) and np.isfinite(scale).sum() == scale.size - 1
@@ -149,12 +149,12 @@ def test_one_cell_type_names_parses_and_configures_every_cell():
     assert "mbde" not in names and [c.file for c in Cell("hc_disabled", "mb").outputs] == ["hc_disabled__mb.json",
                                                                                      "hc_disabled__mbde.json"]
     assert [c.name for c in cells_of("hc_disabled", ["mbde"])] == ["mbde"]  # mbde alone runs (as mb)
-    mb = get_config("hc_disabled", "mb", "tiny", num_seeds=2, seed=3, split_timing=True)
+    mb = get_config("hc_disabled", "mb", "tiny", num_seeds=2, seed=3, **{"execution.split_timing": True})
     oracle = Cell("hc_disabled", "oracle", "b").config("tiny", 2, 3)
-    assert oracle == mb.replace(train_task="b", num_envs=ORACLE_DATA * mb.num_envs)
-    assert Cell("arm_force", "fig7", "narrow").config("tiny", 1, 0).train_force_range == FIG7_RANGES["narrow"]
+    assert oracle == mb.replace(**{"data.train_task": "b", "trainer.num_envs": ORACLE_DATA * mb.trainer.num_envs})
+    assert Cell("arm_force", "fig7", "narrow").config("tiny", 1, 0).data.train_force_range == FIG7_RANGES["narrow"]
     trpo = Cell("ant_crippled", "trpo").config("tiny", 1, 0, eval_episodes=3)
-    assert trpo.algo == "trpo" and trpo.budget == "low_data" and trpo.eval_episodes == 3
+    assert trpo.algo == "trpo" and trpo.budget == "low_data" and trpo.eval.episodes == 3
     assert Cell("hc_disabled", "mbde").config("tiny", 1, 0).algo == "mb"  # trains as mb
     for bad in (("hc_disabled", "grball", ""), ("hc_disabled", "oracle", ""), ("arm_force", "fig7", "huge"),
                 ("hc_disabled", "mb", "a")):

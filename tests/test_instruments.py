@@ -10,7 +10,7 @@ from gralb_jax.configs import get_config
 
 
 def test_meta_training_reports_the_adaptation_step(hc):
-    exp = experiment.build(get_config("hc_disabled", "grbal", "tiny", epochs=3))
+    exp = experiment.build(get_config("hc_disabled", "grbal", "tiny", **{"trainer.epochs": 3}))
     state = exp.trainer.init(jax.random.PRNGKey(0)[None])
     state, m = jax.jit(exp.trainer.iteration)(state)
     state, m = jax.tree.map(lambda x: x[0], (state, jax.device_get(m)))  # the one seed
@@ -22,7 +22,7 @@ def test_meta_training_reports_the_adaptation_step(hc):
     assert float(m["grad_norm_theta_mean"]) <= float(m["grad_norm_theta_max"]) and float(m["grad_norm_psi_max"]) > 0
     assert 0 <= float(m["clipped_share"]) <= 1 and float(m["inner_grad_norm_max"]) > 0
     # Clipping counted: a bound below every gradient's norm clips every step.
-    tight = experiment.build(get_config("hc_disabled", "grbal", "tiny", epochs=3, max_grad_norm=1e-6))
+    tight = experiment.build(get_config("hc_disabled", "grbal", "tiny", **{"trainer.epochs": 3, "trainer.max_grad_norm": 1e-6}))
     _, m2 = jax.jit(tight.trainer.iteration)(tight.trainer.init(jax.random.PRNGKey(0)[None]))
     assert m2["clipped_share"].tolist() == [1.0]
 
@@ -41,7 +41,7 @@ def test_evaluation_reports_partial_windows_plan_gap_and_failures(hc, ant):
     p, o = evaluation._plan_returns(pred, reward, 2)  # t = 0, 1, 2; t = 2's prediction is NaN
     np.testing.assert_array_equal(p, [1.0, 2.0])
     np.testing.assert_array_equal(o, [3.0, 5.0])
-    assert cfg.M + cfg.K < 24
+    assert cfg.learner.M + cfg.learner.K < 24
     # A flipped cheetah and an upside-down ant are failures; upright ones are not.
     obs = np.zeros((2, hc.observation_size), np.float32)
     obs[1, 1] = 2.0

@@ -11,7 +11,7 @@ import pytest
 from experiments.ablate import REFERENCE, _resolve, reference_windows
 from gralb_jax import dataset as ds_lib
 from gralb_jax import envs, experiment, planners
-from gralb_jax.configs import Config, get_config
+from gralb_jax.configs import get_config
 from gralb_jax.models.normalizer import fit_normalizer
 from gralb_jax.transitions import Transitions
 
@@ -20,28 +20,28 @@ from gralb_jax.transitions import Transitions
                                         ("hc_disabled", "paper"), ("ant_crippled", "paper")])
 def test_grbal_takes_mbs_targets_per_step_at_mbs_number_of_steps(env, preset):
     mb, grbal = get_config(env, "mb", preset), get_config(env, "grbal", preset)
-    assert grbal.batch_size * grbal.K >= mb.batch_size  # targets per meta-gradient step
+    assert grbal.trainer.batch_size * grbal.learner.K >= mb.trainer.batch_size  # targets per meta-gradient step
     ds = ds_lib.Dataset.create(40, 150, 2, 1).replace(num_paths=jnp.int32(40))  # 6000 transitions
-    steps_mb = int(ds_lib.steps_per_epoch(ds, mb.batch_size, 1))
-    steps_grbal = int(ds_lib.steps_per_epoch(ds, grbal.batch_size, grbal.K))  # epoch_unit=target
+    steps_mb = int(ds_lib.steps_per_epoch(ds, mb.trainer.batch_size, 1))
+    steps_grbal = int(ds_lib.steps_per_epoch(ds, grbal.trainer.batch_size, grbal.learner.K))  # epoch_unit=target
     # Equal where K divides MB's batch (hc: 64 / 16; paper ant: 500 / 10); small ant rounds 6.4 windows up to 8.
-    assert grbal.epoch_unit == "target" and 0.78 * steps_mb <= steps_grbal <= steps_mb + 1
+    assert grbal.trainer.epoch_unit == "target" and 0.78 * steps_mb <= steps_grbal <= steps_mb + 1
     # The reading it replaces: windows of M + K holding MB's transitions, an epoch counted per window.
     old = reference_windows(grbal)
     if preset == "small":
-        assert old * grbal.K < mb.batch_size  # half of MB's targets per step (2 windows x 16 at hc)
-    assert old * (grbal.M + grbal.K) <= 1.1 * mb.batch_size + grbal.M + grbal.K
+        assert old * grbal.learner.K < mb.trainer.batch_size  # half of MB's targets per step (2 windows x 16 at hc)
+    assert old * (grbal.learner.M + grbal.learner.K) <= 1.1 * mb.trainer.batch_size + grbal.learner.M + grbal.learner.K
 
 
 def test_meta_training_counts_an_epoch_in_targets(hc):
     """The train_steps metric of one iteration: epochs x ceil(N / K / B) steps per target epoch, x ceil(N / (M + K) / B)
     per window epoch."""
     for unit, per in (("target", 4), ("window", 8)):
-        cfg = get_config("hc_disabled", "grbal", "tiny", epoch_unit=unit, epochs=2)
+        cfg = get_config("hc_disabled", "grbal", "tiny", **{"trainer.epoch_unit": unit, "trainer.epochs": 2})
         exp = experiment.build(cfg)
         _, m = jax.jit(exp.trainer.iteration)(exp.trainer.init(jax.random.PRNGKey(0)[None]))
-        n = cfg.num_envs * cfg.episode_length
-        assert int(m["train_steps"][0]) == cfg.epochs * -(-(n // per) // cfg.batch_size), unit
+        n = cfg.trainer.num_envs * cfg.trainer.episode_length
+        assert int(m["train_steps"][0]) == cfg.trainer.epochs * -(-(n // per) // cfg.trainer.batch_size), unit
 
 
 def _hc_window(env, key, n=24):
@@ -60,7 +60,7 @@ def test_bounded_inputs_make_the_model_blind_to_absolute_position(hc, algo):
     far = tr.replace(obs=tr.obs.at[:, 17].add(50.0), next_obs=tr.next_obs.at[:, 17].add(50.0))
     norm = fit_normalizer(tr.obs, tr.act, tr.next_obs, tr.mask)
     for inputs, same in (("bounded", True), ("all", False)):
-        cfg = get_config("hc_disabled", algo, "tiny", model_inputs=inputs)
+        cfg = get_config("hc_disabled", algo, "tiny", **{"learner.model_inputs": inputs})
         learner = experiment.make_learner(cfg, hc)
         params = learner.init(jax.random.PRNGKey(1))
         adapted = {w: learner.adapt(params, norm, x[:8]) for w, x in (("near", tr), ("far", far))}
@@ -80,7 +80,7 @@ def test_bounded_inputs_make_the_model_blind_to_absolute_position(hc, algo):
 
 def test_bounded_inputs_in_the_fused_planner_rollout(hc):
     """The fused kernel drops the same inputs as the scan rollout (interpreted on the CPU)."""
-    cfg = get_config("hc_disabled", "grbal", "tiny", model_inputs="bounded")
+    cfg = get_config("hc_disabled", "grbal", "tiny", **{"learner.model_inputs": "bounded"})
     learner = experiment.make_learner(cfg, hc)
     theta = learner.init(jax.random.PRNGKey(0))["theta"]
     tr = _hc_window(hc, jax.random.PRNGKey(2))
@@ -106,19 +106,12 @@ def test_each_env_names_positions_that_grow_and_only_those():
     np.testing.assert_allclose(float(state.obs[17]) - float(state.data.qpos[0]), 0.0, atol=0.3)
 
 
-def test_a_checkpoint_config_from_before_keeps_its_meaning():
-    d = get_config("hc_disabled", "grbal", "small").to_dict()
-    for k in ("model_inputs", "epoch_unit"):
-        d.pop(k)
-    cfg = Config.from_dict(d)
-    assert (cfg.model_inputs, cfg.epoch_unit) == ("all", "window")
-
-
 def test_the_reference_meta_model_is_reachable():
     cfg = get_config("hc_disabled", "grbal", "small")
     over = _resolve(REFERENCE, cfg)
-    assert over == {"model_inputs": "all", "epoch_unit": "window", "batch_size": 2, "psi_param": "free"}
-    assert (cfg.psi_param, cfg.partial_windows, cfg.adapt_min) == ("sigmoid", False, 0)  # the other defaults
+    assert over == {"learner.model_inputs": "all", "trainer.epoch_unit": "window", "trainer.batch_size": 2,
+                    "learner.psi_param": "free"}
+    assert (cfg.learner.psi_param, cfg.trainer.partial_windows, cfg.learner.adapt_min) == ("sigmoid", False, 0)  # the other defaults
 
 
 @pytest.mark.parametrize("psi_param", ["free", "sigmoid"])

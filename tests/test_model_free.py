@@ -17,11 +17,12 @@ import pytest
 
 from gralb_jax import envs, experiment, render
 from gralb_jax import policy_gradient as pg
-from gralb_jax.brax_ppo import PPOConfig, PPOTrainer
+from gralb_jax.algorithms.maml import MAMLConfig, MAMLTrainer
+from gralb_jax.algorithms.ppo import PPOConfig, PPOTrainer
+from gralb_jax.algorithms.trpo import PolicyTrainerConfig, TRPOTrainer
 from gralb_jax.configs import get_config
 from gralb_jax.envs.base import EnvState, make_schedule
 from gralb_jax.errors import GralbError
-from gralb_jax.model_free import PolicyTrainer, PolicyTrainerConfig
 from gralb_jax.models import policy as pol
 
 
@@ -219,8 +220,8 @@ def test_maml_meta_gradient_matches_finite_differences():
 
 # ---- learning on a toy -----------------------------------------------------------------------------
 
-def _train(env, cfg, iterations, sample_task=None):
-    trainer = PolicyTrainer(env, cfg, sample_task=sample_task)
+def _train(env, trainer_cls, cfg, policy, iterations, sample_task=None):
+    trainer = trainer_cls(env, cfg, policy, sample_task=sample_task)
     state = trainer.init(jax.random.PRNGKey(0))
     step = jax.jit(trainer.iteration)
     rows = []
@@ -233,9 +234,9 @@ def _train(env, cfg, iterations, sample_task=None):
 def test_trpo_learns_to_reach_a_fixed_goal():
     env = PointGoal()
     task = env.goal_task([0.6, -0.4])
-    cfg = PolicyTrainerConfig(algo="trpo", episode_length=20, num_envs=16, num_tasks=1,
-                              policy=pg.PolicyConfig(hidden_sizes=(16,), max_kl=0.05, init_std=0.5))
-    _, state, rows = _train(env, cfg, 25, sample_task=lambda key: task)
+    cfg = PolicyTrainerConfig(episode_length=20, num_envs=16, num_tasks=1)
+    policy = pg.PolicyConfig(hidden_sizes=(16,), max_kl=0.05, init_std=0.5)
+    _, state, rows = _train(env, TRPOTrainer, cfg, policy, 25, sample_task=lambda key: task)
     ret = [float(r["return"]) for r in rows]
     assert all(r["kl"] <= 0.05 * (1 + 1e-4) for r in rows)
     assert np.mean(ret[-3:]) > np.mean(ret[:3]) + 2.0, ret  # 20 steps: about 0.7 per step at the start
@@ -245,9 +246,9 @@ def test_trpo_learns_to_reach_a_fixed_goal():
 def test_maml_learns_to_adapt_to_unseen_goals():
     """On goals it cannot observe, MAML-RL's post-update return rises above its pre-update return."""
     env = PointGoal()
-    cfg = PolicyTrainerConfig(algo="maml", episode_length=20, num_envs=32, num_tasks=8,
-                              policy=pg.PolicyConfig(hidden_sizes=(16,), max_kl=0.02, init_std=0.5, inner_lr=0.5))
-    _, _, rows = _train(env, cfg, 30)
+    cfg = MAMLConfig(episode_length=20, num_envs=32, num_tasks=8)
+    policy = pg.PolicyConfig(hidden_sizes=(16,), max_kl=0.02, init_std=0.5, inner_lr=0.5)
+    _, _, rows = _train(env, MAMLTrainer, cfg, policy, 30)
     post = [float(r["return"]) for r in rows]
     pre = [float(r["return_pre"]) for r in rows]
     assert np.mean(post[-5:]) > np.mean(post[:5]) + 0.5, post
@@ -282,24 +283,25 @@ def test_brax_ppo_learns_to_reach_a_fixed_goal():
 # ---- configs and the CLI -----------------------------------------------------------------------------
 
 def test_model_free_configs_follow_the_tables():
-    hc = get_config("hc_disabled", "trpo", "paper")
-    assert (hc.max_kl, hc.num_envs * hc.episode_length, hc.num_tasks) == (0.05, 50000, 50)  # Table 3
+    cfg = get_config("hc_disabled", "trpo", "paper")
+    hc = cfg.trainer
+    assert (cfg.policy.max_kl, hc.num_envs * hc.episode_length, hc.num_tasks) == (0.05, 50000, 50)  # Table 3
     assert hc.num_iterations * 50000 == pytest.approx(48 * 3600 / 0.01, rel=0.01)  # two days at dt 0.01
-    ant = get_config("ant_crippled", "trpo", "paper")
+    ant = get_config("ant_crippled", "trpo", "paper").trainer
     assert ant.num_envs * ant.episode_length == 50000 and ant.num_iterations * 50000 == pytest.approx(48 * 3600 / 0.02,
                                                                                                       rel=0.01)
-    low = get_config("hc_disabled", "trpo", "paper", budget="low_data")
-    mb = get_config("hc_disabled", "mb", "paper")
+    low = get_config("hc_disabled", "trpo", "paper", budget="low_data").trainer
+    mb = get_config("hc_disabled", "mb", "paper").trainer
     assert low.num_iterations * 50000 == pytest.approx(mb.num_iterations * mb.num_envs * mb.episode_length, rel=0.05)
-    maml = get_config("ant_crippled", "maml", "paper")
-    assert maml.num_iterations * 2 * maml.num_envs * maml.episode_length == pytest.approx(ant.num_iterations * 50000,
-                                                                                          rel=0.01)
-    assert get_config("hc_disabled", "trpo", "small", num_iterations=7).num_iterations == 7
+    maml = get_config("ant_crippled", "maml", "paper").trainer
+    assert maml.num_iterations * maml.steps_per_iteration == pytest.approx(ant.num_iterations * 50000, rel=0.01)
+    assert maml.steps_per_iteration == 2 * maml.num_envs * maml.episode_length
+    assert get_config("hc_disabled", "trpo", "small", **{"trainer.num_iterations": 7}).trainer.num_iterations == 7
     # brax's PPO: its training notebook's halfcheetah settings; 327680 steps per training step
-    ppo = get_config("hc_disabled", "ppo", "paper")
-    assert (ppo.num_envs, ppo.batch_size, ppo.unroll_length, ppo.num_minibatches, ppo.updates_per_batch) == (
+    ppo = get_config("hc_disabled", "ppo", "paper").trainer
+    assert (ppo.num_envs, ppo.batch_size, ppo.unroll_length, ppo.num_minibatches, ppo.num_updates_per_batch) == (
         2048, 512, 20, 32, 8)
-    assert (ppo.discount, ppo.lr, ppo.entropy_cost) == (0.95, 3e-4, 1e-3)
+    assert (ppo.discounting, ppo.learning_rate, ppo.entropy_cost) == (0.95, 3e-4, 1e-3)
     assert ppo.num_iterations * 327680 == pytest.approx(48 * 3600 / 0.01, rel=0.05)
 
 
@@ -311,8 +313,9 @@ def test_each_envs_default_dt_is_its_step():
 
 
 @pytest.mark.parametrize("field,value,message", [
-    ("max_kl", "-0.1", "max_kl"), ("num_envs", "0", "num_envs"), ("discount", "1.5", "discount"),
-    ("gae_lambda", "-1", "gae_lambda"), ("cg_iters", "0", "cg_iters"), ("policy_hidden_sizes", "0", "policy_hidden_sizes"),
+    ("policy.max_kl", "-0.1", "policy.max_kl"), ("trainer.num_envs", "0", "trainer.num_envs"),
+    ("policy.discount", "1.5", "policy.discount"), ("policy.gae_lambda", "-1", "policy.gae_lambda"),
+    ("policy.cg_iters", "0", "policy.cg_iters"), ("policy.hidden_sizes", "0", "policy.hidden_sizes"),
 ])
 def test_bad_model_free_values_fail_with_one_line(field, value, message):
     with pytest.raises(GralbError, match=message):
@@ -321,7 +324,7 @@ def test_bad_model_free_values_fail_with_one_line(field, value, message):
 
 def test_maml_needs_whole_rollouts_per_task_and_a_simulator():
     with pytest.raises(GralbError, match="multiple of num_tasks"):
-        get_config("hc_disabled", "maml", "tiny", num_envs=3, num_tasks=2)
+        get_config("hc_disabled", "maml", "tiny", **{"trainer.num_envs": 3, "trainer.num_tasks": 2})
     with pytest.raises(GralbError, match="simulated env"):
         get_config("millirobot", "trpo", "small")
 
@@ -342,7 +345,7 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
 
     wd = tmp_path / "trpo"
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "trpo", "--preset", "tiny", "--workdir", str(wd),
-        "--no-progress", "--no-eval", "num_iterations=1", process=True)
+        "--no-progress", "--no-eval", "trainer.num_iterations=1", process=True)
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "trpo", "--preset", "tiny", "--workdir", str(wd),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wd / "metrics.jsonl")]
@@ -355,7 +358,7 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     qpos = render.rollout_qpos(env, task, 6, jax.random.PRNGKey(4), str(wd))
     exp, state = experiment.load(str(wd))
     state = jax.tree.map(lambda x: x[0], state)
-    step, dist = jax.jit(env.step), jax.jit(exp.learner.dist)
+    step, dist = jax.jit(env.step), jax.jit(exp.policy.dist)
     s = env.reset(jax.random.split(jax.random.PRNGKey(4))[0], task)
     for t in range(6):
         s = step(s, jnp.clip(dist(state.params, state.obs_norm, s.obs)[0], -1.0, 1.0))
@@ -368,7 +371,7 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
     wp = tmp_path / "ppo"
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
-        "--no-progress", "--no-eval", "num_iterations=1")
+        "--no-progress", "--no-eval", "trainer.num_iterations=1")
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
         "--no-progress", "--resume")
     rows = [json.loads(line) for line in open(wp / "metrics.jsonl")]

@@ -7,11 +7,14 @@ import pytest
 
 from gralb_jax import online, planners
 from gralb_jax.configs import get_config
-from gralb_jax.experiment import make_learner, planner_config
+from gralb_jax.experiment import make_learner
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.transitions import Transitions
 
 T = 12
+# A smooth MPPI weighting for both planners (see test_rollout_equals_python_loop).
+SMOOTH = {f"{p}.{k}": v for p in ("train_planner", "planner") for k, v in (("temperature_scale", "absolute"),
+                                                                          ("temperature", 1.0))}
 
 
 def _setup(hc, algo="grbal"):
@@ -24,8 +27,8 @@ def _setup(hc, algo="grbal"):
 
 def _oracle(hc, cfg, learner, params, norm, key, task):
     """Algorithm 2 written as a plain Python loop over a Python list of transitions."""
-    pcfg = planner_config(cfg, test=False)
-    M, K = cfg.M, cfg.K
+    pcfg = cfg.train_planner
+    M, K = cfg.learner.M, cfg.learner.K
     key_reset, key_steps = jax.random.split(key)
     state = jax.jit(hc.reset)(key_reset, task)
     step = jax.jit(hc.step)
@@ -64,15 +67,15 @@ def test_rollout_equals_python_loop(hc):
     # A smooth MPPI weighting: the default (0.1 x the returns' std) is near-argmax on an untrained
     # model, which turns float-order differences between the compiled scan and the eager loop into
     # different candidates after a few steps; this test is about the rollout's structure.
-    cfg = cfg.replace(mppi_temperature_scale="absolute", mppi_temperature=1.0)
+    cfg = cfg.replace(**SMOOTH)
     task = hc.constant_task(hc.disabled_joint(2))
-    rollout = jax.jit(online.make_rollout(hc, learner, planner_config(cfg, test=False), cfg.M, cfg.K, T))
+    rollout = jax.jit(online.make_rollout(hc, learner, cfg.train_planner, cfg.learner.M, cfg.learner.K, T))
     out = rollout(jax.random.PRNGKey(5), params, norm, task, jnp.bool_(False))
     assert out.obs.shape == (T, 20) and out.act.shape == (T, 6) and out.err_post.shape == (T,)
     acts, errs = _oracle(hc, cfg, learner, params, norm, jax.random.PRNGKey(5), task)
     np.testing.assert_allclose(np.asarray(out.act), acts, atol=1e-4)
     np.testing.assert_allclose(np.asarray(out.err_post), errs, rtol=1e-4, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(out.err_valid), (np.arange(T) >= cfg.M + cfg.K).astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(out.err_valid), (np.arange(T) >= cfg.learner.M + cfg.learner.K).astype(np.float32))
 
 
 def test_history_window_is_chronological():
@@ -87,7 +90,7 @@ def test_history_window_is_chronological():
 def test_batched_rollout_compiles_once(hc):
     cfg, learner, params, norm = _setup(hc, "rebal")
     traces = []
-    inner = online.make_batched_rollout(hc, learner, planner_config(cfg, test=True), cfg.M, cfg.K, T)
+    inner = online.make_batched_rollout(hc, learner, cfg.planner, cfg.learner.M, cfg.learner.K, T)
 
     def counted(*args):
         traces.append(1)
@@ -109,14 +112,14 @@ def test_fused_planner_rollout_drives_the_batch_as_the_scan_one(hc):
     """Algorithm 2 over two envs, each planning with its own adapted GrBAL weights, with the planner's
     rollout as the Pallas kernel (interpreted here) and as the scan: the same actions and errors."""
     cfg, learner, params, norm = _setup(hc)
-    cfg = cfg.replace(mppi_temperature_scale="absolute", mppi_temperature=1.0)
+    cfg = cfg.replace(**SMOOTH)
     tasks = jax.tree.map(lambda *x: jnp.stack(x), *[hc.constant_task(hc.disabled_joint(j)) for j in (1, 4)])
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
     outs = {}
     for rollout in ("scan", "fused"):
-        pcfg = planner_config(cfg.replace(planner_rollout=rollout), test=False)
+        pcfg = cfg.replace(**{"train_planner.rollout": rollout}).train_planner
         assert pcfg.rollout == rollout
-        run = jax.jit(online.make_batched_rollout(hc, learner, pcfg, cfg.M, cfg.K, 8))
+        run = jax.jit(online.make_batched_rollout(hc, learner, pcfg, cfg.learner.M, cfg.learner.K, 8))
         outs[rollout] = run(keys, params, norm, tasks, jnp.bool_(False))
     np.testing.assert_allclose(np.asarray(outs["fused"].act), np.asarray(outs["scan"].act), atol=1e-3)
     np.testing.assert_allclose(np.asarray(outs["fused"].err_post), np.asarray(outs["scan"].err_post), rtol=1e-3)
@@ -128,7 +131,7 @@ def test_fused_planner_rollout_needs_an_mlp(hc):
     cfg, learner, params, norm = _setup(hc, "rebal")
     pcfg = planners.PlannerConfig(num_samples=8, horizon=3, rollout="fused")
     with pytest.raises(GralbError, match="needs an MLP model"):
-        jax.eval_shape(online.make_rollout(hc, learner, pcfg, cfg.M, cfg.K, 4), jax.random.PRNGKey(0), params, norm,
+        jax.eval_shape(online.make_rollout(hc, learner, pcfg, cfg.learner.M, cfg.learner.K, 4), jax.random.PRNGKey(0), params, norm,
                        hc.constant_task(hc.disabled_joint(1)), jnp.bool_(False))
     with pytest.raises(GralbError, match="not rebal"):
-        get_config("hc_disabled", "rebal", "tiny", planner_rollout="fused")
+        get_config("hc_disabled", "rebal", "tiny", **{"planner.rollout": "fused"})

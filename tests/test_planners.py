@@ -93,9 +93,9 @@ def test_mppi_std_temperature_weights_and_scale_freedom():
 
 
 def test_planner_config_rejects_bad_temperature():
-    with pytest.raises(GralbError, match="temperature scale"):
+    with pytest.raises(GralbError, match="unknown temperature_scale 'relative'"):
         planners.PlannerConfig(temperature_scale="relative")
-    with pytest.raises(GralbError, match="positive"):
+    with pytest.raises(GralbError, match="temperature=0.0: must be > 0"):
         planners.PlannerConfig(temperature=0.0)
 
 
@@ -186,11 +186,11 @@ def test_default_mppi_with_the_true_physics_runs_forward():
     """The shipped MPPI settings plan: with the env's own physics as the model the half-cheetah
     moves forward (measured 36.6 over 60 steps; a fixed lambda of 1.0 gives 1.6, standing)."""
     from benchmarks.oracle_planner import oracle_return
-    from gralb_jax.configs import Config
+    from gralb_jax.configs import get_config
 
-    d = Config()
-    ret = oracle_return("hc_disabled", "mppi", d.mppi_temperature_scale, d.mppi_temperature, samples=64, horizon=8,
-                        steps=60, noise_std=d.mppi_noise_std)
+    d = get_config("hc_disabled", "grbal", "small").planner
+    ret = oracle_return("hc_disabled", "mppi", d.temperature_scale, d.temperature, samples=64, horizon=8,
+                        steps=60, noise_std=d.noise_std)
     assert ret > 15.0, ret
 
 
@@ -275,20 +275,20 @@ def test_a_new_planner_is_one_function_and_one_registry_line(monkeypatch):
     """A kind added to PLANNERS (here: hold the warm-start mean, a stand-in for CEM): the configs and
     PlannerConfig take its name, and `plan` runs it on the rollouts it asks for; unknown names are refused
     in one place, naming the registry's kinds."""
-    from gralb_jax import experiment
     from gralb_jax.configs import get_config
 
     def hold(key, cfg, rollout_fn, obs0, carry0, mean):
         return mean[0], mean, rollout_fn(obs0, carry0, mean[None])[0]
 
     monkeypatch.setitem(planners.PLANNERS, "hold", hold)
-    cfg = get_config("hc_disabled", "mb", "tiny", planner="hold", test_horizon=H)
-    pcfg = experiment.planner_config(cfg, test=True)
+    cfg = get_config("hc_disabled", "mb", "tiny", **{"planner.kind": "hold", "train_planner.kind": "hold",
+                                                      "planner.horizon": H})
+    pcfg = cfg.planner
     mean = jnp.full((H, 1), 0.25)
     action, next_mean, best = planners.plan(jax.random.PRNGKey(0), pcfg, lq_step, lq_reward, X0, (), mean)
     np.testing.assert_allclose(np.asarray(action), [0.25])
     np.testing.assert_allclose(float(best), float(planners.rollout_returns(lq_step, lq_reward, X0, (), mean[None])[0]))
-    with pytest.raises(GralbError, match=r"unknown planner 'cem'.*'hold'"):
-        get_config("hc_disabled", "mb", "tiny", planner="cem")
-    with pytest.raises(GralbError, match="unknown planner 'cem'"):
+    with pytest.raises(GralbError, match=r"unknown planner.kind 'cem'.*'hold'"):
+        get_config("hc_disabled", "mb", "tiny", **{"planner.kind": "cem"})
+    with pytest.raises(GralbError, match="unknown kind 'cem'"):
         planners.PlannerConfig(kind="cem")

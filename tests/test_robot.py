@@ -339,10 +339,10 @@ def test_train_from_data_and_control_the_robot(tmp_path):
 
     folder = str(tmp_path / "data")
     collect_sim(folder, minutes=0.5, episode_s=15.0, log=lambda *_: None)
-    cfg = get_config("millirobot", "grbal", "tiny", dataset=folder)
+    cfg = get_config("millirobot", "grbal", "tiny", **{"data.dataset": folder})
     workdir = str(tmp_path / "run")
     _, history, _ = train(cfg, workdir, progress=False)
-    assert len(history) == cfg.num_iterations and np.isfinite(history[-1]["train_loss_post"])
+    assert len(history) == cfg.trainer.num_iterations and np.isfinite(history[-1]["train_loss_post"])
     policy = load_policy(workdir, trajectory="left")
     port = free_port()
     start_sim(port, duration=5.0)

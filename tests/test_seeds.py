@@ -3,6 +3,9 @@ computes, for a collection, a training step and an evaluation; the second iterat
 seed is the single-seed trainer's computation with the axis added; checkpoints hold every seed and resume,
 and a checkpoint written without the seed axis restores with it."""
 
+import json
+import os
+
 import jax
 import numpy as np
 import pytest
@@ -100,7 +103,7 @@ def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():
     keys = experiment.init_keys(exp.cfg)
     assert keys.shape == (1, 2)
     state = exp.trainer.init(keys)
-    assert state.data.obs.shape[:2] == (1, exp.cfg.num_iterations * exp.cfg.num_envs) and state.iteration.shape == (1,)
+    assert state.data.obs.shape[:2] == (1, exp.cfg.trainer.num_iterations * exp.cfg.trainer.num_envs) and state.iteration.shape == (1,)
     plain = exp.trainer.trainer.init(keys[0])
     _close(jax.tree.map(lambda x: x[0], state), plain, rtol=0, atol=0, what="init")
     batched, m = jax.jit(exp.trainer.collect)(state)
@@ -110,18 +113,20 @@ def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():
 
 
 def test_a_checkpoint_without_the_seed_axis_restores_with_it(tmp_path, monkeypatch):
-    """A single-seed checkpoint written before every state carried the seed axis (no state layout in its
-    metadata, the state without the axis) loads, migrated; one that claims several seeds is refused."""
+    """A single-seed checkpoint written before every state carried the seed axis and before the nested
+    config (no state layout in its metadata, the state without the axis, the flat config that code wrote)
+    loads, migrated; one that claims several seeds is refused."""
     exp = experiment.build(_cfg())
     plain = exp.trainer.trainer.init(experiment.init_keys(exp.cfg)[0])
     wd = str(tmp_path / "old")
     monkeypatch.setattr(ckpt, "STATE_LAYOUT", None)  # save as the old layout did
     mngr = ckpt.manager(wd)
-    ckpt.save(mngr, 1, plain, exp.cfg.to_dict(), {})
+    flat = json.load(open(os.path.join(os.path.dirname(__file__), "data", "flat_configs.json")))
+    ckpt.save(mngr, 1, plain, flat["hc_disabled/grbal/tiny/converged"], {})
     mngr.close()
     monkeypatch.undo()
-    _, loaded = experiment.load(wd)
-    assert loaded.data.obs.shape[0] == 1 and loaded.iteration.shape == (1,)
+    loaded_exp, loaded = experiment.load(wd)
+    assert loaded_exp.cfg == exp.cfg and loaded.data.obs.shape[0] == 1 and loaded.iteration.shape == (1,)
     _close(jax.tree.map(lambda x: x[0], loaded), plain, rtol=0, atol=0, what="migrated state")
     res, = experiment.evaluate(exp, loaded, ["a"], 1, experiment.init_keys(exp.cfg, offset=1), 24)
     assert np.isfinite(res["a"]["return_mean"])
@@ -146,5 +151,5 @@ def test_checkpoint_holds_every_seed_and_resumes(tmp_path):
     assert exp.seeds == (0, 1) and loaded.data.obs.shape[0] == 2
     _close(loaded.params, resumed.params, rtol=0, atol=0)
     # More iterations: each seed's dataset grows along the path axis, after the seed axis.
-    grown, more, _ = train(cfg.replace(num_iterations=3), wd, resume=True, progress=False)
-    assert grown.data.obs.shape[:2] == (2, 3 * cfg.num_envs) and [h["iteration"] for h in more] == [2]
+    grown, more, _ = train(cfg.replace(**{"trainer.num_iterations": 3}), wd, resume=True, progress=False)
+    assert grown.data.obs.shape[:2] == (2, 3 * cfg.trainer.num_envs) and [h["iteration"] for h in more] == [2]

@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Algorithm 1 (train(), which compiles each program once ahead of time, so a sharding that changed
 # between iterations would fail the call) on hc_disabled; num_envs divisible by 4.
-OVERRIDES = dict(num_envs=4, batch_size=8, num_iterations=3)
+OVERRIDES = {"trainer.num_envs": 4, "trainer.batch_size": 8, "trainer.num_iterations": 3}
 
 SCRIPT = r"""
 import json, sys, jax

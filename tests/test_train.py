@@ -14,7 +14,6 @@ from gralb_jax import experiment, planners, runtime
 from gralb_jax.configs import get_config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
-from gralb_jax.experiment import make_trainer, planner_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,7 +32,7 @@ def trained(tmp_path_factory):
 
 
 def test_iteration_compiles_once(hc):
-    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=3)
+    cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 3})
     trainer = experiment.build(cfg).trainer
     traces = []
 
@@ -48,15 +47,15 @@ def test_iteration_compiles_once(hc):
         state, m = f(state)
         sizes.append(int(m["data_size"][0]))
     assert len(traces) == 1
-    assert sizes == [cfg.num_envs * cfg.episode_length * (i + 1) for i in range(3)]
+    assert sizes == [cfg.trainer.num_envs * cfg.trainer.episode_length * (i + 1) for i in range(3)]
     assert state.iteration.tolist() == [3]
 
 
 def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
     """`cuda_graph_loops` is a compile option only: XLA accepts it here (the CPU compiler ignores GPU
     options) and an iteration gives the same state as without it."""
-    cfg = get_config("hc_disabled", "mb", "tiny", num_iterations=2)
-    on = cfg.replace(cuda_graph_loops=True)
+    cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 2})
+    on = cfg.replace(**{"execution.cuda_graph_loops": True})
     assert experiment.compiler_options(cfg) == {} == runtime.compiler_options(False)
     assert "WHILE" in experiment.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
     trainer = experiment.build(cfg).trainer
@@ -68,12 +67,12 @@ def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
 
 def test_train_chunk_runs_the_same_steps(hc):
     """Meta-training in trips of train_chunk steps plus a remainder gives the unchunked result."""
-    cfg = get_config("hc_disabled", "grbal", "tiny", num_iterations=2, epochs=7)
+    cfg = get_config("hc_disabled", "grbal", "tiny", **{"trainer.num_iterations": 2, "trainer.epochs": 7})
     trainer = experiment.build(cfg).trainer
     state, _ = jax.jit(trainer.collect)(trainer.init(jax.random.PRNGKey(0)[None]))
     results = {}
     for k in (1, 3):
-        chunked = make_trainer(cfg.replace(train_chunk=k), hc, trainer.learner)
+        chunked = experiment.build(cfg.replace(**{"trainer.train_chunk": k})).trainer
         results[k] = jax.jit(chunked.meta_train)(state)
     steps = int(results[1][1]["train_steps"][0])
     assert steps % 3 != 0 and steps > 3, steps  # both the chunks and the remainder run
@@ -82,19 +81,19 @@ def test_train_chunk_runs_the_same_steps(hc):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7),
                  results[1], results[3])
     with pytest.raises(GralbError, match="train_chunk"):
-        get_config("hc_disabled", "grbal", "tiny", train_chunk=0)
+        get_config("hc_disabled", "grbal", "tiny", **{"trainer.train_chunk": 0})
 
 
 def test_training_metrics_and_files(trained):
     cfg, workdir, state, history = trained
-    assert [h["iteration"] for h in history] == list(range(cfg.num_iterations))
+    assert [h["iteration"] for h in history] == list(range(cfg.trainer.num_iterations))
     for key in ("return", "train_loss_pre", "train_loss_post", "data_size", "collect_err_post",
                 "collect_err_pre_median", "collect_err_post_median"):
         assert np.isfinite(history[-1][key]).all() and len(history[-1][key]) == 1  # a list over the one seed
     assert np.isfinite(history[-1]["iteration_s"])
     assert "compile_s" in history[0] and history[0]["seeds"] == [cfg.seed]
     lines = open(os.path.join(workdir, "metrics.jsonl")).read().splitlines()
-    assert len(lines) == cfg.num_iterations and json.loads(lines[0])["iteration"] == 0
+    assert len(lines) == cfg.trainer.num_iterations and json.loads(lines[0])["iteration"] == 0
     assert any(f.startswith("events") for f in os.listdir(os.path.join(workdir, "tb")))
     assert history[0]["explore"] == [1.0] and history[1]["explore"] == [0.0]
 
@@ -104,7 +103,7 @@ def test_checkpoint_round_trip_gives_identical_actions(trained):
     exp, restored = experiment.load(workdir)
     env, learner = exp.env, exp.learner
     assert exp.cfg == cfg
-    pcfg = planner_config(cfg, test=True)
+    pcfg = cfg.planner
     obs = jax.random.normal(jax.random.PRNGKey(0), (env.observation_size,))
 
     def act(params, norm):
@@ -131,19 +130,19 @@ def test_resume_after_stop_equals_uninterrupted(trained, tmp_path):
 
 
 def test_resume_with_more_iterations_grows_the_dataset(trained, tmp_path):
-    """A finished 2-iteration run resumed with num_iterations=3 continues as a 3-iteration run from the
+    """A finished 2-iteration run resumed with trainer.num_iterations=3 continues as a 3-iteration run from the
     start would: the dataset is grown to the new capacity with the stored paths kept."""
     cfg, workdir_2, _, _ = trained
     import shutil
 
     workdir = str(tmp_path / "extended")
     shutil.copytree(workdir_2, workdir)
-    cfg3 = cfg.replace(num_iterations=3)
+    cfg3 = cfg.replace(**{"trainer.num_iterations": 3})
     extended, history, _ = train(cfg3, workdir, resume=True, progress=False)
     assert [h["iteration"] for h in history] == [2]
     straight, _, _ = train(cfg3, str(tmp_path / "straight"), progress=False)
-    assert seed0(extended.data).capacity == seed0(straight.data).capacity == 3 * cfg.num_envs
-    assert extended.data.num_paths.tolist() == straight.data.num_paths.tolist() == [3 * cfg.num_envs]
+    assert seed0(extended.data).capacity == seed0(straight.data).capacity == 3 * cfg.trainer.num_envs
+    assert extended.data.num_paths.tolist() == straight.data.num_paths.tolist() == [3 * cfg.trainer.num_envs]
     jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5),
                  extended.params, straight.params)
     # Two compiled programs (capacity 2 x and 3 x num_envs): physics rollouts agree to float noise.
@@ -160,10 +159,10 @@ def _cli(*args):
 def test_cli_train_then_eval(tmp_path):
     wd = str(tmp_path / "cli")
     r = _cli("gralb_jax.train", "--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--workdir", wd,
-             "--no-progress", "eval_tasks=a")
+             "--no-progress", "eval.tasks=a")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "evaluation: env=hc_disabled algo=mb" in r.stdout and "(a)" in r.stdout
-    r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner=rs")
+    r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner.kind=rs")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
     out = json.load(open(os.path.join(wd, "eval_mbde.json")))
@@ -197,12 +196,13 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path, capsys):
     _one_line_error(_cli("gralb_jax.train", "--env", "hc_disabld", "--preset", "tiny"), "unknown env 'hc_disabld'")
     train_, eval_ = (lambda *a: _main("gralb_jax.train", list(a), capsys)), (lambda *a: _main("gralb_jax.eval", list(a), capsys))
     _one_line_error(train_("--algo", "grball", "--preset", "tiny"), "unknown algorithm 'grball'")
-    _one_line_error(train_("--preset", "tiny", "lerning_rate=1"), "unknown config field 'lerning_rate'")
-    _one_line_error(train_("--preset", "tiny", "epochs=many"), "expects int")
-    _one_line_error(train_("--preset", "tiny", "model_dtype=float16"), "model_dtype=float16 is for evaluation and planning")
+    _one_line_error(train_("--preset", "tiny", "trainer.lerning_rate=1"), "unknown config field 'trainer.lerning_rate'")
+    _one_line_error(train_("--preset", "tiny", "trainer.epochs=many"), "expects an integer")
+    _one_line_error(train_("--preset", "tiny", "learner.model_dtype=float16"),
+                    "learner.model_dtype=float16 is for evaluation and planning")
     _one_line_error(eval_("--checkpoint", str(tmp_path / "nope")), "does not exist")
     _one_line_error(eval_("--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
-    _one_line_error(eval_("--checkpoint", workdir, "hidden_sizes=8"), "eval cannot override")
+    _one_line_error(eval_("--checkpoint", workdir, "learner.hidden_sizes=8"), "eval cannot override")
     # A corrupt checkpoint: garbage over the saved metadata and state files.
     bad = tmp_path / "corrupt"
     import shutil
@@ -226,19 +226,19 @@ def test_every_env_algo_preset_has_a_valid_config():
                 if algo in MODEL_FREE and env in OFFLINE_ENVS:
                     continue  # a policy learns by acting: tests/test_model_free.py checks the error
                 cfg = get_config(env, algo, preset)
-                assert cfg.num_iterations >= 1
+                assert cfg.trainer.num_iterations >= 1
                 if algo not in MODEL_FREE:
-                    assert cfg.episode_length > cfg.M + cfg.K
+                    assert cfg.trainer.episode_length > cfg.learner.M + cfg.learner.K
                 if env in OFFLINE_ENVS:
-                    assert cfg.dataset and cfg.planner == "rs"
+                    assert cfg.data.dataset and cfg.planner.kind == cfg.train_planner.kind == "rs"
     paper = get_config("hc_slope", "grbal", "paper")
-    assert (paper.M, paper.K, paper.test_num_samples) == (32, 32, 2500)  # Table 3
+    assert (paper.learner.M, paper.learner.K, paper.planner.num_samples) == (32, 32, 2500)  # Table 3
     # Table 3's batch of 500 targets: MB's are single transitions, GrBAL's windows of K = 32 targets each.
-    assert paper.batch_size == 16 and get_config("hc_slope", "mb", "paper").batch_size == 500
-    assert get_config("ant_crippled", "grbal", "paper").batch_size == 50  # 500 / K = 10
-    assert get_config("ant_crippled", "grbal", "paper", batch_size=7).batch_size == 7  # overrides are windows
+    assert paper.trainer.batch_size == 16 and get_config("hc_slope", "mb", "paper").trainer.batch_size == 500
+    assert get_config("ant_crippled", "grbal", "paper").trainer.batch_size == 50  # 500 / K = 10
+    assert get_config("ant_crippled", "grbal", "paper", **{"trainer.batch_size": 7}).trainer.batch_size == 7  # overrides are windows
     arm = get_config("arm_force", "mb", "paper")
-    assert (arm.batch_size, arm.epochs) == (10000, 70)  # Table 5
+    assert (arm.trainer.batch_size, arm.trainer.epochs) == (10000, 70)  # Table 5
 
 
 def test_precision_study_on_a_checkpoint(trained):

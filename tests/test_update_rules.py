@@ -122,7 +122,7 @@ def test_nan_guard_skips_nonfinite_updates():
     cfg = get_config("hc_disabled", "rebal", "tiny")
     learner = ur.make_rebal(O, A, 4, "gru", 2, 2)
     params = learner.init(jax.random.PRNGKey(0))
-    opt = make_optimizer(params, cfg.lr, cfg.psi_lr, cfg.max_grad_norm)
+    opt = make_optimizer(params, cfg.trainer.lr, cfg.trainer.psi_lr, cfg.trainer.max_grad_norm)
     state = opt.init(params)
     bad = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
     upd, state = opt.update(bad, state, params)
@@ -149,7 +149,7 @@ def test_normalizer_round_trip():
 def test_make_learner_unknown_algo():
     from gralb_jax.errors import GralbError
 
-    with pytest.raises(GralbError, match="unknown algorithm 'grbl'.*did you mean 'grbal'"):
+    with pytest.raises(GralbError, match="unknown algo 'grbl'.*did you mean 'grbal'"):
         ur.make_learner(ur.LearnerConfig(algo="grbl"), O, A)
 
 
@@ -199,12 +199,12 @@ def test_float16_model_is_nearer_float32_than_bfloat16():
 def test_model_dtype_config_is_checked():
     from gralb_jax.errors import GralbError
 
-    assert get_config("hc_disabled", "grbal", "tiny", model_dtype="bfloat16").model_dtype == "bfloat16"
-    assert get_config("hc_disabled", "grbal", "tiny", model_dtype="float16").model_dtype == "float16"
-    with pytest.raises(GralbError, match="unknown model_dtype 'float64'"):
-        get_config("hc_disabled", "grbal", "tiny", model_dtype="float64")
+    assert get_config("hc_disabled", "grbal", "tiny", **{"learner.model_dtype": "bfloat16"}).learner.model_dtype == "bfloat16"
+    assert get_config("hc_disabled", "grbal", "tiny", **{"learner.model_dtype": "float16"}).learner.model_dtype == "float16"
+    with pytest.raises(GralbError, match="unknown learner.model_dtype 'float64'"):
+        get_config("hc_disabled", "grbal", "tiny", **{"learner.model_dtype": "float64"})
     with pytest.raises(GralbError, match="not rebal"):
-        get_config("hc_disabled", "rebal", "tiny", model_dtype="bfloat16")
+        get_config("hc_disabled", "rebal", "tiny", **{"learner.model_dtype": "bfloat16"})
 
 
 def test_online_adaptation_falls_back_when_the_step_diverges():

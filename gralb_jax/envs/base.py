@@ -99,12 +99,13 @@ class EnvState:
 
 @dataclasses.dataclass(frozen=True)
 class EnvDefaults:
-    """An env's settings of the presets, as config fields (`configs.get_config` lays them over the
-    settings every env shares), so that adding an env touches its own file and the registry.
+    """An env's settings of the presets, as config sections {section: {field: value}} (`configs.get_config`
+    lays them over the algorithm's, skipping a section the algorithm does not have), so that adding an env
+    touches its own file and the registry.
 
     dt: seconds of one env step (the model-free budget's two days of experience are counted in it).
-    small: the `small` preset (the CPU size): T, M, K, the inner step size, and any other field.
-    paper: the `paper` preset's fields of every model-based algorithm (iterations, the planners' n_A and H).
+    small: the `small` preset (the CPU size): T, M, K, the inner step size, and any other setting.
+    paper: the `paper` preset's settings of every model-based algorithm (iterations, the planners' n_A and H).
     paper_tables: `paper`, per algorithm (grbal, rebal, mb): the appendix table's row (Tables 3-5).
     paper_model_free: `paper` TRPO and MAML-RL (the tables' TRPO rows); paper_ppo: brax PPO's settings.
     tiny: the `tiny` preset (the tests' size) beyond the shared one.

@@ -49,20 +49,27 @@ class HalfCheetahEnv(base.MJXEnv):
         """Table 3 (every half-cheetah task: disabled joint, slope, pier)."""
         return base.EnvDefaults(
             dt=DT,
-            small=dict(episode_length=150, M=16, K=16, inner_lr=0.01),
-            paper=dict(num_iterations=10, train_num_samples=1000, train_horizon=10, test_num_samples=2500,
-                       test_horizon=15),
+            small=dict(trainer=dict(episode_length=150), learner=dict(M=16, K=16, inner_lr=0.01)),
+            paper=dict(
+                trainer=dict(num_iterations=10),
+                train_planner=dict(num_samples=1000, horizon=10),
+                planner=dict(num_samples=2500, horizon=15)),
             paper_tables={
-                "grbal": dict(lr=1e-3, inner_lr=0.01, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64,
-                              episode_length=1000),
-                "rebal": dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=32, num_envs=64,
-                              episode_length=1000),
-                "mb": dict(lr=1e-3, epochs=50, K=32, M=32, batch_size=500, num_tasks=64, num_envs=64,
-                           episode_length=1000),
+                "grbal": dict(
+                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
+                    learner=dict(inner_lr=0.01, K=32, M=32)),
+                "rebal": dict(
+                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
+                    learner=dict(K=32, M=32)),
+                "mb": dict(
+                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=64, num_envs=64, episode_length=1000),
+                    learner=dict(K=32, M=32)),
             },
-            paper_model_free=dict(num_envs=50, num_tasks=50, episode_length=1000, eval_episodes=4),
-            paper_ppo=dict(num_envs=2048, batch_size=512, unroll_length=20, num_minibatches=32, updates_per_batch=8,
-                           discount=0.95, entropy_cost=1e-3, reward_scaling=1.0, episode_length=1000, eval_episodes=4),
+            paper_model_free=dict(trainer=dict(num_envs=50, num_tasks=50, episode_length=1000), eval=dict(episodes=4)),
+            paper_ppo=dict(
+                trainer=dict(num_envs=2048, batch_size=512, unroll_length=20, num_minibatches=32, num_updates_per_batch=8,
+                             discounting=0.95, entropy_cost=1e-3, reward_scaling=1.0, episode_length=1000),
+                eval=dict(episodes=4)),
         )
 
     def default_params(self):

@@ -159,16 +159,20 @@ class MillirobotSpec(EnvSpec):
         The paper gives no table; these follow Table 3's GrBAL column at the robot's 10 Hz."""
         return EnvDefaults(
             dt=CONTROL_DT,
-            small=dict(episode_length=50, M=16, K=16, inner_lr=0.01, num_iterations=4, epochs=10, planner="rs",
-                       test_num_samples=500, test_horizon=8, dataset="data/millirobot_small", dataset_minutes=8.0),
-            paper=dict(num_iterations=4, planner="rs", test_num_samples=1000, test_horizon=10,
-                       dataset="data/millirobot_paper", dataset_minutes=30.0),
+            small=dict(trainer=dict(episode_length=50, num_iterations=4, epochs=10),
+                       learner=dict(M=16, K=16, inner_lr=0.01), train_planner=dict(kind="rs"),
+                       planner=dict(kind="rs", num_samples=500, horizon=8),
+                       data=dict(dataset="data/millirobot_small", dataset_minutes=8.0)),
+            paper=dict(trainer=dict(num_iterations=4), train_planner=dict(kind="rs"),
+                       planner=dict(kind="rs", num_samples=1000, horizon=10),
+                       data=dict(dataset="data/millirobot_paper", dataset_minutes=30.0)),
             paper_tables={
-                "grbal": dict(lr=1e-3, inner_lr=0.01, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
-                "rebal": dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
-                "mb": dict(lr=1e-3, epochs=50, K=16, M=16, batch_size=500, episode_length=50),
+                algo: dict(trainer=dict(lr=1e-3, epochs=50, batch_size=500, episode_length=50),
+                           learner=dict(K=16, M=16, **({"inner_lr": 0.01} if algo == "grbal" else {})))
+                for algo in ("grbal", "rebal", "mb")
             },
-            tiny=dict(dataset="data/millirobot_tiny", dataset_minutes=1.0, planner="rs"),
+            tiny=dict(data=dict(dataset="data/millirobot_tiny", dataset_minutes=1.0), train_planner=dict(kind="rs"),
+                      planner=dict(kind="rs")),
         )
 
 

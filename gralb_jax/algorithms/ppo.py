@@ -26,38 +26,48 @@ from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
 from flax import struct
 
+from gralb_jax import evaluation
 from gralb_jax import sharding as shd
+from gralb_jax.algorithms.base import Algorithm
 from gralb_jax.brax_adapter import BraxAdapter
+from gralb_jax.fields import Checked, FieldError, setting
 from gralb_jax.numerics import all_finite
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(Checked):
     """brax's `ppo.train` arguments that the training step uses (their meaning is brax's)."""
 
-    num_iterations: int = 10
-    episode_length: int = 100
-    num_envs: int = 16
-    unroll_length: int = 10
-    batch_size: int = 16
-    num_minibatches: int = 4
-    num_updates_per_batch: int = 2
-    discounting: float = 0.97
-    learning_rate: float = 3e-4
-    entropy_cost: float = 1e-2
-    reward_scaling: float = 1.0
-    gae_lambda: float = 0.95
-    clipping_epsilon: float = 0.3
-    policy_hidden_sizes: tuple = (32, 32, 32, 32)
-    value_hidden_sizes: tuple = (256, 256, 256, 256, 256)
+    num_iterations: int = setting(10, ("int", 1), "brax training steps (set from the run's budget unless overridden)")
+    episode_length: int = setting(100, ("int", 2), "T: brax's episode truncation")
+    num_envs: int = setting(16, ("int", 1))
+    unroll_length: int = setting(10, ("int", 1))
+    batch_size: int = setting(16, ("int", 1))
+    num_minibatches: int = setting(4, ("int", 1))
+    num_updates_per_batch: int = setting(2, ("int", 1), "epochs over each batch")
+    discounting: float = setting(0.97, ("unit>",))
+    learning_rate: float = setting(3e-4, ("float>", 0.0))
+    entropy_cost: float = setting(1e-2, ("float", 0.0))
+    reward_scaling: float = setting(1.0, ("float>", 0.0))
+    gae_lambda: float = setting(0.95, ("unit",))
+    clipping_epsilon: float = setting(0.3, ("float>", 0.0))
+    policy_hidden_sizes: tuple = setting((32, 32, 32, 32), ("sizes",))
+    value_hidden_sizes: tuple = setting((256, 256, 256, 256, 256), ("sizes",))
 
     @property
     def steps_per_iteration(self) -> int:
+        """Env steps of one brax training step: batch_size x num_minibatches unrolls of unroll_length."""
         return self.batch_size * self.num_minibatches * self.unroll_length
 
     @property
     def unrolls_per_iteration(self) -> int:
         return self.batch_size * self.num_minibatches // self.num_envs
+
+    def check(self):
+        if (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise FieldError("batch_size", f"config field batch_size={self.batch_size}: batch_size x num_minibatches "
+                                           f"= {self.batch_size * self.num_minibatches} must be a multiple of "
+                                           f"num_envs={self.num_envs} (brax's unrolls per training step)")
 
 
 @struct.dataclass
@@ -87,18 +97,15 @@ class PPOTrainer:
     """brax's PPO on an env's training task distribution."""
 
     checkpoint_extra: dict = {}
-    splits = False
 
     def __init__(self, env, cfg: PPOConfig, mesh=None):
-        if cfg.batch_size * cfg.num_minibatches % cfg.num_envs:
-            raise ValueError("batch_size x num_minibatches must be a multiple of num_envs")
         self.cfg, self.env = cfg, env
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         self.brax_env = brax_wrappers.wrap(BraxAdapter(env), episode_length=cfg.episode_length)
         self.network = ppo_networks.make_ppo_networks(
             env.observation_size, env.action_size, preprocess_observations_fn=running_statistics.normalize,
             policy_hidden_layer_sizes=tuple(cfg.policy_hidden_sizes), value_hidden_layer_sizes=tuple(cfg.value_hidden_sizes))
-        self.policy = self.learner = PPOPolicy(self.network)
+        self.policy = PPOPolicy(self.network)
         self.optimizer = optax.adam(cfg.learning_rate)
         self.loss = functools.partial(ppo_losses.compute_ppo_loss, ppo_network=self.network,
                                       entropy_cost=cfg.entropy_cost, discounting=cfg.discounting,
@@ -171,4 +178,38 @@ class PPOTrainer:
         return new, metrics
 
 
-__all__ = ["PPOConfig", "PPOPolicy", "PPOState", "PPOTrainer"]
+
+def _defaults(env_defaults, preset: str) -> dict:
+    """The settings of brax's training notebook for its halfcheetah, ant and pusher (the 7-DoF arm closest to
+    ours) at `paper`, with brax's default networks and our envs' T; `small` a CPU-sized batch with the env's
+    discount, entropy cost and reward scaling."""
+    if preset == "paper":
+        return env_defaults.paper_ppo
+    if preset == "small":
+        paper = env_defaults.paper_ppo["trainer"]
+        return {"trainer": {"episode_length": env_defaults.small["trainer"]["episode_length"], "num_envs": 64,
+                            "batch_size": 32, "unroll_length": 10, "num_minibatches": 8, "num_updates_per_batch": 4,
+                            "gae_lambda": 0.95, "discounting": paper["discounting"],
+                            "entropy_cost": paper["entropy_cost"], "reward_scaling": paper["reward_scaling"]},
+                "eval": {"episodes": 2}}
+    return {"trainer": {"num_iterations": 2, "episode_length": 24, "num_envs": 4, "batch_size": 4, "unroll_length": 5,
+                        "num_minibatches": 2, "num_updates_per_batch": 1, "gae_lambda": 0.95, "discounting": 0.99,
+                        "policy_hidden_sizes": (16,), "value_hidden_sizes": (16,)}}
+
+
+def _build(env, sections, mesh=None, **_):
+    trainer = PPOTrainer(env, sections["trainer"], mesh=mesh)
+    return trainer.policy, trainer
+
+
+def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
+    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+
+
+# brax's auto-reset keeps each env's first task, so a PPO run trains on the env's distribution as drawn at
+# its first reset: it takes no `data` section (no train_task, no force range).
+ALGORITHM = Algorithm("ppo", {"trainer": PPOConfig}, _defaults, _build, _evaluator, model_based=False,
+                      takes_data=False, doc="brax's PPO (a model-free baseline)")
+
+__all__ = ["ALGORITHM", "PPOConfig", "PPOPolicy", "PPOState", "PPOTrainer"]

@@ -1,0 +1,90 @@
+"""TRPO (Schulman et al. 2015), the model-free baseline of section 4: num_envs rollouts of the stochastic
+policy, env i on training task i % num_tasks (each task drawn from the env's training distribution), the
+linear feature baseline, GAE, one natural-gradient step with its KL-constrained line search, then the
+running observation normaliser refitted on the iteration's observations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from gralb_jax import evaluation
+from gralb_jax import policy_gradient as pg
+from gralb_jax import sharding as shd
+from gralb_jax.algorithms.base import Algorithm
+from gralb_jax.fields import Checked, setting
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyTrainerConfig(Checked):
+    """A policy-gradient run's iterations and rollouts (TRPO; MAML-RL's subclasses it)."""
+
+    num_iterations: int = setting(10, ("int", 1), "set from the run's budget unless overridden")
+    episode_length: int = setting(100, ("int", 2), "T")
+    num_envs: int = setting(8, ("int", 1), "rollouts per iteration")
+    num_tasks: int = setting(8, ("int", 1), "tasks sampled per iteration; rollout i gets task i % num_tasks")
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.episode_length
+
+
+class TRPOTrainer:
+    """TRPO on an env's training task distribution (or `sample_task`)."""
+
+    checkpoint_extra: dict = {}
+
+    def __init__(self, env, cfg: PolicyTrainerConfig, policy: pg.PolicyConfig, mesh=None, sample_task=None):
+        self.cfg, self.env, self.pcfg = cfg, env, policy
+        self.policy = pg.Policy(policy, env.observation_size, env.action_size)
+        self.sample_task = sample_task if sample_task is not None else env.sample_train_task
+        self.mesh = mesh if mesh is not None else shd.data_mesh()
+        self.rollout = pg.make_policy_rollout(env, self.policy, cfg.episode_length)
+
+    def init(self, key) -> pg.PolicyState:
+        return shd.place(pg.init_state(self.policy, key), key, self.mesh)
+
+    def iteration(self, state: pg.PolicyState):
+        cfg, pcfg, policy = self.cfg, self.pcfg, self.policy
+        key, key_task, key_roll = jax.random.split(state.key, 3)
+        pool = jax.vmap(self.sample_task)(jax.random.split(key_task, cfg.num_tasks))
+        tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], pool)
+        keys = jax.random.split(key_roll, cfg.num_envs)
+        paths = jax.vmap(self.rollout, in_axes=(0, None, None, 0))(keys, state.params, state.obs_norm, tasks)
+        adv = pg.centred(pg.linear_baseline_advantages(state.obs_norm, paths, pcfg.discount, pcfg.gae_lambda))
+        surrogate, kl = pg.surrogate_and_kl(policy, state.obs_norm, paths, adv, state.params)
+        params, info = pg.trpo_step(surrogate, kl, state.params, pcfg)
+        metrics = {"return": jnp.mean(jnp.sum(paths.reward, -1)), **info}
+        return pg.finish_iteration(state, params, paths.obs, key, cfg.steps_per_iteration, metrics)
+
+
+def policy_search_defaults(env_defaults, preset: str) -> dict:
+    """TRPO's and MAML-RL's presets: Tables 3-5's TRPO rows at `paper` (KL bound 0.05, 50000 steps and 50
+    tasks per iteration at the robot's T); `small` the model-based runs' T with more rollouts per iteration."""
+    if preset == "paper":
+        return env_defaults.paper_model_free
+    if preset == "small":
+        return {"trainer": {"num_envs": 32, "num_tasks": 16,
+                            "episode_length": env_defaults.small["trainer"]["episode_length"]},
+                "eval": {"episodes": 2}}
+    return {"trainer": {"num_iterations": 2, "episode_length": 24, "num_envs": 4, "num_tasks": 2},
+            "policy": {"hidden_sizes": (16,), "cg_iters": 4}}
+
+
+def _build(env, sections, mesh=None, sample_task=None, **_):
+    trainer = TRPOTrainer(env, sections["trainer"], sections["policy"], mesh=mesh, sample_task=sample_task)
+    return trainer.policy, trainer
+
+
+def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
+    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+
+
+ALGORITHM = Algorithm("trpo", {"trainer": PolicyTrainerConfig, "policy": pg.PolicyConfig}, policy_search_defaults,
+                      _build, _evaluator, model_based=False, doc="TRPO (the model-free baseline)")
+
+__all__ = ["ALGORITHM", "PolicyTrainerConfig", "TRPOTrainer", "policy_search_defaults"]
