@@ -60,7 +60,7 @@ def measure(cell: str, threads: int, iterations: int, timeout: float) -> float |
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m benchmarks.cpu_threads", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m benchmarks.cpu_threads", description=runtime.summary(__doc__))
     p.add_argument("--cells", default="hc_disabled:grbal:1,hc_disabled:ppo:3", help="env:algo:seeds,...")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--iterations", type=int, default=2)

@@ -57,7 +57,7 @@ def return_agreement(env_name, samples, horizon, hidden, dtype, options):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.fused_sweep")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fused_sweep", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--horizon", type=int, default=15)

@@ -19,6 +19,7 @@ import sys
 
 from benchmarks.cpu_threads import worker
 from benchmarks.run import write_json
+from gralb_jax import runtime
 from gralb_jax.errors import GralbError
 
 
@@ -47,7 +48,7 @@ def measure(cell: str, iterations: int, rounds: int) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.jobs", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.jobs", description=runtime.summary(__doc__))
     p.add_argument("--cell", default="hc_disabled:grbal:3", help="env:algo:seeds at `small`")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--rounds", type=int, default=2)

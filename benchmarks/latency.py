@@ -128,7 +128,7 @@ def measure(env_name, samples, horizon, batch, dtype, unroll, scan_steps, hidden
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.latency")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.latency", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--horizon", type=int, default=15)

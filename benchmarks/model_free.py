@@ -96,7 +96,7 @@ def table(result: dict) -> str:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m benchmarks.model_free", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m benchmarks.model_free", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--preset", default="small")
     p.add_argument("--iterations", type=int, default=5)

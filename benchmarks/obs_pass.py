@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from benchmarks.run import BRAX_NAMES, _with_solver_of, brax_rollout_of, rollout_of, write_json
-from gralb_jax import envs
+from gralb_jax import envs, runtime
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.base import mjx  # MJX, imported without its prints about the optional Warp backends
 
@@ -74,7 +74,7 @@ def _unfused_ant():
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=runtime.summary(__doc__))
     p.add_argument("--env", default="ant_crippled", choices=sorted(BRAX_NAMES))
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--steps", type=int, default=20)

@@ -50,7 +50,7 @@ def oracle_return(env_name: str, kind: str, scale: str, temperature: float, samp
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.oracle_planner")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.oracle_planner", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--samples", type=int, default=256)
     p.add_argument("--horizon", type=int, default=10)

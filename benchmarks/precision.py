@@ -105,7 +105,7 @@ def table(result) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.precision", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.precision", description=runtime.summary(__doc__))
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--variants", default="highest,tf32,default,bf16pass,bf16,fp16")
     p.add_argument("--windows", type=int, default=2048)

@@ -182,7 +182,7 @@ def profile_planner(env_name, samples, horizon, batch, dtype, unroll, calls, hid
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.profile")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.profile", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--horizon", type=int, default=15)

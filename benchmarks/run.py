@@ -405,7 +405,7 @@ def bench_iteration(env_name, preset, rows, **overrides):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.run")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=runtime.summary(__doc__))
     p.add_argument("--size", choices=list(SIZES), default=None,
                    help="paper (default on GPU), small (default on CPU), tiny (checks the code runs)")
     p.add_argument("--out", default=None)

@@ -80,7 +80,7 @@ def bench_scaling(env_name: str, preset: str, n: int, epochs: int | None, base: 
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m benchmarks.scaling")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.scaling", description=runtime.summary(__doc__))
     p.add_argument("--envs", default="hc_disabled,ant_crippled")
     p.add_argument("--preset", default=None, help="paper (default on GPU), small (default on CPU), tiny")
     p.add_argument("--devices", default=None, help="device counts, e.g. 1,2,4,8 (default: 1 and powers of 2 up to all)")

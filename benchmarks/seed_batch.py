@@ -62,7 +62,7 @@ def table(result: dict) -> str:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m benchmarks.seed_batch", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m benchmarks.seed_batch", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--algo", default="grbal")
     p.add_argument("--preset", default="small")

@@ -156,8 +156,17 @@ def _instrument(v):
     return f"{v.mean():.3g}" if v.ndim == 0 or v.size == 1 else f"{v.mean():.3g} ({v.min():.3g}..{v.max():.3g})"
 
 
+def _read(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise GralbError(f"ablation results file {path} does not parse ({e.__class__.__name__}): rerun it with --only "
+                         f"{os.path.basename(path)[:-5]} --force, or remove it") from None
+
+
 def readme(out: str) -> str:
-    results = [json.load(open(os.path.join(out, f"{n}.json"))) for n in ABLATIONS if os.path.exists(os.path.join(out, f"{n}.json"))]
+    results = [_read(os.path.join(out, f"{n}.json")) for n in ABLATIONS if os.path.exists(os.path.join(out, f"{n}.json"))]
     if not results:
         return ""
     r0 = results[0]
@@ -232,7 +241,7 @@ def findings(results: list[dict]) -> list[str]:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.ablate", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.ablate", description=runtime.summary(__doc__))
     p.add_argument("--env", default="hc_disabled")
     p.add_argument("--preset", default="small")
     p.add_argument("--seeds", type=int, default=3)
@@ -255,26 +264,26 @@ def main(argv=None):
     base = parse_overrides(args.overrides)
     apply_overrides(get_config(args.env, "grbal", args.preset), base)  # a bad base override fails here, once
     runtime.setup()
-    out = args.out or os.path.join("results", f"ablations_{args.env}_{args.preset}")
+    out = runtime.check_output_dir(args.out or os.path.join("results", f"ablations_{args.env}_{args.preset}"), "--out")
     os.makedirs(out, exist_ok=True)
     if args.readme:
-        with open(os.path.join(out, "README.md"), "w") as f:
-            f.write(readme(out))
-        print(readme(out))
+        text = readme(out)
+        runtime.write_text(os.path.join(out, "README.md"), text)
+        print(text)
         return
-    todo = [n for n in names if args.force or not os.path.exists(os.path.join(out, f"{n}.json"))]
-    # An eval ablation needs its source's checkpoint: a source not trained yet trains first.
-    sources = {ABLATIONS[n][3] for n in todo if ABLATIONS[n][0] == "eval"}
-    todo = [s for s in ABLATIONS if s in sources and s not in todo
-            and not os.path.isdir(os.path.join(out, "runs", s, "checkpoints"))] + todo
-    t0 = time.perf_counter()
-    for kind in ("train", "eval"):
-        workers.run_jobs([(n, run_ablation, (n, args.env, args.preset, args.seeds, base, out, args.validation,
-                                             args.episodes), {"progress": False})
-                          for n in todo if ABLATIONS[n][0] == kind], args.jobs)
-        with open(os.path.join(out, "README.md"), "w") as f:
-            f.write(readme(out))
-    print(readme(out))
+    with runtime.FolderLock(out, f"ablations of {args.env} at {args.preset}"):
+        todo = [n for n in names if args.force or not os.path.exists(os.path.join(out, f"{n}.json"))]
+        # An eval ablation needs its source's checkpoint: a source not trained yet trains first.
+        sources = {ABLATIONS[n][3] for n in todo if ABLATIONS[n][0] == "eval"}
+        todo = [s for s in ABLATIONS if s in sources and s not in todo
+                and not os.path.isdir(os.path.join(out, "runs", s, "checkpoints"))] + todo
+        t0 = time.perf_counter()
+        for kind in ("train", "eval"):
+            workers.run_jobs([(n, run_ablation, (n, args.env, args.preset, args.seeds, base, out, args.validation,
+                                                 args.episodes), {"progress": False})
+                              for n in todo if ABLATIONS[n][0] == kind], args.jobs)
+            runtime.write_text(os.path.join(out, "README.md"), readme(out))
+        print(readme(out))
     print(f"ran {len(todo)} ablations in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s)")
 
 

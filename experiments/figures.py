@@ -7,17 +7,18 @@ means over seeds carry a 95% Student-t interval (n - 1 degrees of freedom; none 
 difference between two algorithms (GrBAL - MB) is a Welch interval over the two sets of seeds, which
 share nothing but their seed numbers. Fig. 4 normalises a return affinely per task, with the random
 policy at 0 and the MB oracle at 1 (a ratio R / R_oracle flips sign or explodes when returns are near
-zero or negative, as many are at `small`); the anchors' own spread is not propagated.
+zero or negative, as many are at `small`), on the tasks where the oracle beats random by a margin (the
+95% Welch interval of oracle - random above 0): a gap near or below 0 would flip and stretch every bar,
+so those tasks are drawn apart in raw returns. A normalised interval counts the spread over seeds of the
+cell and of both anchors (the delta method, Welch-Satterthwaite degrees of freedom).
 """
 
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import math
 import os
-import sys
 import warnings
 
 import numpy as np
@@ -26,6 +27,7 @@ from scipy import stats
 from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of
 from gralb_jax import runtime
 from gralb_jax.configs import Config
+from gralb_jax.errors import GralbError
 from gralb_jax.evaluation import HIST_EDGES
 
 ALGOS = ("grbal", "rebal", "mb", "mbde")
@@ -37,13 +39,28 @@ CONVERGED = ("trpo_converged", "maml", "ppo")
 ABOVE_ORACLE = ("g", "j")
 
 
+RESULT_KEYS = ("env", "cell", "per_seed")
+
+
 def load(folder: str) -> dict:
-    """{(env, cell name): result} of every results file in folder."""
-    out = {}
+    """{(env, cell name): result} of every results file in folder; a file that does not parse or lacks a
+    results file's keys, or a folder that mixes presets, is a one-line error naming it."""
+    out, presets = {}, {}
     for path in sorted(glob.glob(os.path.join(folder, "*__*.json"))):
-        with open(path) as f:
-            r = json.load(f)
+        try:
+            with open(path) as f:
+                r = json.load(f)
+        except (OSError, ValueError) as e:
+            raise GralbError(f"results file {path} does not parse ({e.__class__.__name__}): rerun its cell "
+                             "(python -m experiments.reproduce reruns it) or remove it") from None
+        missing = [k for k in RESULT_KEYS if not isinstance(r, dict) or k not in r]
+        if missing:
+            raise GralbError(f"{path} is not a results file (no {', '.join(missing)})")
         out[(r["env"], r["cell"])] = r
+        presets.setdefault(r.get("preset"), []).append(os.path.basename(path))
+    if len({p for p in presets if p is not None}) > 1:
+        raise GralbError(f"{folder} mixes presets: " + "; ".join(f"{p}: {', '.join(v[:3])}{' ...' if len(v) > 3 else ''}"
+                                                              for p, v in sorted(presets.items()) if p is not None))
     return out
 
 
@@ -98,15 +115,50 @@ def oracle_of(results: dict, env: str, letter: str):
     return results.get((env, Cell(env, "oracle", letter).name))
 
 
-def normalised(results: dict, env: str, letter: str, result: dict):
-    """Per-seed returns of `result` on `letter` with random = 0 and the MB oracle = 1, or None."""
+def anchors(results: dict, env: str, letter: str):
+    """(random's, the MB oracle's) per-seed returns on `letter`, or None where either cell is missing."""
     rnd, orc = results.get((env, "random")), oracle_of(results, env, letter)
     if rnd is None or orc is None:
         return None
-    lo, hi = seed_values(rnd, letter).mean(), seed_values(orc, letter).mean()
-    if hi == lo:
+    return seed_values(rnd, letter), seed_values(orc, letter)
+
+
+def oracle_margin(results: dict, env: str, letter: str) -> bool:
+    """Whether the MB oracle beats random on `letter` by a margin: the 95% Welch interval of oracle - random
+    lies above 0. Only then does random = 0, oracle = 1 make a scale (a gap near or below 0 would flip and
+    stretch every bar)."""
+    pair = anchors(results, env, letter)
+    if pair is None:
+        return False
+    _, lo, _ = welch_ci(pair[1], pair[0])
+    return not math.isnan(lo) and lo > 0
+
+
+def normalised(results: dict, env: str, letter: str, result: dict):
+    """Per-seed returns of `result` on `letter` with random = 0 and the MB oracle = 1, or None where the
+    anchors are missing or the oracle has no margin over random (`oracle_margin`)."""
+    if not oracle_margin(results, env, letter):
         return None
-    return (seed_values(result, letter) - lo) / (hi - lo)
+    rnd, orc = anchors(results, env, letter)
+    return (seed_values(result, letter) - rnd.mean()) / (orc.mean() - rnd.mean())
+
+
+def normalised_ci(x, rnd, orc) -> tuple[float, float]:
+    """(x - r) / (o - r) at the seed means and the half-width of its 95% interval counting the spread over seeds
+    of all three cells: the delta method's variance, with Welch-Satterthwaite's degrees of freedom."""
+    x, rnd, orc = (np.asarray(v, np.float64) for v in (x, rnd, orc))
+    mx, mr, mo = x.mean(), rnd.mean(), orc.mean()
+    d = mo - mr
+    n = (mx - mr) / d
+    if min(len(x), len(rnd), len(orc)) < 2:
+        return float(n), math.nan
+    grads = (1 / d, (mx - mo) / d**2, -(mx - mr) / d**2)  # dn/dx, dn/dr, dn/do
+    terms = [g**2 * v.var(ddof=1) / len(v) for g, v in zip(grads, (x, rnd, orc), strict=True)]
+    var = sum(terms)
+    if var == 0:
+        return float(n), 0.0
+    dof = var**2 / sum(t**2 / (len(v) - 1) for t, v in zip(terms, (x, rnd, orc), strict=True))
+    return float(n), float(stats.t.ppf(0.975, dof) * math.sqrt(var))
 
 
 # ---- figures -------------------------------------------------------------------------------------
@@ -130,79 +182,133 @@ def _save(plt, fig, ax, title: str, path: str) -> bool:
 
 
 def fig3(results: dict, path: str) -> bool:
-    """Return on the test tasks (mean over the env's tasks) against the data used, per env."""
+    """Return on the test tasks (mean over the env's tasks) against the data used, per env; the converged
+    model-free runs, trained on far more data than the axis holds, as labelled marks right of the curves."""
     envs_ = [e for e in ENV_ORDER if any((e, a) in results and results[(e, a)]["curve"] for a in ALGOS)]
     if not envs_:
         return False
     plt = _plt()
-    fig, axes = plt.subplots(1, len(envs_), figsize=(4.2 * len(envs_), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs_), figsize=(4.2 * len(envs_), 3.8), squeeze=False)
+    handles = {}
     for ax, env in zip(axes[0], envs_, strict=True):
+        x_end = 0.0
         for algo in ALGOS:
             r = results.get((env, algo))
             if r is None or not r["curve"]:
                 continue
             x = np.asarray([c["env_steps"] for c in r["curve"]], np.float64)
+            x_end = max(x_end, float(x[-1]))
             # per iteration: mean over tasks of each seed's return, then mean and interval over seeds
             per = [np.mean([np.asarray(v) for v in c["test_return"].values()], axis=0) for c in r["curve"]]
             m = np.asarray([mean_ci(p)[0] for p in per])
             h = np.nan_to_num(np.asarray([mean_ci(p)[1] for p in per]))
-            ax.plot(x, m, color=COLORS[algo], label=LABELS[algo])
+            (line,) = ax.plot(x, m, color=COLORS[algo])
             ax.fill_between(x, m - h, m + h, color=COLORS[algo], alpha=0.15)
-        for cell in CONVERGED:  # the paper's dotted lines: the final test return, at however many steps
-            r = results.get((env, cell))
-            if r is None:
-                continue
+            handles.setdefault(LABELS[algo], line)
+        # The paper's dotted lines: each converged run's final test return, a short mark past the curves' end
+        # labelled with its own budget (it is not a point of this axis).
+        for k, cell in enumerate(c for c in CONVERGED if (env, c) in results):
+            r = results[(env, cell)]
             per = np.mean([seed_values(r, letter) for letter in r["per_seed"][0]["tasks"]], axis=0)
-            ax.axhline(mean_ci(per)[0], color=COLORS[cell], ls=":",
-                       label=f"{LABELS[cell]}, {env_steps(r) / 1e6:.2g}M steps")
+            m, h = mean_ci(per)
+            xm = x_end * (1.06 + 0.07 * k)
+            mark = ax.errorbar([xm], [m], yerr=[0 if math.isnan(h) else h], color=COLORS[cell], marker="_",
+                               markersize=14, capsize=2, ls="none")
+            ax.annotate(f"{env_steps(r) / 1e6:.2g}M", (xm, m), textcoords="offset points", xytext=(4, 3),
+                        fontsize=6, color=COLORS[cell])
+            handles.setdefault(f"{LABELS[cell]}: final return, its env steps beside the mark", mark)
+        ax.axvline(x_end * 1.03, color="0.8", lw=0.6)
+        ax.set_xlim(0, x_end * (1.1 + 0.07 * len(CONVERGED)))
+        ax.set_xticks([t for t in ax.get_xticks() if 0 <= t <= x_end])  # the marks' x is no step count
         dt = next(results[(env, a)]["dt"] for a in ALGOS if (env, a) in results)
         ax.set_title(f"{env}", fontsize=10)
-        ax.set_xlabel(f"env steps (x {dt} s)")
+        ax.set_xlabel(f"env steps (x {dt} s); converged runs right of the line")
         ax.set_ylabel("test return (mean of tasks)")
-        ax.legend(fontsize=7)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(len(handles), 4), fontsize=7,
+               frameon=False)
     fig.suptitle("Fig. 3: test return against data used (95% t over seeds)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 0.95))
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
 
 
-def fig4(results: dict, path: str) -> bool:
-    """Return per test task, random = 0 and MB oracle = 1, mean over seeds with 95% intervals."""
-    rows = []
+def fig4_rows(results: dict):
+    """Fig. 4's two panels: (env, letter, {cell: (mean, half-width)}) of the tasks where the MB oracle beats
+    random by a margin, normalised (random 0, oracle 1), and of the other tasks in raw returns, with the
+    anchors there as bars of their own."""
+    scaled, raw = [], []
     for env in ENV_ORDER:
         for letter in tasks_of(results, env):
-            vals = {a: normalised(results, env, letter, results[(env, a)]) for a in BARS if (env, a) in results}
-            vals = {a: v for a, v in vals.items() if v is not None and len(v)}
-            if vals:
-                rows.append((env, letter, vals))
-    if not rows:
+            cells = {a: results[(env, a)] for a in BARS if (env, a) in results
+                     and len(seed_values(results[(env, a)], letter))}
+            if not cells:
+                continue
+            pair = anchors(results, env, letter)
+            if oracle_margin(results, env, letter):
+                scaled.append((env, letter, {a: normalised_ci(seed_values(r, letter), *pair) for a, r in cells.items()}))
+            else:
+                anchors_ = {} if pair is None else {"random": pair[0], "oracle": pair[1]}
+                raw.append((env, letter, {**{a: mean_ci(seed_values(r, letter)) for a, r in cells.items()},
+                                          **{k: mean_ci(v) for k, v in anchors_.items()}}))
+    return scaled, raw
+
+
+def fig4(results: dict, path: str) -> bool:
+    """Return per test task: random = 0 and MB oracle = 1 where the oracle beats random by a margin, mean over
+    seeds with 95% intervals that count the anchors' spread too; the other tasks apart, in raw returns."""
+    scaled, raw = fig4_rows(results)
+    if not scaled and not raw:
         return False
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 3.6))
-    width = 0.8 / len(BARS)
-    for j, algo in enumerate(BARS):
-        xs, ms, hs = [], [], []
-        for i, (_, _, vals) in enumerate(rows):
-            if algo in vals:
-                m, h = mean_ci(vals[algo])
-                xs.append(i + (j - (len(BARS) - 1) / 2) * width)
-                ms.append(m)
-                hs.append(0 if math.isnan(h) else h)
-        ax.bar(xs, ms, width, yerr=hs, color=COLORS[algo], label=LABELS[algo], capsize=2)
+    widths = [max(1, len(scaled)), max(1, len(raw)) * 1.4]
+    fig, axes = plt.subplots(1, 2, figsize=(max(8, 0.9 * (len(scaled) + 1.4 * len(raw)) + 2), 4.2),
+                             gridspec_kw={"width_ratios": widths}, squeeze=False)
+    ax, ax_raw = axes[0]
+
+    def bars(ax, rows, names, colors):
+        width = 0.8 / len(names)
+        for j, name in enumerate(names):
+            xs, ms, hs = [], [], []
+            for i, (_, _, vals) in enumerate(rows):
+                if name in vals:
+                    m, h = vals[name]
+                    xs.append(i + (j - (len(names) - 1) / 2) * width)
+                    ms.append(m)
+                    hs.append(0 if math.isnan(h) else h)
+            ax.bar(xs, ms, width, yerr=hs, color=colors[name], label=LABELS.get(name, name), capsize=2)
+        ax.set_xticks(range(len(rows)))
+        ax.set_xticklabels([f"({letter})\n{env}" for env, letter, _ in rows], fontsize=7)
+        ax.axhline(0.0, color="k", lw=0.5)
+
+    bars(ax, scaled, BARS, COLORS)
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_xticks(range(len(rows)))
-    ax.set_xticklabels([f"({letter})\n{env}" for env, letter, _ in rows], fontsize=7)
     ax.set_ylabel("return, random 0, MB oracle 1")
-    return _save(plt, fig, ax, "Fig. 4: normalised return per test task (mean over seeds, 95% t)", path)
+    ax.set_title("tasks where the MB oracle beats random (95% Welch interval of the gap above 0)", fontsize=8)
+    if raw:
+        colors = {**COLORS, "random": "0.75", "oracle": "0.35"}
+        bars(ax_raw, raw, ("random", "oracle", *BARS), colors)
+        ax_raw.set_ylabel("raw return")
+        ax_raw.set_title("oracle not above random:\nraw returns", fontsize=8)
+        for label in ax_raw.get_xticklabels():
+            label.set_color("firebrick")
+    else:
+        ax_raw.axis("off")
+    handles, labels = (ax_raw if raw else ax).get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
+    fig.suptitle("Fig. 4: return per test task, mean over seeds; intervals 95% over seeds, the normalised ones "
+                 "counting random's and the oracle's spread too (delta method)", fontsize=8)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.95))
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
 
 
 def _grbal_like(results):
     return [(env, a) for env in ENV_ORDER for a in ("grbal", "rebal") if (env, a) in results]
 
 
-def _task_panels(results: dict, path: str, title: str, draw) -> bool:
+def _task_panels(results: dict, path: str, title: str, draw, extra: dict | None = None) -> bool:
     """One panel per (GrBAL or ReBAL cell, test task), `draw(ax, result, algo, letter)` filling each."""
     panels = [(env, a, letter) for env, a in _grbal_like(results) for letter in tasks_of(results, env)
               if letter in results[(env, a)]["per_seed"][0]["tasks"]]
@@ -218,9 +324,16 @@ def _task_panels(results: dict, path: str, title: str, draw) -> bool:
         ax.tick_params(labelsize=6)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=6)
+    # One legend for the figure, with every colour the panels draw in.
+    handles = {"pre (before adaptation)": plt.Line2D([], [], color="0.5")}
+    for a in sorted({a for _, a, _ in panels}, key=("grbal", "rebal").index):
+        handles[f"post (after adaptation), {LABELS[a]}"] = plt.Line2D([], [], color=COLORS[a])
+    for label, style in (extra or {}).items():
+        handles[label] = plt.Line2D([], [], **style)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=len(handles), fontsize=7,
+               frameon=False)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return True
@@ -237,9 +350,34 @@ def fig8(results: dict, path: str) -> bool:
         ax.step(centers, pre / max(pre.sum(), 1), where="mid", color="0.5", label="pre")
         ax.step(centers, post / max(post.sum(), 1), where="mid", color=COLORS[a], label="post")
         ax.set_xlabel("log10 K-step error", fontsize=7)
+        ax.set_ylabel("share of steps", fontsize=7)
 
     return _task_panels(results, path, "Fig. 8: K-step normalised error before (pre) and after (post) adaptation, "
                         "all seeds' episodes", draw)
+
+
+def _log_axis(ax):
+    """A log y-axis labelled at 1, 2 and 5 of each decade as plain numbers (a panel spans about one decade:
+    a few labels, not a crowd of 10^x ones, and never none)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: PLC0415
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0), numticks=8))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
+def switch_steps(result: dict, letter: str) -> list[int]:
+    """The steps where test task `letter`'s schedule switches, inside the episode: as the results file
+    records them, or (files written before they were recorded) from the env's test task of that length."""
+    stats_ = result["per_seed"][0]["tasks"][letter]
+    if "switch_steps" in stats_:
+        return list(stats_["switch_steps"])
+    from gralb_jax import envs  # noqa: PLC0415 (only for results files without the steps)
+
+    T = stats_["episode_length"]
+    starts = np.asarray(envs.make(result["env"]).test_tasks(T)[letter][1].start_step)
+    return [int(t) for t in starts if 0 < t < T]
 
 
 def fig9(results: dict, path: str) -> bool:
@@ -250,13 +388,14 @@ def fig9(results: dict, path: str) -> bool:
             with warnings.catch_warnings():  # steps before the first full window have no error: NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 ax.plot(np.nanmean(curves, axis=0), color=color, lw=0.8, label=label)
-        for t in r["per_seed"][0]["tasks"][letter].get("switch_steps", []):
+        for t in switch_steps(r, letter):
             ax.axvline(t, color="k", lw=0.6, ls=":")  # the task switches here
-        ax.set_yscale("log")
+        _log_axis(ax)
         ax.set_xlabel("time step", fontsize=7)
+        ax.set_ylabel("K-step error", fontsize=7)
 
     return _task_panels(results, path, "Fig. 9: K-step error at each step of an episode, pre vs post adaptation "
-                        "(mean over seeds)", draw)
+                        "(mean over seeds)", draw, {"the task switches": dict(color="k", lw=0.6, ls=":")})
 
 
 def fig7(results: dict, path: str) -> bool:
@@ -305,10 +444,14 @@ def table(results: dict) -> list[str]:
                               *((a, (env, a)) for a in BARS)):
                 r = results.get(key)
                 cell[name] = seed_values(r, letter) if r is not None else np.zeros(0)
-            norm = normalised(results, env, letter, results[(env, "grbal")]) if (env, "grbal") in results else None
             row = [f"({letter}) {env}"] + [_fmt(*mean_ci(cell[n])) if len(cell[n]) else "-" for n in
                                            ("random", "oracle", *BARS)]
-            row.append(_fmt(*mean_ci(norm), nd=2) if norm is not None else "-")
+            if not len(cell["grbal"]) or anchors(results, env, letter) is None:
+                row.append("-")
+            elif oracle_margin(results, env, letter):
+                row.append(_fmt(*normalised_ci(cell["grbal"], cell["random"], cell["oracle"]), nd=2))
+            else:
+                row.append("no scale (oracle not above random)")
             for other in ("mb", "mbde"):
                 row.append(_diff(*welch_ci(cell["grbal"], cell[other])) if len(cell["grbal"]) and len(cell[other])
                            else "-")
@@ -469,8 +612,10 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
               "settings for halfcheetah, ant and pusher) with the converged budget, also a dotted line.", ""]
     lines += ["## The paper's claims", ""] + claims(results) + [""]
     lines += ["## Fig. 4 numbers: return per test task", "",
-              "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1), and the "
-              "differences GrBAL - MB and GrBAL - MB+DE with their 95% Welch intervals.", ""] + table(results) + [""]
+              "Raw returns (mean ± 95% t half-width over seeds), GrBAL normalised (random 0, MB oracle 1; the "
+              "interval counts both anchors' spread; no scale where the oracle does not beat random by a margin, "
+              "the 95% Welch interval of their gap above 0), and the differences GrBAL - MB and GrBAL - MB+DE "
+              "with their 95% Welch intervals.", ""] + table(results) + [""]
     lines += ["## Fig. 3 numbers: the model-free baselines at their converged budget", "",
               "Final return per test task (mean ± 95% t half-width over seeds) of the model-based cells and of the "
               "model-free ones trained on their converged budget, and the env steps each took.", ""] + \
@@ -489,19 +634,19 @@ def readme(results: dict, folder: str, figures: list[str]) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.figures", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.figures", description=runtime.summary(__doc__))
     p.add_argument("folder", help="a results folder of experiments.reproduce")
     args = p.parse_args(argv)
+    if not os.path.isdir(args.folder):
+        raise GralbError(f"{args.folder} is not a folder")
     results = load(args.folder)
     if not results:
-        print(f"error: no results files (*__*.json) in {args.folder}", file=sys.stderr)
-        raise SystemExit(2)
+        raise GralbError(f"no results files (*__*.json) in {args.folder}")
     runtime.quiet()
     made = [name for name, fn in FIGURES.items() if fn(results, os.path.join(args.folder, name))]
-    with open(os.path.join(args.folder, "README.md"), "w") as f:
-        f.write(readme(results, args.folder, made))
+    runtime.write_text(os.path.join(args.folder, "README.md"), readme(results, args.folder, made))
     print(f"wrote {', '.join(made)} and README.md in {args.folder} from {len(results)} cells")
 
 
 if __name__ == "__main__":
-    main()
+    runtime.run_cli(main)

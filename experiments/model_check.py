@@ -328,7 +328,7 @@ def table(result: dict, group: str | None = None) -> list[str]:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.model_check", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.model_check", description=runtime.summary(__doc__))
     p.add_argument("--env", required=True)
     p.add_argument("--runs", required=True, help="a folder of training workdirs (a grid's or an ablation's runs/)")
     p.add_argument("--cells", default="", help="comma-separated run names to score (default: every model-based run)")

@@ -14,7 +14,7 @@ import json
 import jax
 import numpy as np
 
-from gralb_jax import experiment
+from gralb_jax import experiment, runtime
 from gralb_jax.envs.ant import LEG_GEOMS
 from gralb_jax.errors import GralbError
 from gralb_jax.evaluation import rollouts
@@ -44,7 +44,7 @@ def per_part(checkpoint: str, episodes: int, seed: int, test_planner: bool) -> d
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=runtime.summary(__doc__))
     p.add_argument("checkpoints", nargs="+")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--seed", type=int, default=3)

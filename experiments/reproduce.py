@@ -15,6 +15,7 @@ runs N cells at once, each in its own process (XLA uses one CPU core per process
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import os
 import platform
@@ -27,7 +28,7 @@ from experiments import workers
 from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, experiment, runtime
-from gralb_jax.configs import MODEL_FREE, PRESETS
+from gralb_jax.configs import MODEL_FREE, PRESETS, Config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
@@ -51,9 +52,53 @@ def _per_seed(exp, results) -> list[dict]:
             for s, r in zip(exp.seeds, results, strict=True)]
 
 
+# The results file's format; a file is trusted only with this version and its config's digest (`usable`).
+SCHEMA = 2
+
+
+def config_digest(cfg) -> str:
+    """SHA-256 of a config's canonical JSON: what a results file was computed under."""
+    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def expected_config(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: int | None = None):
+    """The config a results file of `cell` is computed under (MB+DE's: the mb run's, evaluated as mbde)."""
+    cfg = cell.config(preset, seeds, seed, eval_episodes)
+    return cfg.replace(algo="mbde") if cell.kind == "mbde" else cfg
+
+
+def usable(path: str, want) -> str | None:
+    """None where the results file at path can be trusted for config `want`, else why not. A file written before
+    results carried a schema is trusted where its own config is `want` (and is stamped with the schema and
+    digest then)."""
+    if not os.path.exists(path):
+        return "missing"
+    try:
+        with open(path) as f:
+            r = json.load(f)
+    except (OSError, ValueError) as e:
+        return f"unreadable ({e.__class__.__name__})"
+    if not isinstance(r, dict) or "config" not in r or "per_seed" not in r:
+        return "not a results file"
+    if r.get("schema") is None:
+        try:
+            same = Config.from_dict(r["config"]) == want
+        except GralbError:
+            same = False
+        if not same:
+            return "written before results carried a schema, under another config"
+        _write(path, {**r, "schema": SCHEMA, "config_digest": config_digest(want)})
+        return None
+    if r["schema"] != SCHEMA:
+        return f"schema {r['schema']}, not {SCHEMA}"
+    if r.get("config_digest") != config_digest(want):
+        return "computed under another config (preset, seeds or settings)"
+    return None
+
+
 def _header(exp, cell: Cell) -> dict:
     cfg = exp.cfg
-    return {"cell": cell.name, "env": cfg.env, "algo": cell.algo if cell.kind == "mbde" else cfg.algo,
+    return {"schema": SCHEMA, "config_digest": config_digest(cfg), "cell": cell.name, "env": cfg.env, "algo": cell.algo if cell.kind == "mbde" else cfg.algo,
             "preset": cfg.preset, "oracle_task": (cfg.data.train_task or None) if cfg.data else None,
             "train_force_range": (list(cfg.data.train_force_range) or None) if cfg.data else None, "seeds": list(exp.seeds), "config": cfg.to_dict(),
             "card": jax.devices()[0].device_kind, "devices": jax.device_count(), "versions": _versions(),
@@ -62,10 +107,7 @@ def _header(exp, cell: Cell) -> dict:
 
 
 def _write(path: str, obj: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f)
-    os.replace(tmp, path)  # a kill mid-write never leaves a half file under the real name
+    runtime.write_json(path, obj, indent=None)  # a kill mid-write never leaves a half file under the real name
 
 
 def _curve(history: list[dict], key: str, env_steps: int) -> list[dict]:
@@ -187,8 +229,22 @@ def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0,
     """Every missing cell of the kinds on the envs, in order (`jobs` at once, one process each); returns the
     cells run."""
     os.makedirs(out, exist_ok=True)
-    todo = [c for env_name in env_names for c in cells_of(env_name, kinds)
-            if not all(os.path.exists(os.path.join(out, o.file)) for o in c.outputs)]
+    with runtime.FolderLock(out, f"the {preset} grid"):
+        return _run_grid(preset, seeds, env_names, kinds, out, seed, eval_episodes, iteration_episodes, progress, log,
+                         jobs)
+
+
+def _run_grid(preset, seeds, env_names, kinds, out, seed, eval_episodes, iteration_episodes, progress, log, jobs):
+    todo = []
+    for c in (c for env_name in env_names for c in cells_of(env_name, kinds)):
+        why = {o.file: usable(os.path.join(out, o.file), expected_config(o, preset, seeds, seed, eval_episodes))
+               for o in c.outputs}
+        bad = {f: w for f, w in why.items() if w is not None}
+        if bad:
+            todo.append(c)
+            for f, w in bad.items():
+                if w != "missing":
+                    log(f"{f}: {w}: running {c.id} again")
     progress = progress and jobs == 1  # bars of several processes would interleave
     names = [c.id for c in todo]
     results = workers.run_jobs([(n, run_cell, (c, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress),
@@ -205,7 +261,7 @@ def _names(spec: str, known, what: str) -> list[str]:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.reproduce", description=runtime.summary(__doc__))
     p.add_argument("--preset", default="small", help=f"one of {list(PRESETS)}")
     p.add_argument("--seeds", type=int, default=3, help="seeds per cell, trained in one program")
     p.add_argument("--seed", type=int, default=0, help="first seed")
@@ -228,7 +284,7 @@ def main(argv=None):
     env_names = _names(args.envs, envs.SIMULATED_ENVS, "env")
     algos = _names(args.algos, KINDS, "cell kind")
     runtime.setup()
-    out = args.out or os.path.join("results", args.preset)
+    out = runtime.check_output_dir(args.out or os.path.join("results", args.preset), "--out")
     t0 = time.perf_counter()
     ran = run_grid(args.preset, args.seeds, env_names, algos, out, args.seed, args.eval_episodes,
                    args.iteration_episodes, not args.no_progress, jobs=args.jobs)

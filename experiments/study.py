@@ -163,7 +163,7 @@ def readme(folder: str) -> str:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.study", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m experiments.study", description=runtime.summary(__doc__))
     p.add_argument("folder")
     args = p.parse_args(argv)
     if not os.path.isdir(args.folder):

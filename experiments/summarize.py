@@ -1,6 +1,6 @@
 """Markdown tables from a results folder of `experiments/gpu_session.sh` (or `compare.sh`).
 
-    python experiments/summarize.py DIR
+    python -m experiments.summarize DIR
 
 Training: per env and algorithm, per iteration, return, collection / meta-training seconds and the
 collection K-step error before / after adaptation; totals with compile time. Evaluation: per test
@@ -10,10 +10,12 @@ by side. Physics: steps/s per env and batch against brax and C MuJoCo.
 
 from __future__ import annotations
 
+import argparse
 import glob
 import json
 import os
-import sys
+
+from gralb_jax import runtime
 
 
 def _fmt(x, nd=2):
@@ -88,10 +90,12 @@ def physics(d):
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1 or not os.path.isdir(argv[0]):
-        raise SystemExit("usage: python experiments/summarize.py DIR (a results folder)")
-    print("\n".join(training(argv[0]) + evaluation(argv[0]) + physics(argv[0])))
+    p = argparse.ArgumentParser(prog="python -m experiments.summarize", description=runtime.summary(__doc__))
+    p.add_argument("folder", help="a results folder of experiments/gpu_session.sh")
+    args = p.parse_args(argv)
+    if not os.path.isdir(args.folder):
+        raise SystemExit(f"error: {args.folder} is not a folder")
+    print("\n".join(training(args.folder) + evaluation(args.folder) + physics(args.folder)))
 
 
 if __name__ == "__main__":

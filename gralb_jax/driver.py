@@ -16,7 +16,7 @@ from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from gralb_jax import checkpoint as ckpt
-from gralb_jax import experiment
+from gralb_jax import experiment, runtime
 from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
 from gralb_jax.errors import GralbError
 
@@ -94,6 +94,7 @@ def _restore_extended(workdir, step, saved: Config, state):
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
           time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None, on_event=None):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
+    The workdir is locked while it runs (`runtime.FolderLock`): a second training there is refused.
 
     Every seed trains in the same program (a leading seed axis [S] on the state, S = num_seeds) and each
     metric of a row is a list over the seeds (row["seeds"]).
@@ -105,8 +106,16 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
       evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
     on_event(point, iteration, **context): called at each of `SAVE_POINTS`.
     """
+    with runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}"):
+        return _train(cfg, workdir, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
+                      on_event)
+
+
+def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
+           on_event):
     event = on_event or (lambda point, iteration, **context: None)
-    exp = experiment.build(cfg, collect_sim_data=collect_sim)
+    with runtime.phase(f"building {cfg.env} and {cfg.algo}'s trainer", progress):
+        exp = experiment.build(cfg, collect_sim_data=collect_sim)
     trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
     mngr = ckpt.manager(workdir)
@@ -123,14 +132,17 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     options = experiment.compiler_options(cfg)
     # offline envs have no collection to time apart, the model-free baselines one program per iteration
     split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
-    if split:
-        collect, c1 = _compile(trainer.collect, state, options)
-        abstract = jax.eval_shape(trainer.collect, state)[0]
-        meta_train, c2 = _compile(trainer.meta_train, abstract, options)
-        compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
-    else:
-        iteration, c = _compile(trainer.iteration, state, options)
-        compile_s = {"compile_s": c}
+    what = ("compiling the training iteration (the first run on a 2-core CPU takes minutes; the compilation cache "
+            "keeps it for the next)")
+    with runtime.phase(what, progress):
+        if split:
+            collect, c1 = _compile(trainer.collect, state, options)
+            abstract = jax.eval_shape(trainer.collect, state)[0]
+            meta_train, c2 = _compile(trainer.meta_train, abstract, options)
+            compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
+        else:
+            iteration, c = _compile(trainer.iteration, state, options)
+            compile_s = {"compile_s": c}
 
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))

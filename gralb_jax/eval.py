@@ -6,7 +6,6 @@ per task and the K-step model error before and after adaptation, and writes it a
 
 from __future__ import annotations
 
-import json
 import os
 
 import jax
@@ -17,7 +16,7 @@ from gralb_jax.errors import GralbError
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m gralb_jax.eval", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.eval", description=runtime.summary(__doc__))
     p.add_argument("--checkpoint", required=True, help="training workdir (or its checkpoints/ or checkpoints/N)")
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
     p.add_argument("--validation", type=int, default=0,
@@ -26,7 +25,8 @@ def main(argv=None):
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
     p.add_argument("--seed", type=int, default=1, help="evaluation key (seed i of a seed batch: seed + i)")
-    p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval.json)")
+    p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval_<algo>.json, beside the "
+                   "training run's own eval.json; an existing file is replaced, and said so)")
     p.add_argument("overrides", nargs="*", help=f"test-time config overrides, section.field=value, of {', '.join(EVAL_FIELDS)}")
     args = p.parse_args(argv)
     runtime.setup()
@@ -39,8 +39,13 @@ def main(argv=None):
     if not os.path.exists(os.path.abspath(args.checkpoint)):
         raise GralbError(f"checkpoint {args.checkpoint!r} does not exist")
     workdir, step = experiment.workdir_of(args.checkpoint)
-    apply_overrides(experiment.saved_config(workdir, step)[2], overrides)  # bad values fail before anything loads
-    exp, state = experiment.load(args.checkpoint)
+    saved = experiment.saved_config(workdir, step)[2]
+    apply_overrides(saved, overrides)  # bad values fail before anything loads
+    out = runtime.check_output_file(args.out or os.path.join(workdir, f"eval_{args.algo or saved.algo}.json"), "--out")
+    if os.path.exists(out):
+        print(f"{out} exists: this evaluation replaces it")
+    with runtime.phase(f"loading {args.checkpoint}"):
+        exp, state = experiment.load(args.checkpoint)
     if exp.env.offline:
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate "
                          f"--grbal {args.checkpoint} [--mb MB_CHECKPOINT]")
@@ -58,12 +63,12 @@ def main(argv=None):
         evaluation.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval.episodes
     keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)])
-    res = experiment.evaluate(exp, state, letters, episodes, keys, T)
+    what = (f"evaluating on {len(letters)} tasks x {episodes} episodes x {cfg.num_seeds} seed(s) of {T} steps, one "
+            "program (compiled first: a minute or more on a 2-core CPU)")
+    with runtime.phase(what):
+        res = experiment.evaluate(exp, state, letters, episodes, keys, T)
     print(experiment.format_tables(exp, res))
-    workdir, _ = experiment.workdir_of(args.checkpoint)
-    out = args.out or os.path.join(workdir, f"eval_{cfg.algo}.json" if args.algo else "eval.json")
-    with open(out, "w") as f:
-        json.dump({"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res}, f, indent=1)
+    runtime.write_json(out, {"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res})
     print(f"wrote {out}")
 
 

@@ -67,23 +67,31 @@ class PolicyState:
     iteration: jax.Array  # int32, completed iterations
     env_steps: jax.Array  # float32, env steps used so far (float: 2^31 would not hold long runs' counts)
     key: jax.Array
+    # The linear feature baseline fitted on the last iteration's paths: its weights [2 * obs_size + 4] and the
+    # normaliser its features were computed with (TRPO predicts with them before it refits; zeros before the
+    # first fit).
+    baseline: jax.Array
+    baseline_norm: pol.ObsNormalizer
 
 
 def init_state(policy: "Policy", key) -> PolicyState:
     key_params, key = jax.random.split(key)
-    return PolicyState(policy.init(key_params), pol.ObsNormalizer.create(policy.obs_size), jnp.int32(0),
-                       jnp.float32(0.0), key)
+    norm = pol.ObsNormalizer.create(policy.obs_size)
+    return PolicyState(policy.init(key_params), norm, jnp.int32(0), jnp.float32(0.0), key,
+                       jnp.zeros((2 * policy.obs_size + 4,), jnp.float32), norm)
 
 
-def finish_iteration(state: PolicyState, params, obs, key, steps: int, metrics: dict):
+def finish_iteration(state: PolicyState, params, obs, key, steps: int, metrics: dict, baseline=None):
     """(the state after an iteration's step to params that used `steps` env steps and saw observations obs
-    [N, O], the iteration's metrics): the observation normaliser refitted on obs, the counters advanced."""
+    [N, O], the iteration's metrics): the observation normaliser refitted on obs, the counters advanced, the
+    baseline's weights replaced by `baseline` where given (fitted under the iteration's normaliser)."""
     env_steps = state.env_steps + jnp.float32(steps)
     log_std = params["log_std"]
     metrics = {**metrics, "env_steps": env_steps, "policy_std_mean": jnp.mean(jnp.exp(log_std)),
                "entropy": pol.entropy(log_std), "params_finite": all_finite(params).astype(jnp.float32)}
     new = state.replace(params=params, obs_norm=state.obs_norm.update(obs), iteration=state.iteration + 1,
-                        env_steps=env_steps, key=key)
+                        env_steps=env_steps, key=key, baseline=state.baseline if baseline is None else baseline,
+                        baseline_norm=state.baseline_norm if baseline is None else state.obs_norm)
     return new, metrics
 
 
@@ -136,15 +144,26 @@ def gae(reward, values, discount: float, lam: float):
     return discounted_returns(deltas, discount * lam)
 
 
-def linear_baseline_advantages(obs_norm, paths: Paths, discount: float, lam: float):
-    """Advantages [..., T] of paths [..., T] from rllab's linear feature baseline, fitted in closed form to
-    the discounted returns of all of `paths`; episodes end at T (the time features let the baseline see it)."""
+def fit_baseline(obs_norm, paths: Paths, discount: float):
+    """rllab's linear feature baseline fitted in closed form to the discounted returns of all of `paths`
+    [..., T]: weights [2 * O + 4]."""
     feats = pol.baseline_features(obs_norm(paths.obs))
     rets = discounted_returns(paths.reward, discount)
-    w = pol.fit_linear_baseline(feats.reshape(-1, feats.shape[-1]), rets.reshape(-1))
-    values = feats @ w
+    return pol.fit_linear_baseline(feats.reshape(-1, feats.shape[-1]), rets.reshape(-1))
+
+
+def baseline_advantages(obs_norm, paths: Paths, weights, discount: float, lam: float):
+    """GAE advantages [..., T] of paths [..., T] with the linear baseline of `weights` as the value function;
+    episodes end at T (the time features let the baseline see it)."""
+    values = pol.baseline_features(obs_norm(paths.obs)) @ weights
     values = jnp.concatenate([values, jnp.zeros(values.shape[:-1] + (1,), values.dtype)], axis=-1)
     return gae(paths.reward, values, discount, lam)
+
+
+def linear_baseline_advantages(obs_norm, paths: Paths, discount: float, lam: float):
+    """Advantages [..., T] with the baseline fitted to these same paths (MAML-RL's per-task baseline: a task's
+    paths are all there is of it, as ProMP's sample processor fits then predicts)."""
+    return baseline_advantages(obs_norm, paths, fit_baseline(obs_norm, paths, discount), discount, lam)
 
 
 def centred(adv):

@@ -58,6 +58,18 @@ def rollout_qpos(env, task, steps: int, key, checkpoint: str | None):
     return np.concatenate([np.asarray(s0.data.qpos)[None], np.asarray(qpos)])
 
 
+def tracking_camera(m) -> mujoco.MjvCamera:
+    """A camera that follows the robot's first body (the torso, or the arm's base) from the side, at a fixed
+    distance and a fixed height above it: the robot stays in the frame and the view never drops to the floor."""
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = 1
+    cam.distance = float(np.clip(12.0 * m.stat.meansize, 2.5, 5.0))  # hc 2.9 m, the ant 3.6 m, the arm 2.5 m
+    cam.elevation = -20.0  # degrees: a little above the body, looking down at it
+    cam.azimuth = 90.0  # from the side of the x axis, along which the walkers move
+    return cam
+
+
 def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25) -> int:
     """Write frames of qpos [T, nq] under `task` to a GIF; returns the number of frames."""
     from PIL import Image
@@ -69,7 +81,7 @@ def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25
     params0 = task.at(jnp.int32(0))
     env.apply_task_to_mj_model(m, params0)  # geometry and terrain of the first segment
     renderer = mujoco.Renderer(m, height, width)
-    cam = "track" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0 else -1
+    cam = tracking_camera(m)
     try:
         for t in range(0, len(qpos), every):
             params = task.at(jnp.int32(t))
@@ -89,21 +101,28 @@ def render_gif(env, task, qpos, out: str, width=320, height=240, every=2, fps=25
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m gralb_jax.render", description=__doc__.splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.render", description=runtime.summary(__doc__))
     p.add_argument("--env", required=True)
     p.add_argument("--task", required=True, help="test task letter")
     p.add_argument("--checkpoint", default=None, help="trained workdir (default: random actions)")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="GIF path (default: <env>_<task>.gif)")
+    p.add_argument("--out", default=None, help="GIF path (default: <checkpoint>/render_<task>.gif, or without a "
+                   "checkpoint runs/render/<env>_<task>.gif)")
     args = p.parse_args(argv)
     runtime.setup()
     if args.steps < 1:
         raise GralbError("--steps must be at least 1")
+    if args.out:
+        out = runtime.check_output_file(args.out, "--out")
+    elif args.checkpoint:
+        out = os.path.join(experiment.workdir_of(args.checkpoint)[0], f"render_{args.task}.gif")
+    else:
+        out = os.path.join(runtime.check_output_dir(os.path.join("runs", "render")), f"{args.env}_{args.task}.gif")
     env = envs.make(args.env)
     task = envs.test_task(env, args.task, args.steps)
     qpos = rollout_qpos(env, task, args.steps, jax.random.PRNGKey(args.seed), args.checkpoint)
-    out = args.out or f"{args.env}_{args.task}.gif"
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     n = render_gif(env, task, qpos, out)
     print(f"wrote {out} ({n} frames)")
 

@@ -4,9 +4,11 @@ XLA compile options of the training and evaluation programs. Nothing here runs o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
+import time
 import warnings
 from importlib import metadata
 
@@ -91,6 +93,142 @@ def quiet() -> None:
     logging.getLogger("absl").setLevel(logging.ERROR)
     for name in ("mujoco", "mujoco.mjx", "jax._src.xla_bridge"):
         logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def check_output_dir(path: str, what: str = "output folder") -> str:
+    """`path` as a folder a command may write into, checked before any work: a folder, or a name that can
+    become one (not a file, not under a file, its nearest existing parent writable); a one-line error
+    otherwise."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise GralbError(f"{what} {path!r} is a file, not a folder")
+    _check_parent(path, what)
+    return path
+
+
+def check_output_file(path: str, what: str = "output file") -> str:
+    """`path` as a file a command may write, checked before any work: not a folder, its folder existing and
+    writable; a one-line error otherwise."""
+    if os.path.isdir(path):
+        raise GralbError(f"{what} {path!r} is a folder; name a file")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise GralbError(f"{what} {path!r}: its folder {parent!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise GralbError(f"{what} {path!r}: its folder {parent!r} is not writable")
+    return path
+
+
+def _check_parent(path: str, what: str) -> None:
+    head = os.path.abspath(path)
+    while not os.path.exists(head):
+        head = os.path.dirname(head)
+    if not os.path.isdir(head):
+        raise GralbError(f"{what} {path!r} lies under the file {head!r}")
+    if not os.access(head, os.W_OK):
+        raise GralbError(f"{what} {path!r}: {head!r} is not writable")
+
+
+def write_text(path: str, text: str) -> None:
+    """Write text to path atomically (a temporary file beside it, then a rename): an interrupted or failed write
+    leaves the previous file whole; a failed one (a full disk) is a one-line error."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise GralbError(f"could not write {path}: {e.strerror or e}") from None
+
+
+def write_json(path: str, obj, indent: int | None = 1) -> None:
+    """Write obj as JSON to path atomically (`write_text`)."""
+    import json  # noqa: PLC0415
+
+    write_text(path, json.dumps(obj, indent=indent))
+
+
+class FolderLock:
+    """One writer per folder: `with FolderLock(folder, "training"):` holds `folder/.lock` (the holder's PID, host
+    and purpose) while it runs. A second writer meets a one-line error naming the holder; a lock whose
+    holder has died (the same host, no such process) is stale and is taken over, saying so."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: str, purpose: str):
+        self.path, self.purpose = os.path.join(folder, self.NAME), purpose
+
+    def __enter__(self):
+        import json  # noqa: PLC0415
+        import socket  # noqa: PLC0415
+
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "purpose": self.purpose}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self._holder()
+                if holder and holder.get("host") == me["host"] and not _alive(holder.get("pid")):
+                    print(f"warning: taking over the stale lock {self.path} of pid {holder.get('pid')} "
+                          f"({holder.get('purpose')}), which no longer runs", file=sys.stderr)
+                    os.remove(self.path)
+                    continue
+                who = (f"pid {holder.get('pid')} on {holder.get('host')} ({holder.get('purpose')})" if holder
+                       else "another process")
+                raise GralbError(f"{os.path.dirname(self.path)} is in use by {who}: one writer at a time (its lock: "
+                                 f"{self.path})") from None
+            with os.fdopen(fd, "w") as f:
+                json.dump(me, f)
+            return self
+        raise GralbError(f"could not take the lock {self.path}")
+
+    def _holder(self) -> dict | None:
+        import json  # noqa: PLC0415
+
+        try:
+            with open(self.path) as f:
+                return json.load(f)
+        except (OSError, ValueError):
+            return None
+
+    def __exit__(self, *exc):
+        try:
+            os.remove(self.path)
+        except FileNotFoundError:
+            pass
+        return False
+
+
+def _alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def phase(what: str, enabled: bool = True):
+    """One status line on stderr for a phase that can take a while ("what ..."), and its time when it ends, so
+    no minute passes in silence; nothing where disabled (--no-progress). stdout stays the command's output."""
+    t0 = time.perf_counter()
+    if enabled:
+        print(f"{what} ...", file=sys.stderr, flush=True)
+    yield
+    if enabled:
+        print(f"{what.split(' (')[0]}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
+
+def summary(doc: str) -> str:
+    """A command's description: the first paragraph of its module's docstring, on one line."""
+    first = (doc or "").strip().split("\n\n")[0]
+    return " ".join(first.split())
 
 
 class ArgumentParser(argparse.ArgumentParser):

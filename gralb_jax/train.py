@@ -1,4 +1,4 @@
-"""Train GrBAL, ReBAL, MB or MB+DE (Algorithm 1), or a model-free baseline (TRPO, MAML-RL), and evaluate on
+"""Train GrBAL, ReBAL, MB or MB+DE (Algorithm 1), or a model-free baseline (TRPO, MAML-RL, brax's PPO), and evaluate on
 the env's test tasks.
 
     python -m gralb_jax.train --env ant_crippled --algo grbal --preset small [section.field=value ...]
@@ -7,6 +7,7 @@ the env's test tasks.
 from __future__ import annotations
 
 import json
+import math
 import os
 
 import jax
@@ -14,6 +15,7 @@ import jax
 from gralb_jax import evaluation, experiment, runtime
 from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides, sections_of
 from gralb_jax.driver import train
+from gralb_jax.errors import GralbError
 
 
 def sections_help() -> str:
@@ -28,7 +30,7 @@ def sections_help() -> str:
 
 def main(argv=None, on_event=None):
     """The command line; on_event is `driver.train`'s (the fault tests install one)."""
-    p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=__doc__.splitlines()[0],
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=runtime.summary(__doc__),
                                epilog=sections_help())
     p.add_argument("--env", default="hc_disabled", help=f"one of {list(ENVS)}")
     p.add_argument("--algo", default="grbal", help=f"one of {list(ALGOS)}")
@@ -43,10 +45,13 @@ def main(argv=None, on_event=None):
     p.add_argument("overrides", nargs="*", help="config overrides, section.field=value (e.g. learner.M=8, "
                    "trainer.num_iterations=4), or seed=, num_seeds=, budget=")
     args = p.parse_args(argv)
+    if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
+        raise GralbError(f"--time-budget must be a finite number of seconds > 0, got {args.time_budget}")
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
     runtime.setup(cfg.execution.matmul_precision)
     seeds = f"s{cfg.seed}" if cfg.num_seeds == 1 else f"s{cfg.seed}-{cfg.seed + cfg.num_seeds - 1}"
-    workdir = args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}")
+    workdir = runtime.check_output_dir(args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}"),
+                                       "--workdir")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
     state, history, exp = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
                                 time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event)
@@ -59,10 +64,13 @@ def main(argv=None, on_event=None):
         return
     T = experiment.eval_episode_length(cfg)
     letters = evaluation.resolve_tasks(exp.env, cfg.eval.tasks, T)
-    res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T)
+    what = (f"evaluating on {len(letters)} test tasks x {cfg.eval.episodes} episodes x {cfg.num_seeds} seed(s) of {T} "
+            "steps, one program (compiled first)")
+    with runtime.phase(what, not args.no_progress):
+        res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T)
     print(experiment.format_tables(exp, res))
-    with open(os.path.join(workdir, "eval.json"), "w") as f:
-        json.dump({"config": cfg.to_dict(), "seeds": list(exp.seeds), "results": res}, f, indent=1)
+    runtime.write_json(os.path.join(workdir, "eval.json"), {"config": cfg.to_dict(), "seeds": list(exp.seeds),
+                                                            "results": res})
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ def grid(tmp_path_factory):
     return out, ran
 
 
-def test_grid_cells_results_and_figures(grid):
+def test_grid_cells_results_and_figures(grid, tmp_path):
     out, ran = grid
     assert ran == ["hc_disabled__random", "hc_disabled__mb"]
     assert reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random", "mb", "mbde"], out, progress=False,
@@ -57,12 +57,65 @@ def test_grid_cells_results_and_figures(grid):
     assert "`hc_disabled__grbal`" in readme  # listed among the missing cells
     # Fig. 3's table: the data each cell took (tiny MB: 2 iterations of its rollouts); no converged cells yet
     assert f"| hc_disabled | - | - | {2 * mb['env_steps_per_iteration']:,} | - | - | - |" in readme
-    # Fig. 4's normalisation by hand: random 0, oracle 1 on task a.
-    rnd, orc = (np.mean([s["tasks"]["a"]["return_mean"] for s in r["per_seed"]])
-                for r in (json.load(open(os.path.join(out, "hc_disabled__random.json"))), oracle))
-    want = (np.asarray([s["tasks"]["a"]["return_mean"] for s in mb["per_seed"]]) - rnd) / (orc - rnd)
-    res = figures.load(out)
-    np.testing.assert_allclose(figures.normalised(res, "hc_disabled", "a", res[("hc_disabled", "mb")]), want)
+    _figures_with_crafted_anchors(out, tmp_path)
+
+
+def _set_returns(folder: str, cell: str, letter: str, values) -> None:
+    path = os.path.join(folder, f"hc_disabled__{cell}.json")
+    r = json.load(open(path))
+    for s, v in zip(r["per_seed"], values, strict=True):
+        s["tasks"][letter]["return_mean"] = v
+    json.dump(r, open(path, "w"))
+
+
+def _figures_with_crafted_anchors(out: str, tmp_path) -> None:
+    """The tiny grid's results with task a's anchors set by hand: an oracle far above random (normalised, the
+    interval by the delta method), then one below random (drawn apart in raw returns, no scale in the table);
+    every figure builds and reads its files either way."""
+    import shutil
+
+    from experiments.cells import FIG7_RANGES
+
+    for name, oracle in (("above", [10.0, 11.0]), ("below", [-5.0, -4.0])):
+        folder = str(tmp_path / name)
+        shutil.copytree(out, folder, ignore=shutil.ignore_patterns("runs", "*.png", "README.md"))
+        # Stand-ins built from the MB cell for the figures this grid has no cells for: a GrBAL cell (Figs. 8, 9)
+        # and the arm's Fig. 7 cells (the tasks renamed k, l, m).
+        mb_file = json.load(open(os.path.join(folder, "hc_disabled__mb.json")))
+        json.dump({**mb_file, "cell": "grbal", "algo": "grbal"}, open(os.path.join(folder, "hc_disabled__grbal.json"), "w"))
+        for rng, bounds in FIG7_RANGES.items():
+            arm = {**mb_file, "env": "arm_force", "cell": f"fig7_{rng}", "train_force_range": list(bounds),
+                   "per_seed": [{**s, "tasks": dict(zip("klm", s["tasks"].values(), strict=True))}
+                                for s in mb_file["per_seed"]]}
+            json.dump(arm, open(os.path.join(folder, f"arm_force__fig7_{rng}.json"), "w"))
+        _set_returns(folder, "random", "a", [0.0, 1.0])
+        _set_returns(folder, "mb_oracle_a", "a", oracle)
+        _set_returns(folder, "mb", "a", [5.0, 6.0])
+        res = figures.load(folder)
+        scaled, raw = figures.fig4_rows(res)
+        norm = figures.normalised(res, "hc_disabled", "a", res[("hc_disabled", "mb")])
+        if name == "above":
+            assert [letter for _, letter, _ in scaled] == ["a"] and [letter for _, letter, _ in raw] == ["b", "c"]
+            np.testing.assert_allclose(norm, (np.array([5.0, 6.0]) - 0.5) / 10.0)
+            assert scaled[0][2]["mb"][0] == pytest.approx(0.5)
+        else:
+            assert not scaled and [letter for _, letter, _ in raw] == ["a", "b", "c"] and norm is None
+            assert raw[0][2]["oracle"][0] == pytest.approx(-4.5) and raw[0][2]["random"][0] == pytest.approx(0.5)
+        figures.main([folder])
+        for png in figures.FIGURES:
+            assert os.path.getsize(os.path.join(folder, png)) > 1000, (name, png)
+        readme = open(os.path.join(folder, "README.md")).read()
+        assert ("no scale (oracle not above random)" in readme) == (name == "below")
+
+
+def test_normalised_intervals_count_the_anchors():
+    """The delta method's interval of (x - r) / (o - r): with constant anchors it is x's t interval scaled by
+    1 / (o - r); with a constant x, the oracle's spread alone, by its derivative."""
+    t2 = 4.302652729911275  # t(0.975, 2)
+    n, h = figures.normalised_ci([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [10.0, 10.0, 10.0])
+    assert n == pytest.approx(0.2) and h == pytest.approx(t2 * 1.0 / np.sqrt(3) / 10.0)
+    n, h = figures.normalised_ci([5.0, 5.0, 5.0], [0.0, 0.0, 0.0], [9.0, 10.0, 11.0])
+    assert n == pytest.approx(0.5) and h == pytest.approx(t2 * (5.0 / 100.0) * 1.0 / np.sqrt(3))
 
 
 def test_statistics_against_closed_forms():

@@ -280,6 +280,63 @@ def test_brax_ppo_learns_to_reach_a_fixed_goal():
     assert float(state.env_steps) == 30 * 16 * 4 * 10
 
 
+def test_trpo_scores_an_iterations_paths_with_the_previous_iterations_baseline(monkeypatch):
+    """rllab's order: the baseline predicts an iteration's values before it is refitted on that iteration's
+    paths (zeros at the first), and a fit keeps the normaliser its features were computed under."""
+    env = PointGoal()
+    trainer = TRPOTrainer(env, PolicyTrainerConfig(episode_length=10, num_envs=8, num_tasks=2),
+                          pg.PolicyConfig(hidden_sizes=(8,), cg_iters=3))
+    used, original = [], pg.baseline_advantages
+    monkeypatch.setattr(pg, "baseline_advantages", lambda norm, paths, w, *a: used.append((norm, w)) or
+                        original(norm, paths, w, *a))
+    s0 = trainer.init(jax.random.PRNGKey(0))
+    s1, _ = trainer.iteration(s0)  # eager: `used` holds the concrete weights each iteration predicted with
+    s2, _ = trainer.iteration(s1)
+    np.testing.assert_array_equal(np.asarray(used[0][1]), 0.0)
+    np.testing.assert_array_equal(np.asarray(used[1][1]), np.asarray(s1.baseline))
+    assert float(jnp.abs(s1.baseline).max()) > 0 and float(jnp.abs(s2.baseline - s1.baseline).max()) > 0
+    np.testing.assert_array_equal(np.asarray(used[1][0].mean), np.asarray(s0.obs_norm.mean))  # s1's fit's normaliser
+    np.testing.assert_array_equal(np.asarray(s1.baseline_norm.mean), np.asarray(s0.obs_norm.mean))
+    assert float(jnp.abs(s1.obs_norm.mean - s0.obs_norm.mean).max()) > 0
+
+
+def test_ppo_envs_draw_a_new_task_every_episode():
+    """brax's own auto-reset would return each env to its first task; the training wrappers reset afresh, so
+    every episode of T = 3 steps has a goal of its own."""
+    from gralb_jax.brax_adapter import BraxAdapter, wrap_for_training
+
+    env = wrap_for_training(BraxAdapter(PointGoal()), episode_length=3)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
+    step = jax.jit(env.step)
+    goals = []
+    for _ in range(9):
+        goals.append(np.asarray(jax.vmap(lambda s: s.task.at(0))(state.pipeline_state)))
+        state = step(state, jnp.zeros((4, 2)))
+    episodes = [goals[i:i + 3] for i in (0, 3, 6)]
+    for ep in episodes:
+        assert all(np.array_equal(g, ep[0]) for g in ep)  # one goal through an episode
+    firsts = np.stack([ep[0] for ep in episodes])  # [episode, env, 2]
+    assert len({tuple(np.round(g, 6)) for g in firsts.reshape(-1, 2)}) == 12  # a new goal per episode and env
+    np.testing.assert_array_equal(np.asarray(state.obs), 0.0)  # the fresh reset's observation
+
+
+def test_maml_before_and_after_its_step_act_by_the_same_rule():
+    """At test time the return before the inner step is an episode of theta's mean action, as the one after it
+    is of theta''s: on an env whose reset ignores the key it is the same whatever the adaptation rollouts drew."""
+    from gralb_jax.algorithms.maml import adapt_before_episode
+
+    env = PointGoal()
+    policy = pg.Policy(pg.PolicyConfig(hidden_sizes=(8,), init_std=0.5), 2, 2)
+    rollout = pg.make_policy_rollout(env, policy, 10)
+    params, norm = policy.init(jax.random.PRNGKey(0)), pol.ObsNormalizer.create(2)
+    task = env.goal_task([0.3, 0.2])
+    prepare = jax.jit(adapt_before_episode(policy, rollout, 3))
+    (adapted_1, before_1), (adapted_2, before_2) = (prepare(jax.random.PRNGKey(k), params, norm, task) for k in (1, 2))
+    want = float(jnp.sum(rollout(jax.random.PRNGKey(9), params, norm, task, True).reward))
+    assert float(before_1) == pytest.approx(want, rel=1e-6) and float(before_2) == pytest.approx(want, rel=1e-6)
+    assert float(jnp.abs(adapted_1["log_std"] - adapted_2["log_std"]).max()) > 0  # the stochastic rollouts differ
+
+
 # ---- configs and the CLI -----------------------------------------------------------------------------
 
 def test_model_free_configs_follow_the_tables():

@@ -88,6 +88,46 @@ def test_filter_rejects_duplicates_out_of_order_and_stale():
     assert f.counts == {"accepted": 3, "duplicate": 1, "out_of_order": 1, "stale": 1, "wrong_type": 1, "bad_length": 1}
 
 
+def test_a_delayed_frame_from_before_a_reboot_does_not_lock_the_robot_out():
+    """After a reboot (HELLO, a new counter) a frame delayed from before it carries the old counter's higher
+    number: it is rejected as stale, and the rebooted robot's next frames go on being accepted."""
+    f = P.Filter(P.STATE, max_age=0.05)
+    s = np.zeros(24)
+    for seq in range(1, 40):  # the robot before its reboot, 50 Hz
+        assert f.accept(P.encode(P.STATE, seq, 100.0 + 0.02 * seq, s), 5.0 + 0.02 * seq)[1] == "accepted"
+    assert f.accept(P.encode(P.HELLO, 1, 200.0, ()), 6.0)[1] == "hello"  # rebooted: its clock and counter restart
+    for seq in range(2, 6):
+        assert f.accept(P.encode(P.STATE, seq, 200.0 + 0.02 * seq, s), 6.0 + 0.02 * seq)[1] == "accepted"
+    assert f.accept(P.encode(P.STATE, 39, 100.78, s), 6.11)[1] == "before_session"  # sent before the reboot
+    for seq in range(6, 21):  # the next 15 frames: accepted, none refused as out of order
+        assert f.accept(P.encode(P.STATE, seq, 200.0 + 0.02 * seq, s), 6.0 + 0.02 * seq + 0.001)[1] == "accepted"
+    assert f.counts["before_session"] == 1 and "out_of_order" not in f.counts
+    # A robot whose clock restarts from 0 at boot: the delayed frame's stamp lies after the HELLO's, but on the
+    # old clock, seconds away from the session's.
+    g = P.Filter(P.STATE, max_age=0.05)
+    for seq in range(1, 40):
+        g.accept(P.encode(P.STATE, seq, 100.0 + 0.02 * seq, s), 5.0 + 0.02 * seq)
+    assert g.accept(P.encode(P.HELLO, 1, 0.5, ()), 6.0)[1] == "hello"
+    assert g.accept(P.encode(P.STATE, 2, 0.52, s), 6.02)[1] == "accepted"
+    assert g.accept(P.encode(P.STATE, 39, 100.78, s), 6.03)[1] == "other_clock"
+    assert all(g.accept(P.encode(P.STATE, seq, 0.5 + 0.02 * seq, s), 6.0 + 0.02 * seq)[1] == "accepted"
+               for seq in range(3, 18))
+
+
+def test_frames_replayed_from_before_a_hello_are_refused():
+    """A HELLO starts a session: 50 frames replayed from 3 s before it (the robot's own, re-sent) are all refused
+    and move nothing; the robot's fresh frames go on being accepted."""
+    f = P.Filter(P.STATE, max_age=0.05)
+    s = np.zeros(24)
+    old = [P.encode(P.STATE, seq, 100.0 + 0.02 * seq, s) for seq in range(1, 51)]  # 100.02 .. 101.0
+    for k, frame in enumerate(old):
+        assert f.accept(frame, 5.0 + 0.02 * (k + 1))[1] == "accepted"
+    assert f.accept(P.encode(P.HELLO, 1, 104.0, ()), 9.0)[1] == "hello"
+    assert [f.accept(frame, 9.1)[1] for frame in old] == ["before_session"] * 50
+    assert all(f.accept(P.encode(P.STATE, seq, 104.0 + 0.02 * seq, s), 9.0 + 0.02 * seq)[1] == "accepted"
+               for seq in range(2, 12))
+
+
 def test_cobs_framing_and_serial_loopback():
     rng = np.random.default_rng(0)
     for n in (0, 1, 253, 254, 255, 700):
@@ -347,9 +387,12 @@ def test_train_from_data_and_control_the_robot(tmp_path):
     port = free_port()
     start_sim(port, duration=5.0)
     link = open_transport(f"udp://127.0.0.1:{port}")
-    summary = Bridge(link, policy).run(duration_s=2.5)
+    rec = str(tmp_path / "rec")
+    summary = Bridge(link, policy, record=rec).run(duration_s=2.5)
     link.close()
     assert summary["reason"] == "completed" and abs(summary["period_median_s"] - 0.1) < 0.005, summary
+    first = read_jsonl(os.path.join(rec, "ticks.jsonl"))[:10]  # the first tick as fast as the others
+    assert len(first) == 10 and not any(t["missed_deadline"] for t in first), [t["compute_s"] for t in first]
     print(f"GrBAL control step (tiny): compile {policy.compile_s:.2f} s, per tick p50 {summary['compute_p50_s']} s")
     assert policy.count == summary["ticks"] - 1  # every transition reached the adaptation history
 
@@ -401,3 +444,20 @@ def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
                             lambda o, a, n: path_reward(path, o, a, n))
     np.testing.assert_allclose(out["fused"][0], out["scan"][0], atol=1e-4)
     np.testing.assert_allclose(out["fused"][1], out["scan"][1], atol=1e-4)
+
+
+def test_millirobot_figures_state_the_table_s_costs(tmp_path):
+    """The x-y figures' legends give an algorithm's cost as results.md does (the mean over episodes, with its
+    95% t interval) and its progress; both figures draw."""
+    from gralb_jax.robot import evaluate as ev
+
+    path = [[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]
+    runs = [{"cost_cm": c, "progress": p, "xy": [[0.0, 0.0], [0.4, 0.01], [0.8, 0.02]], "path": path}
+            for c, p in ((1.0, 1.0), (3.0, 0.5))]
+    cell = {"cost_cm": 2.0, "cost_std": 1.0, "progress": 0.75, "runs": runs}
+    results = {"carpet": {"straight": {"grbal": cell, "mb": cell}}}
+    assert ev._label("grbal", cell) == f"grbal: 2.0 ± {12.706204736174707 * np.sqrt(2) / np.sqrt(2):.1f} cm, progress 0.75"
+    assert "| carpet | grbal | 2.0 (0.75) |" in ev.markdown(results, "t")
+    ev.plot_xy(results, str(tmp_path / "xy.png"), "training terrains")
+    ev.plot_costs(results, str(tmp_path / "costs.png"))
+    assert os.path.getsize(tmp_path / "xy.png") > 1000 and os.path.getsize(tmp_path / "costs.png") > 1000

@@ -203,6 +203,9 @@ def test_bad_inputs_give_one_line_errors(trained, tmp_path, capsys):
     _one_line_error(eval_("--checkpoint", str(tmp_path / "nope")), "does not exist")
     _one_line_error(eval_("--checkpoint", workdir, "--tasks", "a,q"), "unknown test task 'q'")
     _one_line_error(eval_("--checkpoint", workdir, "learner.hidden_sizes=8"), "eval cannot override")
+    # Output paths are checked before the evaluation runs (it would otherwise be lost at the end).
+    _one_line_error(eval_("--checkpoint", workdir, "--out", str(tmp_path / "missing" / "x.json")), "does not exist")
+    _one_line_error(eval_("--checkpoint", workdir, "--out", str(tmp_path)), "is a folder; name a file")
     # A corrupt checkpoint: garbage over the saved metadata and state files.
     bad = tmp_path / "corrupt"
     import shutil

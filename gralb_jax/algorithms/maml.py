@@ -5,9 +5,11 @@ policy-gradient step to theta'_i, as many rollouts with theta'_i; one TRPO step 
 post-update surrogate, differentiated through the inner step (second order), with the KL bound on the
 post-update policies. The meta-gradient leaves out how the pre-update paths' sampling distribution depends
 on theta (the inner step's paths are data): the estimator of the MAML paper, which E-MAML and ProMP
-complete with that term.
-An iteration uses 2 x num_envs x T env steps. At test time each episode follows R = num_envs / num_tasks
-rollouts on its task and the inner step on them, as in training.
+complete with that term. An iteration uses 2 x num_envs x T env steps.
+
+At test time each episode follows R = num_envs / num_tasks stochastic rollouts on its task and the inner step
+on them, as in training. Both the episode before the step (theta) and the one after it (theta') act with the
+policy's mean action, so their returns differ by the adaptation alone.
 """
 
 from __future__ import annotations
@@ -86,11 +88,15 @@ class MAMLTrainer(TRPOTrainer):
 
 def adapt_before_episode(policy: pg.Policy, rollout, R: int):
     """`prepare` of the policy evaluator: R rollouts of the stochastic policy on the task (its whole schedule,
-    switches included) and the inner step on them; (adapted params, the rollouts' mean return)."""
+    switches included) and the inner step on them; (adapted params, the return of an episode of the
+    unadapted policy's mean action: "before the step" by the same action rule as the adapted episode)."""
 
     def prepare(key, params, obs_norm, task):
-        pre = jax.vmap(rollout, in_axes=(0, None, None, None))(jax.random.split(key, R), params, obs_norm, task)
-        return pg.adapt_on_paths(policy, params, obs_norm, pre, policy.cfg), jnp.mean(jnp.sum(pre.reward, -1))
+        key_adapt, key_before = jax.random.split(key)
+        pre = jax.vmap(rollout, in_axes=(0, None, None, None))(jax.random.split(key_adapt, R), params, obs_norm,
+                                                                task)
+        before = rollout(key_before, params, obs_norm, task, True)
+        return pg.adapt_on_paths(policy, params, obs_norm, pre, policy.cfg), jnp.sum(before.reward)
 
     return prepare
 

@@ -4,8 +4,9 @@ iteration; `SeedBatch` vmaps it) so the driver checkpoints, resumes and logs it 
 The algorithm is brax's: its networks (`brax.training.agents.ppo.networks`: tanh-Gaussian policy, value
 MLP), its loss (`ppo.losses.compute_ppo_loss`: clipped surrogate, GAE, entropy bonus), its running
 observation statistics and its unrolls (`brax.training.acting.generate_unroll`) in its training wrappers
-(episode truncation at T, auto-reset) around our env through `BraxAdapter`; each env draws its task from
-the training distribution at its first reset and keeps it (brax's auto-reset returns to that state). What
+(episode truncation at T) around our env through `BraxAdapter`, with an auto-reset to a fresh reset
+(`brax_adapter.RedrawAutoResetWrapper`): every episode draws its task from the training distribution, as
+TRPO's and MAML-RL's rollouts do (brax's own auto-reset would return each env to its first task). What
 is ours is the loop: one iteration is one brax training step (batch_size x num_minibatches / num_envs
 unrolls of unroll_length steps per env, then num_updates_per_batch epochs of minibatch Adam steps), with
 the env states carried in the train state between iterations.
@@ -19,7 +20,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import optax
-from brax.envs.wrappers import training as brax_wrappers
 from brax.training import acting
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import losses as ppo_losses
@@ -29,7 +29,7 @@ from flax import struct
 from gralb_jax import evaluation
 from gralb_jax import sharding as shd
 from gralb_jax.algorithms.base import Algorithm
-from gralb_jax.brax_adapter import BraxAdapter
+from gralb_jax.brax_adapter import BraxAdapter, wrap_for_training
 from gralb_jax.fields import Checked, FieldError, setting
 from gralb_jax.numerics import all_finite
 
@@ -101,7 +101,7 @@ class PPOTrainer:
     def __init__(self, env, cfg: PPOConfig, mesh=None):
         self.cfg, self.env = cfg, env
         self.mesh = mesh if mesh is not None else shd.data_mesh()
-        self.brax_env = brax_wrappers.wrap(BraxAdapter(env), episode_length=cfg.episode_length)
+        self.brax_env = wrap_for_training(BraxAdapter(env), cfg.episode_length)
         self.network = ppo_networks.make_ppo_networks(
             env.observation_size, env.action_size, preprocess_observations_fn=running_statistics.normalize,
             policy_hidden_layer_sizes=tuple(cfg.policy_hidden_sizes), value_hidden_layer_sizes=tuple(cfg.value_hidden_sizes))
@@ -118,8 +118,8 @@ class PPOTrainer:
                                              value=self.network.value_network.init(key_value))
         obs_norm = running_statistics.init_state(jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))
         env_state = self.brax_env.reset(jax.random.split(key_envs, self.cfg.num_envs))
-        # brax's auto-reset keeps the first state beside the current one: the same buffers twice, which a
-        # donated train state must not hold
+        # brax's wrappers can leave one buffer in two leaves of the reset state, which a donated train state
+        # must not hold
         env_state = jax.tree.map(lambda x: jnp.array(x, copy=True), env_state)
         state = PPOState(params, obs_norm, self.optimizer.init(params), env_state, jnp.int32(0), jnp.float32(0.0), key)
         return shd.place(state, key, self.mesh)
@@ -207,8 +207,8 @@ def _evaluator(env, policy, sections, letters, episodes, episode_length, compile
     return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
 
 
-# brax's auto-reset keeps each env's first task, so a PPO run trains on the env's distribution as drawn at
-# its first reset: it takes no `data` section (no train_task, no force range).
+# A PPO run trains on the env's training distribution, a task drawn at each episode's reset: it takes no
+# `data` section (no train_task, no force range).
 ALGORITHM = Algorithm("ppo", {"trainer": PPOConfig}, _defaults, _build, _evaluator, model_based=False,
                       takes_data=False, doc="brax's PPO (a model-free baseline)")
 

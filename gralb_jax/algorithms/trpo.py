@@ -1,7 +1,8 @@
 """TRPO (Schulman et al. 2015), the model-free baseline of section 4: num_envs rollouts of the stochastic
-policy, env i on training task i % num_tasks (each task drawn from the env's training distribution), the
-linear feature baseline, GAE, one natural-gradient step with its KL-constrained line search, then the
-running observation normaliser refitted on the iteration's observations.
+policy, env i on training task i % num_tasks (each task drawn from the env's training distribution), GAE
+with rllab's linear feature baseline as it runs there (its values predicted by the fit of the previous
+iteration's paths, then refitted on these), one natural-gradient step with its KL-constrained line search,
+then the running observation normaliser refitted on the iteration's observations.
 """
 
 from __future__ import annotations
@@ -54,11 +55,14 @@ class TRPOTrainer:
         tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], pool)
         keys = jax.random.split(key_roll, cfg.num_envs)
         paths = jax.vmap(self.rollout, in_axes=(0, None, None, 0))(keys, state.params, state.obs_norm, tasks)
-        adv = pg.centred(pg.linear_baseline_advantages(state.obs_norm, paths, pcfg.discount, pcfg.gae_lambda))
+        # Predict, then fit: an iteration's paths are not scored by a baseline fitted to them.
+        adv = pg.centred(pg.baseline_advantages(state.baseline_norm, paths, state.baseline, pcfg.discount,
+                                                pcfg.gae_lambda))
+        baseline = pg.fit_baseline(state.obs_norm, paths, pcfg.discount)
         surrogate, kl = pg.surrogate_and_kl(policy, state.obs_norm, paths, adv, state.params)
         params, info = pg.trpo_step(surrogate, kl, state.params, pcfg)
         metrics = {"return": jnp.mean(jnp.sum(paths.reward, -1)), **info}
-        return pg.finish_iteration(state, params, paths.obs, key, cfg.steps_per_iteration, metrics)
+        return pg.finish_iteration(state, params, paths.obs, key, cfg.steps_per_iteration, metrics, baseline)
 
 
 def policy_search_defaults(env_defaults, preset: str) -> dict:

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -28,7 +27,7 @@ from gralb_jax.robot.transport import open_transport
 
 
 def _doc(module) -> str:
-    return module.__doc__.strip().splitlines()[0]
+    return runtime.summary(module.__doc__)
 
 
 def _positive(kind=float):
@@ -82,8 +81,13 @@ def _collect_parser(sub):
 
 
 def run_collect(args):
+    runtime.check_output_dir(args.out, "--out")
+    if args.episode_s < mr.CONTROL_DT:
+        raise GralbError(f"--episode-s {args.episode_s:g} is shorter than one control step ({mr.CONTROL_DT:g} s)")
     if args.robot is None:
         terrains = [t.strip() for t in args.terrains.split(",") if t.strip()]
+        if not terrains:
+            raise GralbError(f"--terrains {args.terrains!r} names no terrain; choose from {list(sim.CONDITIONS)}")
         stats = collect_lib.collect_sim(args.out, args.minutes, terrains, args.episode_s, args.seed)
         print(f"wrote {stats['episodes']} episodes to {args.out} in {stats['seconds']:.1f} s")
         return
@@ -104,6 +108,8 @@ def _bridge_parser(sub):
 
 
 def run_bridge(args):
+    if args.record:
+        runtime.check_output_dir(args.record, "--record")
     bridge_lib.stop_on_signals()
     if args.trajectory is not None:
         paths.path_in_world(args.trajectory, 0, 0, 0)  # a clear error for an unknown name
@@ -143,20 +149,27 @@ def run_evaluate(args):
     trajs = [t.strip() for t in args.trajectories.split(",") if t.strip()]
     for t in trajs:
         paths.path_in_world(t, 0, 0, 0)  # clear error for an unknown name
+    runtime.check_output_dir(args.out, "--out")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
-    pol = {"grbal": experiment.load_policy(args.grbal, seed=args.seed),
-           "mb": experiment.load_policy(args.mb, seed=args.seed)}
-    table1 = eval_lib.evaluate(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
-    pol["mbde"] = experiment.load_policy(args.mb, algo="mbde", seed=args.seed)
-    fig5 = eval_lib.evaluate(pol, eval_lib.TEST_CONDITIONS, trajs, args.episodes, args.seed)
+    with runtime.phase("loading GrBAL's and MB's checkpoints and compiling their control steps"):
+        pol = {"grbal": experiment.load_policy(args.grbal, seed=args.seed),
+               "mb": experiment.load_policy(args.mb, seed=args.seed)}
+    n = len(trajs) * args.episodes
+    with runtime.phase(f"Table 1: {n} episodes per terrain and policy on {len(sim.TRAIN_TERRAINS)} terrains"):
+        table1 = eval_lib.evaluate(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
+    with runtime.phase("loading MB as MB+DE"):
+        pol["mbde"] = experiment.load_policy(args.mb, algo="mbde", seed=args.seed)
+    with runtime.phase(f"Figs. 5-6: {n} episodes per condition and policy on {len(eval_lib.TEST_CONDITIONS)} "
+                       "unseen conditions"):
+        fig5 = eval_lib.evaluate(pol, eval_lib.TEST_CONDITIONS, trajs, args.episodes, args.seed)
     md = "\n\n".join([eval_lib.markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
                       eval_lib.markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
-    with open(os.path.join(args.out, "results.md"), "w") as f:
-        f.write(md + "\n")
-    with open(os.path.join(args.out, "results.json"), "w") as f:
-        json.dump({"table1": table1, "fig5": fig5, "episodes": args.episodes, "checkpoints":
-                   {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0}, f)
+    runtime.write_text(os.path.join(args.out, "results.md"), md + "\n")
+    runtime.write_json(os.path.join(args.out, "results.json"),
+                       {"table1": table1, "fig5": fig5, "episodes": args.episodes,
+                        "checkpoints": {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0},
+                       indent=None)
     eval_lib.plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
     eval_lib.plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
     eval_lib.plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
@@ -171,7 +184,7 @@ COMMANDS = {"sim": (_sim_parser, run_sim, False), "collect": (_collect_parser, r
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m gralb_jax.robot", description=__doc__.strip().splitlines()[0])
+    p = runtime.ArgumentParser(prog="python -m gralb_jax.robot", description=runtime.summary(__doc__))
     sub = p.add_subparsers(dest="command", metavar="COMMAND", help=" | ".join(COMMANDS), parser_class=runtime.ArgumentParser)
     for make_parser, _, _ in COMMANDS.values():
         make_parser(sub)

@@ -27,8 +27,9 @@ class ModelPolicy:
     """GrBAL / MB / MB+DE control of the robot along a desired path: Algorithm 2's control step
     (`online.make_control_step`) with the path-following reward, on the last M transitions.
 
-    The control step is lowered and compiled when the policy is built, so the first tick is as fast
-    as the others. `experiment.load_policy` builds one from a checkpoint.
+    The control step is lowered, compiled and run once when the policy is built (the first call of an
+    executable also loads it and allocates its buffers, and the first transfers and path lookups warm up),
+    so the first tick is as fast as the others. `experiment.load_policy` builds one from a checkpoint.
     """
 
     def __init__(self, learner, params, norm, planner_cfg: planners.PlannerConfig, M: int,
@@ -53,6 +54,12 @@ class ModelPolicy:
         self._step = jax.jit(step, donate_argnums=(5,)).lower(params, norm, window, jnp.zeros(mr.OBS_SIZE), path,
                                                               mean, self.key).compile()
         self.compile_s = time.perf_counter() - t0
+        # One tick's work, its result thrown away; the PRNG key is put back, so the run's actions are those
+        # of a policy that never ran it.
+        key = self.key
+        self.reset(np.zeros(mr.OBS_SIZE, np.float32))
+        jax.block_until_ready(self.act(np.zeros(mr.OBS_SIZE, np.float32)))
+        self.key = key
         self.reset(np.zeros(mr.OBS_SIZE, np.float32))
 
     def _window(self) -> Transitions:

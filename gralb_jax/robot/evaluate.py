@@ -59,14 +59,34 @@ def markdown(results: dict, title: str) -> str:
     return "\n".join(lines)
 
 
+def _mean_ci(values) -> tuple[float, float]:
+    """Mean over episodes and the half-width of its 95% t interval (nan with one episode)."""
+    from scipy import stats  # noqa: PLC0415
+
+    x = np.asarray(values, np.float64)
+    if len(x) < 2:
+        return float(x.mean()), float("nan")
+    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+
+
+def _label(algo: str, r: dict) -> str:
+    """An algorithm's legend entry: the cost over its episodes (mean ± 95% t), as results.md gives it, and its
+    progress along the path (a path stopped short has a low cost that means little)."""
+    m, h = _mean_ci([run["cost_cm"] for run in r["runs"]])
+    pm = ("" if np.isnan(h) else f" ± {h:.1f}")
+    return f"{algo}: {m:.1f}{pm} cm, progress {r['progress']:.2f}"
+
+
 def plot_xy(results: dict, path: str, title: str):
+    """The first episode's x-y path of each algorithm on each (condition, trajectory), over the desired path; the
+    legend gives every episode's mean cost and progress."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     conds, trajs = list(results), list(next(iter(results.values())))
-    fig, axes = plt.subplots(len(conds), len(trajs), figsize=(3.2 * len(trajs), 3.0 * len(conds)), squeeze=False)
+    fig, axes = plt.subplots(len(conds), len(trajs), figsize=(3.4 * len(trajs), 3.2 * len(conds)), squeeze=False)
     colors = {"grbal": "tab:blue", "mb": "tab:red", "mbde": "tab:green"}
     for i, cond in enumerate(conds):
         for j, traj in enumerate(trajs):
@@ -75,18 +95,23 @@ def plot_xy(results: dict, path: str, title: str):
                 run = r["runs"][0]
                 p = np.asarray(run["path"])
                 xy = np.asarray(run["xy"])
-                ax.plot(xy[:, 0], xy[:, 1], color=colors.get(algo), label=f"{algo} {run['cost_cm']:.1f} cm")
-            ax.plot(p[:, 0], p[:, 1], "k:", label="desired")
+                ax.plot(xy[:, 0], xy[:, 1], color=colors.get(algo), label=_label(algo, r))
+            ax.plot(p[:, 0], p[:, 1], "k:", label="desired path")
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title(f"{cond} / {traj}", fontsize=9)
-            ax.legend(fontsize=6)
-    fig.suptitle(title)
+            ax.set_xlabel("x (m)", fontsize=7)
+            ax.set_ylabel("y (m)", fontsize=7)
+            ax.tick_params(labelsize=6)
+            ax.legend(fontsize=5.5)
+    fig.suptitle(f"{title}: first episode's path; legend: cost over all episodes (mean ± 95% t), progress")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
 def plot_costs(results: dict, path: str):
+    """Fig. 5: cost per condition and algorithm (mean over trajectories of each one's episode mean), with the
+    progress reached written on each bar."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -94,13 +119,18 @@ def plot_costs(results: dict, path: str):
 
     conds = list(results)
     algos = list(next(iter(next(iter(results.values())).values())))
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(7.5, 3.8))
     width = 0.8 / len(algos)
     for k, algo in enumerate(algos):
         means = [np.mean([results[c][t][algo]["cost_cm"] for t in results[c]]) for c in conds]
-        ax.bar(np.arange(len(conds)) + k * width, means, width, label=algo)
+        progress = [np.mean([results[c][t][algo]["progress"] for t in results[c]]) for c in conds]
+        xs = np.arange(len(conds)) + k * width
+        ax.bar(xs, means, width, label=algo)
+        for x, m, pr in zip(xs, means, progress, strict=True):
+            ax.annotate(f"{pr:.2f}", (x, m), textcoords="offset points", xytext=(0, 2), ha="center", fontsize=6)
     ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds)
     ax.set_ylabel("mean distance to path (cm)")
+    ax.set_xlabel("unseen condition (number on a bar: progress along the path reached, 1 = the whole path)")
     ax.set_title("simulated millirobot: unseen conditions (Fig. 5 style)")
     ax.legend()
     fig.tight_layout()

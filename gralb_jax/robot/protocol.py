@@ -19,8 +19,11 @@ a serial line frames are COBS-encoded and terminated by a zero byte (`cobs_encod
 The receiver takes a stream's sequence numbers as they rise, within a window: a number more than
 `Filter.max_jump` ahead of the last one is refused (a forged or corrupted frame must not become the new
 normal and lock the genuine stream out), and so is any number at or below the last one. A sender that
-restarts its counter (a rebooted robot) sends HELLO first; the HELLO resets the stream, its own seq
-becoming the last one seen. Over UDP the bridge also takes frames only from the robot's address.
+restarts its counter (a rebooted robot) sends HELLO first; the HELLO starts a new session of the stream,
+its own seq becoming the last one seen and its stamp the start of the session's clock: a frame stamped
+before it (replayed or delayed from before the HELLO), or on a clock seconds away from it (sent before a
+reboot restarted the clock), is refused. A refused frame moves nothing. Over UDP the bridge also takes
+frames only from the robot's address.
 
 The robot's side must: send from the address the bridge sends to, send HELLO when its counter starts,
 apply the newest SETPOINT (by seq), stop its motors on STOP, and stop on its own if no SETPOINT arrives
@@ -105,20 +108,26 @@ def decode(frame: bytes) -> Message:
 
 class Filter:
     """Receive-side checks for one sender's stream: rejects malformed, duplicated, out-of-order, too far
-    ahead (`seq_jump`) and stale messages and counts each reason; a HELLO restarts the stream.
+    ahead (`seq_jump`) and stale messages and counts each reason; a HELLO starts a new session of the
+    stream. Only an accepted message moves the stream's sequence window or its clock estimate.
 
     Staleness compares clocks without assuming they agree: the smallest (receive - send) time seen
     estimates the clock offset plus the best-case latency; a message whose (receive - send) exceeds
     it by more than `max_age` seconds arrived late and is rejected.
+    A session: the HELLO's stamp anchors the sender's clock (its receive - send time is the offset to start
+    from), so a frame stamped before the HELLO (replayed or delayed from before it: `before_session`), or
+    whose receive - send time lies more than `max_clock_jump` below the session's (a frame of another clock,
+    sent before a reboot restarted it: `other_clock`), is refused and changes nothing.
     max_jump: how far ahead of the last accepted sequence number a message may be (1000 frames: 20 s of
     a 50 Hz stream with every frame between them lost).
     """
 
-    def __init__(self, kind: int, max_age: float = 0.05, max_jump: int = 1000):
-        self.kind, self.max_age, self.max_jump = kind, max_age, max_jump
+    def __init__(self, kind: int, max_age: float = 0.05, max_jump: int = 1000, max_clock_jump: float = 1.0):
+        self.kind, self.max_age, self.max_jump, self.max_clock_jump = kind, max_age, max_jump, max_clock_jump
         self.restarts = 0
         self.last_seq: int | None = None
         self.min_offset: float | None = None
+        self.session_stamp: float | None = None  # the stamp of the HELLO that started the session
         self.counts: dict[str, int] = {"accepted": 0}
 
     def reject(self, reason: str):
@@ -137,12 +146,17 @@ class Filter:
     def check(self, msg: Message, recv_time: float):
         """accept() for a frame already decoded; a HELLO returns (None, "hello") after restarting the stream."""
         if msg.kind == HELLO:
-            self.last_seq, self.min_offset = msg.seq, None
+            self.last_seq, self.session_stamp, self.min_offset = msg.seq, msg.stamp, recv_time - msg.stamp
             self.restarts += 1
             self.counts["hello"] = self.counts.get("hello", 0) + 1
             return None, "hello"
         if msg.kind != self.kind:
             return self.reject("wrong_type")
+        offset = recv_time - msg.stamp
+        if self.session_stamp is not None and msg.stamp < self.session_stamp:
+            return self.reject("before_session")
+        if self.session_stamp is not None and offset < self.min_offset - self.max_clock_jump:
+            return self.reject("other_clock")
         if self.last_seq is not None:
             if msg.seq == self.last_seq:
                 return self.reject("duplicate")
@@ -150,12 +164,11 @@ class Filter:
                 return self.reject("out_of_order")
             if msg.seq - self.last_seq > self.max_jump:
                 return self.reject("seq_jump")
-        offset = recv_time - msg.stamp
-        if self.min_offset is None or offset < self.min_offset:
-            self.min_offset = offset
-        if offset - self.min_offset > self.max_age:
-            self.last_seq = msg.seq  # a late message still advances the stream: older ones stay rejected
+        if offset - (offset if self.min_offset is None else min(self.min_offset, offset)) > self.max_age:
+            # A rejected frame moves nothing: a delayed frame from before a reboot (the old counter's higher
+            # numbers) would otherwise lock the rebooted robot's next frames out as out of order.
             return self.reject("stale")
+        self.min_offset = offset if self.min_offset is None else min(self.min_offset, offset)
         self.last_seq = msg.seq
         self.counts["accepted"] += 1
         return msg, "accepted"

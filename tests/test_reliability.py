@@ -1,0 +1,115 @@
+"""Outputs that cannot be lost and results that are checked before they are trusted: every output path is
+checked before any work (one `error:` line), one writer per folder (a lock naming its holder; a dead holder's
+lock taken over), numbers that are not numbers refused, and a results file trusted only when it parses and
+was computed under the cell's config (its schema and digest)."""
+
+import json
+import os
+import socket
+
+import pytest
+
+from experiments import figures, reproduce
+from experiments.cells import Cell
+from gralb_jax import runtime
+from gralb_jax.errors import GralbError
+
+
+def _main(module, argv, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        runtime.run_cli(lambda: importlib.import_module(module).main(argv))
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err, err[-2000:]
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, err[-1000:]
+    return lines[0]
+
+
+@pytest.fixture
+def paths(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    return {"file": str(f), "under_file": str(f / "sub"), "dir": str(tmp_path), "missing_dir": str(tmp_path / "no" / "x.json")}
+
+
+CASES = [
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{file}"], "is a file, not a folder"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{under_file}"], "lies under the file"),
+    ("gralb_jax.train", ["--preset", "tiny", "--time-budget", "-5"], "--time-budget must be a finite number"),
+    ("gralb_jax.train", ["--preset", "tiny", "--time-budget", "nan"], "--time-budget must be a finite number"),
+    ("gralb_jax.render", ["--env", "hc_disabled", "--task", "a", "--out", "{dir}"], "is a folder; name a file"),
+    ("gralb_jax.render", ["--env", "hc_disabled", "--task", "a", "--out", "{missing_dir}"], "does not exist"),
+    ("experiments.reproduce", ["--preset", "tiny", "--out", "{file}"], "is a file, not a folder"),
+    ("experiments.ablate", ["--preset", "tiny", "--out", "{under_file}"], "lies under the file"),
+    ("gralb_jax.robot.__main__", ["collect", "--out", "{file}", "--minutes", "0.1"], "is a file, not a folder"),
+    ("gralb_jax.robot.__main__", ["collect", "--out", "{dir}/data", "--terrains", ","], "names no terrain"),
+    ("gralb_jax.robot.__main__", ["collect", "--out", "{dir}/data", "--episode-s", "0.01"],
+     "shorter than one control step"),
+    ("gralb_jax.robot.__main__", ["bridge", "--robot", "udp://127.0.0.1:9", "--record", "{file}"],
+     "is a file, not a folder"),
+]
+
+
+@pytest.mark.parametrize("module,argv,pattern", CASES, ids=[f"{m} {' '.join(a)}" for m, a, _ in CASES])
+def test_bad_outputs_and_numbers_end_in_one_line_before_any_work(module, argv, pattern, paths, capsys):
+    line = _main(module, [a.format(**paths) for a in argv], capsys)
+    assert pattern in line, line
+
+
+def test_one_writer_per_workdir_and_a_dead_writers_lock_is_taken_over(tmp_path, capsys):
+    wd = str(tmp_path / "run")
+    with runtime.FolderLock(wd, "training elsewhere"):
+        line = _main("gralb_jax.train", ["--preset", "tiny", "--workdir", wd], capsys)
+        assert f"in use by pid {os.getpid()}" in line and "training elsewhere" in line, line
+    assert not os.path.exists(os.path.join(wd, ".lock"))  # released
+    with open(os.path.join(wd, ".lock"), "w") as f:  # a holder that died (a killed run)
+        json.dump({"pid": 2**22 + 12345, "host": socket.gethostname(), "purpose": "training"}, f)
+    with runtime.FolderLock(wd, "training"):
+        assert json.load(open(os.path.join(wd, ".lock")))["pid"] == os.getpid()
+    assert "taking over the stale lock" in capsys.readouterr().err
+
+
+def test_a_results_file_is_trusted_only_when_it_parses_and_matches_the_cell(tmp_path):
+    cell = Cell("hc_disabled", "mb")
+    want = reproduce.expected_config(cell, "tiny", 2, 0)
+    path = str(tmp_path / cell.file)
+    assert reproduce.usable(path, want) == "missing"
+    open(path, "w").write('{"cell": "mb", "per_se')  # a write cut short
+    assert reproduce.usable(path, want).startswith("unreadable")
+    good = {"schema": reproduce.SCHEMA, "config_digest": reproduce.config_digest(want), "config": want.to_dict(),
+            "per_seed": []}
+    json.dump(good, open(path, "w"))
+    assert reproduce.usable(path, want) is None
+    for other in (reproduce.expected_config(cell, "small", 2, 0), reproduce.expected_config(cell, "tiny", 3, 0),
+                  reproduce.expected_config(cell, "tiny", 2, 0, eval_episodes=5)):
+        assert "another config" in reproduce.usable(path, other)
+    # A file from before the schema: trusted where its own config is the cell's, and stamped then.
+    json.dump({"config": want.to_dict(), "per_seed": []}, open(path, "w"))
+    assert "another config" in reproduce.usable(path, reproduce.expected_config(cell, "small", 2, 0))
+    assert reproduce.usable(path, want) is None
+    assert json.load(open(path))["config_digest"] == reproduce.config_digest(want)
+
+
+def test_figures_name_a_bad_file_and_refuse_mixed_presets(tmp_path, capsys):
+    ok = {k: [] for k in figures.RESULT_KEYS}
+    json.dump({**ok, "env": "hc_disabled", "cell": "mb", "preset": "tiny"}, open(tmp_path / "hc_disabled__mb.json", "w"))
+    json.dump({**ok, "env": "hc_disabled", "cell": "grbal", "preset": "small"},
+              open(tmp_path / "hc_disabled__grbal.json", "w"))
+    with pytest.raises(GralbError, match="mixes presets: small: hc_disabled__grbal.json; tiny: hc_disabled__mb.json"):
+        figures.load(str(tmp_path))
+    open(tmp_path / "hc_disabled__grbal.json", "w").write("{")
+    line = _main("experiments.figures", [str(tmp_path)], capsys)
+    assert "hc_disabled__grbal.json does not parse" in line, line
+    json.dump({"env": "hc_disabled"}, open(tmp_path / "hc_disabled__grbal.json", "w"))
+    with pytest.raises(GralbError, match="is not a results file"):
+        figures.load(str(tmp_path))
+
+
+def test_an_ablation_readme_is_not_lost_to_a_truncated_file(tmp_path, capsys):
+    (tmp_path / "README.md").write_text("the previous README")
+    (tmp_path / "grbal.json").write_text('{"env": "hc_dis')
+    line = _main("experiments.ablate", ["--preset", "tiny", "--readme", "--out", str(tmp_path)], capsys)
+    assert "grbal.json does not parse" in line, line
+    assert (tmp_path / "README.md").read_text() == "the previous README"
