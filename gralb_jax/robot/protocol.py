@@ -164,7 +164,7 @@ class Filter:
                 return self.reject("out_of_order")
             if msg.seq - self.last_seq > self.max_jump:
                 return self.reject("seq_jump")
-        if offset - (offset if self.min_offset is None else min(self.min_offset, offset)) > self.max_age:
+        if self.min_offset is not None and offset - self.min_offset > self.max_age:
             # A rejected frame moves nothing: a delayed frame from before a reboot (the old counter's higher
             # numbers) would otherwise lock the rebooted robot's next frames out as out of order.
             return self.reject("stale")
