@@ -120,7 +120,9 @@ def run_ablation(name: str, env: str, preset: str, seeds: int, base: dict, out: 
         exp = experiment.for_test_time(exp, algo if algo != exp.cfg.algo else None,
                                        {k: str(v) for k, v in _resolve(over, exp.cfg).items()})
     table = evaluation.validation_tasks(exp.env, validation)
-    res = experiment.evaluate(exp, state, table, episodes, experiment.init_keys(exp.cfg, offset=7), None)
+    with runtime.phase(f"{name}: evaluating on {validation} validation tasks x {episodes} episodes x {seeds} seeds",
+                       progress):
+        res = experiment.evaluate(exp, state, table, episodes, experiment.init_keys(exp.cfg, offset=7), None)
     rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl")) if line.strip()]
     last = rows[-1]
 
@@ -253,6 +255,7 @@ def main(argv=None):
     p.add_argument("--readme", action="store_true", help="only rewrite DIR/README.md from the results files there")
     p.add_argument("--jobs", type=int, default=workers.default_jobs(), help="ablations run at once, one process each "
                    "(default: one per core)")
+    p.add_argument("--no-progress", action="store_true", help="no status lines (phases, iterations) on stderr")
     p.add_argument("overrides", nargs="*", help="base config overrides, section.field=value")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(ABLATIONS)
@@ -280,7 +283,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         for kind in ("train", "eval"):
             workers.run_jobs([(n, run_ablation, (n, args.env, args.preset, args.seeds, base, out, args.validation,
-                                                 args.episodes), {"progress": False})
+                                                 args.episodes), {"progress": not args.no_progress})
                               for n in todo if ABLATIONS[n][0] == kind], args.jobs)
             runtime.write_text(os.path.join(out, "README.md"), readme(out))
         print(readme(out))

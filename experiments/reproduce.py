@@ -120,7 +120,8 @@ def _curve(history: list[dict], key: str, env_steps: int) -> list[dict]:
 
 def _wall(history: list[dict]) -> dict:
     first = history[0] if history else {}
-    return {"compile": first.get("compile_collect_s", 0.0) + first.get("compile_train_s", 0.0) + first.get("compile_s", 0.0),
+    return {"compile": first.get("compile_wall_s", first.get("compile_collect_s", 0.0) + first.get("compile_train_s", 0.0))
+            + first.get("compile_s", 0.0),
             "collection": sum(r.get("collect_s", 0.0) for r in history),
             "meta_training": sum(r.get("train_s", 0.0) for r in history),
             # one program per iteration (the model-free cells): no collection / training split
@@ -187,16 +188,24 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
             row[curve_key[c]] = {k: [r[k]["return_mean"] for r in res] for k in letters}
         return row
 
+    final = {c: experiment.make_evaluator(e, letters, cfg.eval.episodes, T, detail=True) for c, e in variants.items()}
+    keys = experiment.init_keys(cfg, offset=1)
+
+    def precompile(exp, state):
+        """The per-iteration evaluations (needed first), then the final ones: compiled beside training."""
+        return [fn.precompile(keys, state) for fn in (*per_iter.values(), *final.values())]
+
     done = bool(ckpt.all_steps(workdir))  # a run stopped before its first checkpoint starts again
     t0 = time.perf_counter()
-    state, _, exp = train(cfg, workdir, resume=done, progress=progress, on_iteration=hook)
+    state, _, exp = train(cfg, workdir, resume=done, progress=progress, on_iteration=hook, precompile=precompile)
     train_s = time.perf_counter() - t0
     history = _history(workdir)
     written = []
     for c, e in variants.items():
         t1 = time.perf_counter()
-        res = experiment.evaluate(e, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T,
-                                  detail=True)
+        with runtime.phase(f"{c.id}: evaluating on {len(letters)} tasks x {cfg.eval.episodes} episodes x {seeds} "
+                           "seeds", progress):
+            res = final[c](keys, state)
         result = {**_header(e, c), "algo": e.cfg.algo, "eval_episodes": cfg.eval.episodes,
                   "iteration_episodes": iteration_episodes,
                   "wall_s": {**_wall(history), "final_eval": time.perf_counter() - t1, "process": train_s},
@@ -245,7 +254,7 @@ def _run_grid(preset, seeds, env_names, kinds, out, seed, eval_episodes, iterati
             for f, w in bad.items():
                 if w != "missing":
                     log(f"{f}: {w}: running {c.id} again")
-    progress = progress and jobs == 1  # bars of several processes would interleave
+    # (several processes print their phases and iterations as lines: `runtime.Bar`)
     names = [c.id for c in todo]
     results = workers.run_jobs([(n, run_cell, (c, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress),
                                  {"log": log} if jobs == 1 else {}) for n, c in zip(names, todo, strict=True)], jobs, log)

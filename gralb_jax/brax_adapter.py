@@ -60,8 +60,9 @@ class BraxAdapter(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         s = self._env.step(state.pipeline_state, action)
-        # Episodes never terminate early (reference convention); brax's EpisodeWrapper truncates.
-        return state.replace(pipeline_state=s, obs=s.obs, reward=s.reward, done=jnp.float32(0.0))
+        # Episodes never terminate early (reference convention; brax's EpisodeWrapper truncates) unless the
+        # physics diverged: that ends the episode, and the auto-reset starts a new one.
+        return state.replace(pipeline_state=s, obs=s.obs, reward=s.reward, done=s.diverged.astype(jnp.float32))
 
     @property
     def observation_size(self) -> int:

@@ -5,9 +5,13 @@ with a one-line error naming the file, and `good_steps` lists the ones a resume 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
+import re
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -66,17 +70,62 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
     """Save `state` as `step` with the config and `extra` as metadata, then its checksums. after_commit():
     called between orbax's commit and the checksums (the fault tests stop a process there)."""
     meta = {"config": cfg_dict, "state_layout": STATE_LAYOUT, **(extra or {})}
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
-                                            meta=ocp.args.JsonSave(meta)))
-    mngr.wait_until_finished()
+    step_dir = os.path.join(str(mngr.directory), str(step))
+    try:
+        with _writer_errors_raised_not_logged():
+            mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
+                                                    meta=ocp.args.JsonSave(meta)))
+            mngr.wait_until_finished()
+    except Exception as e:  # orbax reports a failed write (a full disk) as ValueError, OSError or its own types
+        _discard_unfinished(str(mngr.directory), step)
+        raise GralbError(f"could not write the checkpoint of iteration {step} in {mngr.directory}: {_write_error(e)}; "
+                         "the checkpoints before it are whole (free space, then --resume)") from None
     if after_commit is not None:
         after_commit()
-    step_dir = os.path.join(str(mngr.directory), str(step))
     digests = _digests(step_dir)
     tmp = os.path.join(step_dir, CHECKSUM_FILE + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(digests, f)
-    os.replace(tmp, os.path.join(step_dir, CHECKSUM_FILE))
+    try:
+        with open(tmp, "w") as f:
+            json.dump(digests, f)
+        os.replace(tmp, os.path.join(step_dir, CHECKSUM_FILE))
+    except OSError as e:
+        # Without its checksums the step is not trusted by --resume, which falls back to the one before.
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise GralbError(f"could not write the checksums of checkpoint {step_dir}: {e.strerror or e}; "
+                         "--resume goes on from the checkpoint before it (free space first)") from None
+
+
+@contextlib.contextmanager
+def _writer_errors_raised_not_logged():
+    """Orbax logs its writer thread's exception with a traceback (absl, ERROR) before raising it here; the
+    raise is what `save` reports, in one line."""
+    log = logging.getLogger("absl")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def _discard_unfinished(directory: str, step: int) -> None:
+    """Remove what a failed save of `step` left: orbax's temporary folder (and a step folder without a commit)."""
+    for name in os.listdir(directory) if os.path.isdir(directory) else []:
+        path = os.path.join(directory, name)
+        if name.startswith(f"{step}.orbax-checkpoint-tmp") or (
+                name == str(step) and not os.path.exists(os.path.join(path, "commit_success.txt"))):
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _write_error(e: BaseException) -> str:
+    """The reason of a failed write in a few words: the OS error's text where one is named (orbax wraps it)."""
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    code = re.search(r"os_error_code='?(\d+)", str(e))
+    if code:
+        return os.strerror(int(code.group(1)))
+    return (str(e).splitlines() or [type(e).__name__])[0][:200]
 
 
 def verify(workdir: str, step: int) -> bool:

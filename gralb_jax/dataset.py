@@ -51,22 +51,24 @@ class Dataset:
 MAX_ABS_OBS = 1e6
 
 
-def finite_paths(obs, act, next_obs) -> jax.Array:
-    """[N] True where every value of the path ([N, T, ...]) is finite and no observation exceeds MAX_ABS_OBS."""
+def finite_paths(obs, act, next_obs, diverged=None) -> jax.Array:
+    """[N] True where every value of the path ([N, T, ...]) is finite, no observation exceeds MAX_ABS_OBS and
+    no step's physics diverged (diverged [N, T], the env's flag: its transition ends in a reset state)."""
     def ok(x, bound):
         return jnp.all(jnp.isfinite(x) & (jnp.abs(x) <= bound), axis=(1, 2))
 
-    return ok(obs, MAX_ABS_OBS) & ok(act, jnp.inf) & ok(next_obs, MAX_ABS_OBS)
+    good = ok(obs, MAX_ABS_OBS) & ok(act, jnp.inf) & ok(next_obs, MAX_ABS_OBS)
+    return good if diverged is None else good & ~jnp.any(diverged, axis=1)
 
 
-def add_paths(ds: Dataset, obs, act, next_obs) -> Dataset:
+def add_paths(ds: Dataset, obs, act, next_obs, diverged=None) -> Dataset:
     """Append the finite ones of N paths ([N, T, ...]); once full, the oldest paths are overwritten.
 
-    A path with a NaN or inf anywhere, or an observation beyond MAX_ABS_OBS (a diverged simulation), is
-    left out and counted by the caller: one such path would poison the normalisation statistics and
+    A path with a NaN or inf anywhere, an observation beyond MAX_ABS_OBS or a step the env flagged as
+    diverged (diverged [N, T]) is left out and counted by the caller: one such path would poison the normalisation statistics and
     every gradient step after it.
     """
-    ok = finite_paths(obs, act, next_obs)
+    ok = finite_paths(obs, act, next_obs, diverged)
     rank = jnp.cumsum(ok) - 1
     # Left-out paths get an out-of-range index, which mode="drop" ignores.
     idx = jnp.where(ok, (ds.num_paths + rank) % ds.capacity, ds.capacity)

@@ -4,6 +4,7 @@ JSON lines and TensorBoard events. `python -m gralb_jax.train` is its command li
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -13,12 +14,12 @@ import time
 import jax
 import numpy as np
 from tensorboardX import SummaryWriter
-from tqdm import tqdm
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import experiment, runtime
 from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
 from gralb_jax.errors import GralbError
+from gralb_jax.programs import Program, start_all
 
 
 def _host(metrics) -> dict:
@@ -30,10 +31,6 @@ def _mean(v) -> float:
     return float(np.mean(v))
 
 
-def _compile(fn, state, options: dict):
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=0).lower(state).compile(compiler_options=options)
-    return compiled, time.perf_counter() - t0
 
 
 # The points of an iteration's save at which `train` calls its `on_event(point, iteration, **context)`:
@@ -59,11 +56,7 @@ def _reconcile_metrics(path: str, start: int, restored_row: dict | None) -> None
                     rows[row["iteration"]] = row
     if restored_row is not None and start - 1 not in rows:
         rows[start - 1] = restored_row
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        for it in sorted(rows):
-            f.write(json.dumps(rows[it]) + "\n")
-    os.replace(tmp, path)
+    runtime.write_text(path, "".join(json.dumps(rows[it]) + "\n" for it in sorted(rows)))
 
 
 def _restore_extended(workdir, step, saved: Config, state):
@@ -92,7 +85,8 @@ def _restore_extended(workdir, step, saved: Config, state):
 
 
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
-          time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None, on_event=None):
+          time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None, on_event=None,
+          precompile=None):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
     The workdir is locked while it runs (`runtime.FolderLock`): a second training there is refused.
 
@@ -105,16 +99,18 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     on_iteration(iteration, state, exp) -> dict: called after each iteration's checkpoint (e.g. an
       evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
     on_event(point, iteration, **context): called at each of `SAVE_POINTS`.
+    precompile(exp, state) -> [job]: `Program.precompile` jobs of programs to be run after training (its
+      evaluation), compiled beside the training programs and during training.
     """
     with runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}"):
         return _train(cfg, workdir, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
-                      on_event)
+                      on_event, precompile)
 
 
 def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
-           on_event):
+           on_event, precompile):
     event = on_event or (lambda point, iteration, **context: None)
-    with runtime.phase(f"building {cfg.env} and {cfg.algo}'s trainer", progress):
+    with runtime.phase(f"building {cfg.env}/{cfg.algo}'s trainer", progress):
         exp = experiment.build(cfg, collect_sim_data=collect_sim)
     trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
@@ -132,26 +128,39 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     options = experiment.compiler_options(cfg)
     # offline envs have no collection to time apart, the model-free baselines one program per iteration
     split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
-    what = ("compiling the training iteration (the first run on a 2-core CPU takes minutes; the compilation cache "
-            "keeps it for the next)")
+    # Side by side, and what `precompile` asks for while training runs, only off the CPU: there XLA's compiler
+    # and the training programs already use every core (ant, small, first run on 2 cores: 112 s with the
+    # evaluation compiled beside the training program and during training, 103 s one after the other).
+    ahead = precompile is not None and jax.default_backend() != "cpu"
+    what = (f"compiling {cfg.env}/{cfg.algo}'s training iteration{' and evaluation' if ahead else ''} (the first "
+            "run on a 2-core CPU takes a minute or more; the compilation cache keeps it for the next)")
     with runtime.phase(what, progress):
+        t0 = time.perf_counter()
         if split:
-            collect, c1 = _compile(trainer.collect, state, options)
-            abstract = jax.eval_shape(trainer.collect, state)[0]
-            meta_train, c2 = _compile(trainer.meta_train, abstract, options)
-            compile_s = {"compile_collect_s": c1, "compile_train_s": c2}
+            programs = {"collect": Program(trainer.collect, options, donate_argnums=0),
+                        "train": Program(trainer.meta_train, options, donate_argnums=0)}
+            jobs = [programs["collect"].precompile(state),
+                    programs["train"].precompile(jax.eval_shape(trainer.collect, state)[0])]
         else:
-            iteration, c = _compile(trainer.iteration, state, options)
-            compile_s = {"compile_s": c}
+            programs = {"": Program(trainer.iteration, options, donate_argnums=0)}
+            jobs = [programs[""].precompile(state)]
+        futures = start_all(jobs + (list(precompile(exp, state)) if ahead else []), workers=None if ahead else 1)
+        for f in futures[:len(jobs)]:
+            f.result()
+        compile_s = {f"compile_{k}_s" if k else "compile_s": p.compile_s for k, p in programs.items()}
+        if split:
+            compile_s["compile_wall_s"] = time.perf_counter() - t0
+            collect, meta_train = programs["collect"], programs["train"]
+        else:
+            iteration = programs[""]
 
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))
     try:
         end = cfg.trainer.num_iterations if stop_after is None else min(cfg.trainer.num_iterations, start + stop_after)
-        bar = tqdm(range(start, end), initial=start, total=cfg.trainer.num_iterations, disable=not progress,
-                   desc=f"{cfg.env}/{cfg.algo}")
+        bar = runtime.Bar(range(start, end), cfg.trainer.num_iterations, f"{cfg.env}/{cfg.algo}", progress, initial=start)
         loop_start = time.perf_counter()
-        with open(os.path.join(workdir, "metrics.jsonl"), "a") as log:
+        with open(metrics_path, "a") as log:
             for it in bar:
                 t0 = time.perf_counter()
                 if time_budget_s is not None and history:
@@ -185,8 +194,14 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
                 event("after_save", it)
                 line = json.dumps(row) + "\n"
                 event("before_row", it, log=log, line=line)
-                log.write(line)
-                log.flush()
+                try:
+                    log.write(line)
+                    log.flush()
+                except OSError as e:  # a half-written row is dropped and restored from the checkpoint on resume
+                    with contextlib.suppress(OSError):
+                        log.close()  # closes even where its flush fails again; leaving the `with` then cannot raise
+                    raise GralbError(f"could not write iteration {it}'s row of {metrics_path}: {e.strerror or e}; "
+                                     f"its checkpoint is whole (free space, then --resume)") from None
                 event("after_row", it)
                 for k, v in row.items():
                     if isinstance(v, list) and k != "seeds":

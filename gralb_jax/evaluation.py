@@ -15,6 +15,7 @@ from gralb_jax import envs, online, planners
 from gralb_jax import policy_gradient as pg
 from gralb_jax.errors import GralbError
 from gralb_jax.numerics import over_seeds
+from gralb_jax.programs import Program
 
 # log10 bin edges of the K-step error histograms (Fig. 8): 1e-4 .. 1e4; values outside go to the ends.
 HIST_EDGES = np.linspace(-4.0, 4.0, 41)
@@ -64,14 +65,14 @@ def make_rollouts(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M
     def program(keys, p, nm, b, e):
         return over_seeds(lambda k, pp, nn: one(jax.random.split(k, n), pp, nn, b, e))(keys, p, nm)
 
-    compiled = {}
+    compiled = Program(program, compiler_options)
 
     def run(keys, params, norm, explore: bool = False):
-        args = (keys, params, norm, batch, jnp.bool_(explore))
-        if "fn" not in compiled:
-            compiled["fn"] = jax.jit(program).lower(*args).compile(compiler_options=compiler_options or {})
-        return jax.device_get(compiled["fn"](*args))
+        return jax.device_get(compiled(keys, params, norm, batch, jnp.bool_(explore)))
 
+    # Lower now, compile in the returned job (e.g. on a background thread while training runs).
+    run.precompile = lambda keys, params, norm, explore=False: compiled.precompile(keys, params, norm, batch,
+                                                                                    jnp.bool_(explore))
     return run
 
 
@@ -102,6 +103,7 @@ def make_model_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerCo
         return [{**summarise(env, _per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
                  "_seconds": seconds} for s in range(roll.reward.shape[0])]
 
+    evaluate_fn.precompile = run.precompile
     return evaluate_fn
 
 
@@ -158,9 +160,10 @@ def summarise(env: envs.Env, roll, tasks: dict, episodes: int, episode_length: i
             "episode_length": episode_length,
             "description": tasks[letter][0],
             "failed_episodes": int(np.asarray(env.failed(roll.obs[sl])).any(axis=-1).sum()),
-            # a simulation that diverged (non-finite or beyond dataset.MAX_ABS_OBS): its return means nothing
-            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(roll.obs[sl], roll.act[sl],
-                                                                       roll.next_obs[sl]))).sum()),
+            # a simulation that diverged (the env's flag: reset mid-episode, or non-finite or beyond
+            # dataset.MAX_ABS_OBS): its return is not that of one episode of the task
+            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(roll.obs[sl], roll.act[sl], roll.next_obs[sl],
+                                                                       roll.diverged[sl]))).sum()),
         }
         if M is not None and K is not None:
             T = roll.err_post.shape[-1]
@@ -225,19 +228,27 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
     def program(key, params, obs_norm):
         return jax.vmap(one, in_axes=(0, None, None, 0))(jax.random.split(key, n), params, obs_norm, batch)
 
-    compiled = {}
+    compiled = Program(over_seeds(program), compiler_options)
 
     def evaluate_fn(keys, params, obs_norm):
         t0 = time.perf_counter()
-        if "fn" not in compiled:
-            compiled["fn"] = jax.jit(over_seeds(program)).lower(keys, params, obs_norm).compile(
-                compiler_options=compiler_options or {})
-        paths, ret_pre = jax.device_get(compiled["fn"](keys, params, obs_norm))
+        paths, ret_pre = jax.device_get(compiled(keys, params, obs_norm))
         seconds = time.perf_counter() - t0
         return [{**summarise_paths(env, _per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
                  "_seconds": seconds} for s in range(paths.reward.shape[0])]
 
+    evaluate_fn.precompile = compiled.precompile
     return evaluate_fn
+
+
+def policy_evaluate(fn):
+    """`evaluate(keys, state, explore=False)` of a `make_policy_evaluator` fn on a policy state (params,
+    obs_norm), with its `precompile(keys, state)`; a policy has no random-action anchor, explore is unused."""
+    def evaluate(keys, state, explore=False):
+        return fn(keys, state.params, state.obs_norm)
+
+    evaluate.precompile = lambda keys, state, explore=False: fn.precompile(keys, state.params, state.obs_norm)
+    return evaluate
 
 
 def summarise_paths(env: envs.Env, paths, ret_pre, tasks: dict, episodes: int, episode_length: int,
@@ -252,7 +263,8 @@ def summarise_paths(env: envs.Env, paths, ret_pre, tasks: dict, episodes: int, e
             "return_mean": float(ret.mean()), "return_std": float(ret.std()), "episodes": episodes,
             "episode_length": episode_length, "description": tasks[letter][0],
             "failed_episodes": int(np.asarray(env.failed(paths.obs[sl])).any(axis=-1).sum()),
-            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(paths.obs[sl], paths.act[sl], nxt))).sum()),
+            "diverged_episodes": int((~np.asarray(ds_lib.finite_paths(
+                paths.obs[sl], paths.act[sl], nxt, None if paths.diverged is None else paths.diverged[sl]))).sum()),
         }
         pre = np.asarray(ret_pre)[sl]
         if np.all(np.isfinite(pre)):

@@ -141,10 +141,10 @@ class Trainer:
         keys, tasks = shd.shard_leading((jax.random.split(key_roll, cfg.num_envs), tasks), self.mesh)
         explore = state.iteration == 0
         roll = self.rollout(keys, state.params, state.norm, tasks, explore)
-        data = ds_lib.add_paths(state.data, roll.obs, roll.act, roll.next_obs)
+        data = ds_lib.add_paths(state.data, roll.obs, roll.act, roll.next_obs, roll.diverged)
         norm = ds_lib.fit(data)
-        # Metrics of the paths kept in the dataset; a non-finite path is counted, not averaged.
-        kept = ds_lib.finite_paths(roll.obs, roll.act, roll.next_obs)
+        # Metrics of the paths kept in the dataset; a non-finite or diverged path is counted, not averaged.
+        kept = ds_lib.finite_paths(roll.obs, roll.act, roll.next_obs, roll.diverged)
         w = jnp.where(kept[:, None], roll.err_valid, 0.0)
         pre_mean, pre_median = online.masked_mean_median(roll.err_pre, w)
         post_mean, post_median = online.masked_mean_median(roll.err_post, w)

@@ -63,6 +63,7 @@ class Rollout:
     err_post: jax.Array  # K-step error after adaptation on the M before
     err_valid: jax.Array  # 1 where a full M + K history existed
     pred_return: jax.Array  # the planner's top predicted return over its horizon (NaN under random actions)
+    diverged: jax.Array  # True at a step whose physics diverged and was reset (`EnvState.diverged`)
 
 
 def masked_mean_median(e, w):
@@ -118,7 +119,7 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
     def rollout(key, params, norm, task, explore) -> Rollout:
         key_reset, key_steps = jax.random.split(key)
         state = env.reset(key_reset, task)
-        hist = History.create(max(W, 1), O, A)
+        hist = empty = History.create(max(W, 1), O, A)
         mean = planners.init_plan(planner_cfg, A)
         pre_model = learner.unadapted(params)
         control_step = make_control_step(learner, planner_cfg)
@@ -142,9 +143,11 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
             err_post = learner.loss(lagged, norm, future)
             err_pre = learner.loss(pre_model, norm, future)
             nxt = env.step(state, action)
-            hist = hist.push(state.obs, action, nxt.obs, t)
+            # After a reset of diverged physics the window restarts empty: its transitions, and this one (into
+            # the reset state), are not the dynamics the model should adapt to.
+            hist = jax.tree.map(lambda e, h: jnp.where(nxt.diverged, e, h), empty, hist.push(state.obs, action, nxt.obs, t))
             out = (state.obs, action, nxt.obs, nxt.reward, err_pre, err_post, (t >= W).astype(jnp.float32),
-                   pred.astype(jnp.float32))
+                   pred.astype(jnp.float32), nxt.diverged)
             return (nxt, hist, mean), out
 
         _, outs = jax.lax.scan(body, (state, hist, mean), jax.random.split(key_steps, episode_length))

@@ -98,11 +98,13 @@ def finish_iteration(state: PolicyState, params, obs, key, steps: int, metrics: 
 @struct.dataclass
 class Paths:
     """Rollouts of a policy: obs [..., T, O] (the observation each action was taken at), act [..., T, A]
-    (the sampled action, before the env clips it to [-1, 1]), reward [..., T]."""
+    (the sampled action, before the env clips it to [-1, 1]), reward [..., T]; diverged [..., T] the env's
+    flag of a step whose physics diverged and was reset (None where not recorded)."""
 
     obs: jax.Array
     act: jax.Array
     reward: jax.Array
+    diverged: jax.Array | None = None
 
 
 def make_policy_rollout(env, policy, episode_length: int):
@@ -116,10 +118,10 @@ def make_policy_rollout(env, policy, episode_length: int):
         def body(s, key_t):
             act = policy.act(params, obs_norm, s.obs, key_t, deterministic)
             s1 = env.step(s, jnp.clip(act, -1.0, 1.0))
-            return s1, (s.obs, act, s1.reward)
+            return s1, (s.obs, act, s1.reward, s1.diverged)
 
-        _, (obs, act, rew) = jax.lax.scan(body, s0, jax.random.split(key_act, episode_length))
-        return Paths(obs, act, rew)
+        _, (obs, act, rew, diverged) = jax.lax.scan(body, s0, jax.random.split(key_act, episode_length))
+        return Paths(obs, act, rew, diverged)
 
     return rollout
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import multiprocessing
 import os
 import sys
 import time
@@ -223,6 +224,37 @@ def phase(what: str, enabled: bool = True):
     yield
     if enabled:
         print(f"{what.split(' (')[0]}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
+
+class Bar:
+    """Progress over `total` steps of `desc`: a tqdm bar on a terminal; elsewhere (a log file, a grid's worker
+    process) a line per step on stderr ("desc: 3/8 ret=-1.2"), which a log keeps readable; nothing where
+    disabled (--no-progress). `set_postfix(**shown)` adds the newest figures; iterate it like range."""
+
+    def __init__(self, steps, total: int, desc: str, enabled: bool = True, initial: int = 0):
+        self.steps, self.total, self.desc, self.enabled, self.initial = steps, total, desc, enabled, initial
+        # a bar from each of a grid's worker processes would overwrite the others' on one terminal
+        self.tty = enabled and sys.stderr.isatty() and multiprocessing.current_process().name == "MainProcess"
+        self._tqdm = None
+        self._shown = {}
+
+    def __iter__(self):
+        if self.tty:
+            from tqdm import tqdm  # noqa: PLC0415 - only where a terminal shows it
+
+            self._tqdm = tqdm(self.steps, initial=self.initial, total=self.total, desc=self.desc)
+            yield from self._tqdm
+            return
+        for i, step in enumerate(self.steps):
+            yield step
+            if self.enabled:
+                shown = " ".join(f"{k}={v}" for k, v in self._shown.items())
+                print(f"{self.desc}: {self.initial + i + 1}/{self.total} {shown}".rstrip(), file=sys.stderr, flush=True)
+
+    def set_postfix(self, **shown):
+        self._shown = shown
+        if self._tqdm is not None:
+            self._tqdm.set_postfix(**shown)
 
 
 def summary(doc: str) -> str:

@@ -53,8 +53,24 @@ def main(argv=None, on_event=None):
     workdir = runtime.check_output_dir(args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}"),
                                        "--workdir")
     print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
+    T = experiment.eval_episode_length(cfg)
+    keys = experiment.init_keys(cfg, offset=1)
+    final = {}
+
+    def evaluator(exp):
+        if not final:
+            final["letters"] = evaluation.resolve_tasks(exp.env, cfg.eval.tasks, T)
+            final["evaluate"] = experiment.make_evaluator(exp, final["letters"], cfg.eval.episodes, T)
+        return final["letters"], final["evaluate"]
+
+    def precompile(exp, state):
+        """The evaluation's program, compiled beside the training programs and while training runs (where
+        `driver.train` does that: off the CPU)."""
+        return [] if exp.env.offline else [evaluator(exp)[1].precompile(keys, state)]
+
     state, history, exp = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
-                                time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event)
+                                time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event,
+                                precompile=None if args.no_eval else precompile)
     for row in history:
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
     if args.no_eval:
@@ -62,12 +78,11 @@ def main(argv=None, on_event=None):
     if exp.env.offline:
         print(f"evaluate on the simulated robot: python -m gralb_jax.robot evaluate --grbal {workdir} --mb MB_WORKDIR")
         return
-    T = experiment.eval_episode_length(cfg)
-    letters = evaluation.resolve_tasks(exp.env, cfg.eval.tasks, T)
+    letters, evaluate = evaluator(exp)
     what = (f"evaluating on {len(letters)} test tasks x {cfg.eval.episodes} episodes x {cfg.num_seeds} seed(s) of {T} "
-            "steps, one program (compiled first)")
+            "steps, one program (compiled first, unless during training)")
     with runtime.phase(what, not args.no_progress):
-        res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T)
+        res = evaluate(keys, state)
     print(experiment.format_tables(exp, res))
     runtime.write_json(os.path.join(workdir, "eval.json"), {"config": cfg.to_dict(), "seeds": list(exp.seeds),
                                                             "results": res})

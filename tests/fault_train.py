@@ -1,6 +1,8 @@
 """`python tests/fault_train.py ITERATION:POINT [train arguments]`: `python -m gralb_jax.train` with a hook
-that ends the process (exit status 137, as a kill -9) at POINT of that iteration's save, one of
-`driver.SAVE_POINTS` or mid_row (half the metrics row written, then the stop)."""
+(ITERATION:POINT, or - for none) that ends the process (exit status 137, as a kill -9) at POINT of that iteration's save, one of
+`driver.SAVE_POINTS` or mid_row (half the metrics row written, then the stop); or full_row, where the metrics
+file's writes go to /dev/full from that row on (a disk that filled up) and the process goes on.
+GRALB_TEST_MAX_FILE_BYTES=N: no file the process writes may grow beyond N bytes (RLIMIT_FSIZE)."""
 
 import os
 import sys
@@ -11,11 +13,14 @@ from gralb_jax.driver import SAVE_POINTS
 
 def stop_at(spec: str):
     iteration, point = spec.split(":")
-    if point not in (*SAVE_POINTS, "mid_row"):
+    if point not in (*SAVE_POINTS, "mid_row", "full_row"):
         raise SystemExit(f"unknown save point {point!r}")
 
     def on_event(at, it, log=None, line=None):
         if it != int(iteration):
+            return
+        if point == "full_row" and at == "before_row":
+            os.dup2(os.open("/dev/full", os.O_WRONLY), log.fileno())
             return
         if point == "mid_row" and at == "before_row":
             log.write(line[: len(line) // 2])
@@ -29,5 +34,10 @@ def stop_at(spec: str):
 
 
 if __name__ == "__main__":
-    hook = stop_at(sys.argv[1])
+    if os.environ.get("GRALB_TEST_MAX_FILE_BYTES"):  # no file may grow beyond it: a write past it fails as on a full disk
+        import resource
+
+        limit = int(os.environ["GRALB_TEST_MAX_FILE_BYTES"])
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    hook = None if sys.argv[1] == "-" else stop_at(sys.argv[1])
     runtime.run_cli(lambda: train.main(sys.argv[2:], on_event=hook))

@@ -33,6 +33,12 @@ def test_add_paths_leaves_out_non_finite_paths():
     assert int(ds.num_paths) == 6
     np.testing.assert_array_equal(ds.obs[jnp.array([2, 3, 4, 0])], obs2)
     np.testing.assert_array_equal(ds.obs[1], obs[3])
+    # A path whose physics the env flagged as diverged (finite: it was reset) is left out too.
+    flag = jnp.zeros((4, T), bool).at[0, 2].set(True)
+    np.testing.assert_array_equal(ds_lib.finite_paths(obs2, act2, nxt2, flag), [False, True, True, True])
+    ds = ds_lib.add_paths(ds, obs2, act2, nxt2, flag)
+    assert int(ds.num_paths) == 9
+    np.testing.assert_array_equal(ds.obs[jnp.array([1, 2, 3])], obs2[1:])
 
 
 def test_normalizer_of_the_stored_paths_only():

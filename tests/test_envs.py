@@ -393,3 +393,54 @@ def test_physics_matmuls_run_at_full_precision_whatever_the_default(ant):
     dots = re.findall(r"stablehlo.dot_general[^\n]*", text)
     assert dots and all("HIGHEST" in d for d in dots), [d for d in dots if "HIGHEST" not in d][:2]
     assert "HIGHEST" not in model_text  # the default itself is untouched
+
+
+def test_diverged_physics_is_flagged_and_restarts_at_rest_as_in_the_c_engine():
+    """The arm under a force 1500x its strongest training one: MJX flags the step whose qvel passes the
+    bound no later than C MuJoCo warns of a bad qacc and resets, restarts from qpos0 at rest with a 0
+    reward, and stays finite; a training force is never flagged. Evaluation counts the episode."""
+    from gralb_jax import evaluation, online
+    from gralb_jax.envs.arm import _down
+
+    env = envs.make("arm_force")
+    acts = _actions(env.action_size, 40)
+    T = len(acts)
+    rolls, c_first = [], []
+    for g in (2.0, 3000.0):
+        task = env.constant_task(_down(g))
+
+        def body(s, a):
+            s1 = env.step(s, a)
+            return s1, (s.obs, s1.obs, s1.reward, s1.diverged, s1.data.qpos, s1.data.qvel)
+
+        s0 = jax.jit(env.reset)(jax.random.PRNGKey(0), task)
+        rolls.append(jax.device_get(jax.jit(lambda s, a: jax.lax.scan(body, s, a)[1])(s0, jnp.asarray(acts))))
+        m = env._build_mj_model()
+        env.apply_task_to_mj_model(m, _down(g))
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = np.asarray(s0.data.qpos), np.asarray(s0.data.qvel)
+        env.apply_task_to_mj_data(d, _down(g))
+        lo, hi = m.actuator_ctrlrange.T
+        first = None
+        for t, a in enumerate(acts):
+            d.ctrl[:] = lo + (a + 1) * 0.5 * (hi - lo)
+            mujoco.mj_step(m, d)
+            if first is None and d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+                first = t
+        c_first.append(first)
+    (_, _, _, calm, _, _), (obs, nxt, rew, flag, qpos, qvel) = rolls
+    assert not calm.any() and c_first[0] is None
+    steps = np.flatnonzero(flag)
+    assert c_first[1] is not None and len(steps) and steps[0] <= c_first[1], (steps, c_first)
+    np.testing.assert_allclose(qpos[steps], np.broadcast_to(env.mj_model.qpos0, qpos[steps].shape), atol=1e-6)
+    np.testing.assert_array_equal(qvel[steps], 0.0)
+    assert (rew[steps] == 0).all() and np.isfinite(nxt).all() and np.isfinite(rew).all()
+
+    zeros = np.zeros((2, T), np.float32)
+    roll = online.Rollout(obs=np.stack([rolls[0][0], obs]), act=np.stack([acts, acts]),
+                          next_obs=np.stack([rolls[0][1], nxt]), reward=np.stack([rolls[0][2], rew]),
+                          err_pre=zeros, err_post=zeros, err_valid=zeros, pred_return=zeros + np.nan,
+                          diverged=np.stack([calm, flag]))
+    tasks = {"k": ("calm", None), "x": ("diverging", None)}
+    out = evaluation.summarise(env, roll, tasks, episodes=1, episode_length=T)
+    assert out["k"]["diverged_episodes"] == 0 and out["x"]["diverged_episodes"] == 1

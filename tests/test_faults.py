@@ -25,10 +25,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "trainer.num_iterations=3"]
 
 
-def _train_cli(workdir, *extra, fault=None):
-    """`python -m gralb_jax.train`, or with fault="ITERATION:POINT" the same stopped there (fault_train.py)."""
+def _train_cli(workdir, *extra, fault=None, max_file_bytes=None):
+    """`python -m gralb_jax.train`, or with fault="ITERATION:POINT" the same stopped there (fault_train.py);
+    max_file_bytes: no file it writes may grow beyond that (a write past it fails as on a full disk)."""
     env = dict(os.environ, PYTHONPATH=ROOT)
-    cmd = [os.path.join(ROOT, "tests", "fault_train.py"), fault] if fault else ["-m", "gralb_jax.train"]
+    if max_file_bytes:
+        env["GRALB_TEST_MAX_FILE_BYTES"] = str(max_file_bytes)
+    script = os.path.join(ROOT, "tests", "fault_train.py")
+    cmd = [script, fault or "-"] if fault or max_file_bytes else ["-m", "gralb_jax.train"]
     return subprocess.run([sys.executable, *cmd, *ARGS, "--workdir", workdir, *extra],
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
 
@@ -60,6 +64,23 @@ def test_a_stop_at_any_point_of_the_save_loses_nothing(point, straight, tmp_path
     rows = _rows(wd)
     assert [row["iteration"] for row in rows] == [0, 1, 2], [row["iteration"] for row in rows]
     assert all(np.isfinite(row["train_loss_post"]) for row in rows)
+    got, want = (experiment.load(d)[1].params for d in (wd, straight))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6), got, want)
+
+
+@pytest.mark.parametrize("fault,max_file_bytes,what", [
+    (None, 20_000, "could not write the checkpoint of iteration"),  # the dataset outgrows the limit
+    ("1:full_row", None, "could not write iteration 1's row"),
+])
+def test_a_full_disk_ends_in_one_error_and_resume_loses_nothing(fault, max_file_bytes, what, straight, tmp_path):
+    wd = str(tmp_path / "full")
+    r = _train_cli(wd, fault=fault, max_file_bytes=max_file_bytes)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and "Traceback" not in r.stderr and lines[-1].startswith(f"error: {what}"), r.stderr[-2000:]
+    assert len([x for x in lines if "error" in x.lower()]) == 1, lines
+    assert not [n for n in os.listdir(os.path.join(wd, "checkpoints")) if "tmp" in n]  # nothing half-written left
+    _train_here(wd, "--resume")
+    assert [row["iteration"] for row in _rows(wd)] == [0, 1, 2]
     got, want = (experiment.load(d)[1].params for d in (wd, straight))
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6), got, want)
 
@@ -143,6 +164,12 @@ def test_a_diverged_path_stays_out_of_the_dataset():
 def test_a_bridge_refuses_a_checkpoint_of_another_env(straight):
     with pytest.raises(GralbError, match="trained on hc_disabled; the bridge runs millirobot checkpoints"):
         experiment.load_policy(straight)
+    # The command line: one error line, and no traceback of a checkpoint reader left open at exit.
+    r = subprocess.run([sys.executable, "-m", "gralb_jax.robot", "bridge", "--robot", "udp://127.0.0.1:9",
+                        "--checkpoint", straight], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=ROOT))
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("error: "), r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and "Event loop is closed" not in r.stderr, r.stderr[-2000:]
 
 
 def test_a_malformed_dataset_schema_is_refused(tmp_path):

@@ -49,7 +49,8 @@ class PointGoal(envs.Env):
         raise NotImplementedError  # the goal is task data: step computes the reward
 
     def reset(self, key, task):
-        return EnvState(data=None, obs=jnp.zeros(2), reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
+        return EnvState(data=None, obs=jnp.zeros(2), reward=jnp.float32(0.0), step=jnp.int32(0), task=task,
+                        diverged=jnp.bool_(False))
 
     def step(self, state, action):
         goal = state.task.at(state.step)

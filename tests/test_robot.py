@@ -461,3 +461,26 @@ def test_millirobot_figures_state_the_table_s_costs(tmp_path):
     ev.plot_xy(results, str(tmp_path / "xy.png"), "training terrains")
     ev.plot_costs(results, str(tmp_path / "costs.png"))
     assert os.path.getsize(tmp_path / "xy.png") > 1000 and os.path.getsize(tmp_path / "costs.png") > 1000
+
+
+def test_a_replayed_hello_is_refused_and_moves_nothing():
+    """A HELLO and the frames after it, replayed from 3 s earlier: the HELLO's number already began a session,
+    so it is refused (and changes nothing), and the frames after it are refused as before the session. A
+    fresh HELLO (a reboot's new random number) still starts a session."""
+    f = P.Filter(P.STATE, max_age=0.05)
+    s = np.zeros(24)
+    start = P.session_start()
+    hello = P.encode(P.HELLO, start, 100.0, ())
+    old = [P.encode(P.STATE, start + k, 100.0 + 0.02 * k, s) for k in range(1, 51)]
+    assert f.accept(hello, 5.0)[1] == "hello"
+    assert all(f.accept(frame, 5.0 + 0.02 * (k + 1))[1] == "accepted" for k, frame in enumerate(old))
+    reboot = P.session_start()
+    assert f.accept(P.encode(P.HELLO, reboot, 103.0, ()), 8.0)[1] == "hello"  # a reboot: a new random number
+    before = (f.last_seq, f.session_stamp, f.min_offset)
+    assert f.accept(hello, 8.1)[1] == "replayed_hello"
+    assert (f.last_seq, f.session_stamp, f.min_offset) == before
+    assert [f.accept(frame, 8.1)[1] for frame in old] == ["before_session"] * 50
+    assert f.accept(P.encode(P.STATE, reboot + 1, 103.02, s), 8.02 + 0.001)[1] == "accepted"
+    assert f.counts["replayed_hello"] == 1 and f.restarts == 2
+    starts = {P.session_start() for _ in range(1000)}
+    assert len(starts) == 1000 and all(1 <= x < 2**31 for x in starts)

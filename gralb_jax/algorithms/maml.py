@@ -111,7 +111,7 @@ def _evaluator(env, policy, sections, letters, episodes, episode_length, compile
     prepare = adapt_before_episode(policy, rollout, sections["trainer"].rollouts_per_task)
     fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail,
                                           prepare)
-    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+    return evaluation.policy_evaluate(fn)
 
 
 ALGORITHM = Algorithm("maml", {"trainer": MAMLConfig, "policy": pg.PolicyConfig}, policy_search_defaults, _build,

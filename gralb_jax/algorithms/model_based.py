@@ -88,7 +88,11 @@ def _build(env, sections, mesh=None, sample_task=None, arrays=None, num_paths=No
 def _evaluator(env, learner, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
     fn = evaluation.make_model_evaluator(env, learner, sections["planner"], learner.M, learner.K, letters, episodes,
                                    episode_length, compiler_options, detail)
-    return lambda keys, state, explore=False: fn(keys, state.params, state.norm, explore)
+    def evaluate(keys, state, explore=False):
+        return fn(keys, state.params, state.norm, explore)
+
+    evaluate.precompile = lambda keys, state, explore=False: fn.precompile(keys, state.params, state.norm, explore)
+    return evaluate
 
 
 def _entry(name: str, doc: str) -> Algorithm:

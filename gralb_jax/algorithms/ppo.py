@@ -204,7 +204,7 @@ def _build(env, sections, mesh=None, **_):
 
 def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
     fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
-    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+    return evaluation.policy_evaluate(fn)
 
 
 # A PPO run trains on the env's training distribution, a task drawn at each episode's reset: it takes no

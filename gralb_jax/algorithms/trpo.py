@@ -85,7 +85,7 @@ def _build(env, sections, mesh=None, sample_task=None, **_):
 
 def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
     fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
-    return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
+    return evaluation.policy_evaluate(fn)
 
 
 ALGORITHM = Algorithm("trpo", {"trainer": PolicyTrainerConfig, "policy": pg.PolicyConfig}, policy_search_defaults,

@@ -10,6 +10,10 @@ Conventions from the reference implementation (shared/reference_notes.md): one p
 env step (`frame_skip` > 1 splits the env step into that many shorter physics steps), actions in
 [-1, 1]^d mapped linearly to the actuator control range and clipped, reset noise qpos + 0.01 N(0,1)
 and qvel + 0.1 N(0,1), episodes never terminate early.
+
+A step whose physics diverges (a non-finite qpos, qvel or qacc, or |qvel| beyond `max_qvel`) is flagged
+in `EnvState.diverged` and the physics restarts from the model's qpos0 at rest, as C MuJoCo's mj_step
+resets a simulation it finds bad (warnings BADQPOS, BADQVEL, BADQACC); the episode goes on from there.
 """
 
 from __future__ import annotations
@@ -88,6 +92,8 @@ class EnvState:
 
     data: the MJX physics state. obs: [obs_size]. reward: scalar reward of the last step.
     step: int32 number of steps taken since reset. task: the `Task` schedule.
+    diverged: bool, True where the last step's physics diverged and was reset (its reward is 0 and
+      its obs that of the reset state, so its transition is not one of the dynamics).
     """
 
     data: mjx.Data
@@ -95,6 +101,7 @@ class EnvState:
     reward: jax.Array
     step: jax.Array
     task: Task
+    diverged: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,6 +216,10 @@ class MJXEnv(Env):
     # process default: TF32, JAX's GPU default, makes MJX's solver unstable (Playground sets
     # JAX_DEFAULT_MATMUL_PRECISION=highest); the learned model keeps its own precision.
     physics_precision: str = "highest"
+    # A joint speed (rad/s or m/s) 40x beyond any of these robots': under bang-bang random actions on 32
+    # training tasks for 500 steps the largest |qvel| measured was 24.4 (hc_pier; ant 18.3, arm 10.1). C
+    # MuJoCo's bound (mjMAXVAL, 1e10) comes too late in float32, a step or two before NaN.
+    max_qvel: float = 1e3
 
     def __init__(self, frame_skip: int = 1):
         if not isinstance(frame_skip, (int, np.integer)) or isinstance(frame_skip, bool) or frame_skip < 1:
@@ -306,7 +317,8 @@ class MJXEnv(Env):
         with jax.default_matmul_precision(self.physics_precision):
             data = self._kinematics(model, data)
         obs = self.observation(data)
-        return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task)
+        return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task,
+                        diverged=jnp.bool_(False))
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """One env step (`frame_skip` physics steps) under the task segment active at `state.step`;
@@ -327,11 +339,21 @@ class MJXEnv(Env):
                 # ant's step (benchmarks/README.md), and frame_skip is a handful of steps.
                 data = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=self.frame_skip,
                                     unroll=True)[0]
+            diverged = self.diverged(data)
+            # C's mj_resetData: qpos0 at rest and every other field cleared (a NaN warm start would poison the
+            # next solve), the task's data effects kept. Selected before the kinematics the step computes anyway.
+            rest = self._apply_task_data(self._data0, params)
+            data = jax.tree.map(lambda r, d: jnp.where(diverged, r, d), rest, data)
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
             data = self._kinematics(model, data)
         obs = self.observation(data)
-        reward = self.reward(state.obs, action, obs).astype(jnp.float32)
-        return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1)
+        reward = jnp.where(diverged, 0.0, self.reward(state.obs, action, obs)).astype(jnp.float32)
+        return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1, diverged=diverged)
+
+    def diverged(self, data: mjx.Data) -> jax.Array:
+        """True where the physics state has diverged: a non-finite qpos, qvel or qacc, or |qvel| > max_qvel."""
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)) & jnp.all(jnp.isfinite(data.qacc))
+        return ~finite | jnp.any(jnp.abs(data.qvel) > self.max_qvel)
 
     @staticmethod
     def _kinematics(model: mjx.Model, data: mjx.Data) -> mjx.Data:

@@ -78,6 +78,7 @@ def _collect_parser(sub):
     p.add_argument("--robot", default=None, help="udp://HOST:PORT or serial://PORT of a robot speaking the protocol")
     p.add_argument("--condition", default="unknown", help="label of the recorded data (with --robot)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="no progress line per episode on stderr")
 
 
 def run_collect(args):
@@ -88,10 +89,12 @@ def run_collect(args):
         terrains = [t.strip() for t in args.terrains.split(",") if t.strip()]
         if not terrains:
             raise GralbError(f"--terrains {args.terrains!r} names no terrain; choose from {list(sim.CONDITIONS)}")
-        stats = collect_lib.collect_sim(args.out, args.minutes, terrains, args.episode_s, args.seed)
+        stats = collect_lib.collect_sim(args.out, args.minutes, terrains, args.episode_s, args.seed,
+                                        progress=not args.no_progress)
         print(f"wrote {stats['episodes']} episodes to {args.out} in {stats['seconds']:.1f} s")
         return
-    collect_lib.collect_robot(args.robot, args.out, args.minutes, args.episode_s, args.condition, args.seed)
+    collect_lib.collect_robot(args.robot, args.out, args.minutes, args.episode_s, args.condition, args.seed,
+                              progress=not args.no_progress)
 
 
 def _bridge_parser(sub):

@@ -87,7 +87,7 @@ class Bridge:
         self.link, self.policy, self.cfg = transport, policy, cfg
         self.record_dir, self.condition, self.log = record, condition, log
         self.filter = P.Filter(P.STATE, cfg.max_state_age)
-        self.seq = 0
+        self.seq = P.session_start() - 1  # the HELLO, sent first, carries the session's number
         self.rec = _Recorder(record)
         self.stop_sent = 0
 

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from gralb_jax import runtime
 from gralb_jax.envs import millirobot as mr
 from gralb_jax.robot.bridge import Bridge, RobotStopped
 from gralb_jax.robot.controller import RandomSafePolicy
@@ -44,7 +45,7 @@ def run_episode(sim: MillirobotSim, policy, ticks: int):
 
 
 def collect_sim(out: str, minutes: float, terrains=TRAIN_TERRAINS, episode_s: float = 60.0, seed: int = 0,
-                log=print) -> dict:
+                log=print, progress: bool = True) -> dict:
     """`minutes` of random+safety data on each terrain, in episodes of `episode_s` seconds."""
     index = len(glob.glob(os.path.join(out, "episode_*.npz")))
     ticks = int(round(episode_s / mr.CONTROL_DT))
@@ -54,7 +55,8 @@ def collect_sim(out: str, minutes: float, terrains=TRAIN_TERRAINS, episode_s: fl
         sim = MillirobotSim(terrain, seed=seed + 1000 * ti)
         policy = RandomSafePolicy(seed=seed + 1000 * ti)
         rng = np.random.default_rng(seed + ti)
-        for _ in range(episodes):
+        for _ in runtime.Bar(range(episodes), episodes, f"collecting on {terrain} ({episode_s:g} s episodes)",
+                             progress):
             sim.reset(yaw=float(rng.uniform(-np.pi, np.pi)))
             states, setpoints, _ = run_episode(sim, policy, ticks)
             mr.write_episode(out, index, states, setpoints, terrain, {"policy": "random+safety", "seed": seed})
@@ -65,14 +67,15 @@ def collect_sim(out: str, minutes: float, terrains=TRAIN_TERRAINS, episode_s: fl
 
 
 def collect_robot(url: str, out: str, minutes: float, episode_s: float = 60.0, condition: str = "unknown",
-                  seed: int = 0, log=print) -> int:
+                  seed: int = 0, log=print, progress: bool = True) -> int:
     """About `minutes` of random+safety data from the robot at `url`, through the bridge's 10 Hz loop,
     one recorded episode per `episode_s` seconds; returns the number of episodes in `out`."""
     link = open_transport(url)
     policy = RandomSafePolicy(seed)
     index = len(glob.glob(os.path.join(out, "episode_*.npz")))
     try:
-        for _ in range(max(1, int(round(minutes * 60 / episode_s)))):
+        n = max(1, int(round(minutes * 60 / episode_s)))
+        for _ in runtime.Bar(range(n), n, f"collecting from {url} ({episode_s:g} s episodes)", progress):
             run_dir = os.path.join(out, "runs", f"{index:05d}")
             bridge = Bridge(link, policy, record=run_dir, condition=condition)
             try:

@@ -22,17 +22,25 @@ normal and lock the genuine stream out), and so is any number at or below the la
 restarts its counter (a rebooted robot) sends HELLO first; the HELLO starts a new session of the stream,
 its own seq becoming the last one seen and its stamp the start of the session's clock: a frame stamped
 before it (replayed or delayed from before the HELLO), or on a clock seconds away from it (sent before a
-reboot restarted the clock), is refused. A refused frame moves nothing. Over UDP the bridge also takes
-frames only from the robot's address.
+reboot restarted the clock), is refused. A HELLO's seq is the session's number: a sender draws its
+counter's start at random whenever the counter starts (`session_start`, 31 random bits), so a HELLO whose
+number already began a session of this stream is a replay and is refused (`replayed_hello`). A refused frame
+moves nothing. Over UDP the bridge also takes frames only from the robot's address.
 
-The robot's side must: send from the address the bridge sends to, send HELLO when its counter starts,
-apply the newest SETPOINT (by seq), stop its motors on STOP, and stop on its own if no SETPOINT arrives
-for its watchdog period (the simulated robot uses 0.5 s).
+What this guards against: corruption, loss, duplicates, reordering, delay, and frames or HELLOs replayed
+from the robot's own address. It cannot tell a HELLO forged with a fresh number (by someone who can send
+from that address) from a reboot: the protocol holds no secret, so an active forger on the link needs a
+message authentication code, which this version does not have.
+
+The robot's side must: send from the address the bridge sends to, start its counter at a random number
+and send HELLO with it whenever the counter starts, apply the newest SETPOINT (by seq), stop its motors on
+STOP, and stop on its own if no SETPOINT arrives for its watchdog period (the simulated robot uses 0.5 s).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import secrets
 import struct
 import zlib
 
@@ -50,6 +58,12 @@ _HEADER = struct.Struct("<2sBBId")
 _CRC = struct.Struct("<I")
 
 assert len(STATE_FIELDS) == PAYLOAD_LEN[STATE]
+
+
+def session_start() -> int:
+    """A counter's first number, the HELLO's seq: 31 random bits (a number an earlier boot repeats only by
+    chance, 1 in 2^31; below 2^31, so that 2^31 frames, 497 days at 50 Hz, follow before uint32 wraps)."""
+    return 1 + secrets.randbelow(2**31 - 1)
 
 
 class ProtocolError(ValueError):
@@ -114,7 +128,8 @@ class Filter:
     Staleness compares clocks without assuming they agree: the smallest (receive - send) time seen
     estimates the clock offset plus the best-case latency; a message whose (receive - send) exceeds
     it by more than `max_age` seconds arrived late and is rejected.
-    A session: the HELLO's stamp anchors the sender's clock (its receive - send time is the offset to start
+    A session: a HELLO whose seq already began a session is a replay (`replayed_hello`) and changes nothing;
+    otherwise the HELLO's stamp anchors the sender's clock (its receive - send time is the offset to start
     from), so a frame stamped before the HELLO (replayed or delayed from before it: `before_session`), or
     whose receive - send time lies more than `max_clock_jump` below the session's (a frame of another clock,
     sent before a reboot restarted it: `other_clock`), is refused and changes nothing.
@@ -128,6 +143,7 @@ class Filter:
         self.last_seq: int | None = None
         self.min_offset: float | None = None
         self.session_stamp: float | None = None  # the stamp of the HELLO that started the session
+        self.sessions: set[int] = set()  # the seq of every HELLO that started a session
         self.counts: dict[str, int] = {"accepted": 0}
 
     def reject(self, reason: str):
@@ -146,6 +162,9 @@ class Filter:
     def check(self, msg: Message, recv_time: float):
         """accept() for a frame already decoded; a HELLO returns (None, "hello") after restarting the stream."""
         if msg.kind == HELLO:
+            if msg.seq in self.sessions:
+                return self.reject("replayed_hello")
+            self.sessions.add(msg.seq)
             self.last_seq, self.session_stamp, self.min_offset = msg.seq, msg.stamp, recv_time - msg.stamp
             self.restarts += 1
             self.counts["hello"] = self.counts.get("hello", 0) + 1

@@ -232,7 +232,7 @@ def serve(sim: MillirobotSim, url: str, state_hz: float = 50.0, speed: float = 1
     """
     link = open_transport(url, listen=True)
     incoming = P.Filter(P.SETPOINT, max_age=1.0)
-    seq, period, hello_sent = 0, 1.0 / state_hz, False
+    seq, period, hello_sent = P.session_start() - 1, 1.0 / state_hz, False
     last_cmd = -np.inf
     start = next_t = time.monotonic()
     log(f"millirobot sim ({sim.name}) listening on {link.address[0]}:{link.address[1]}, speed x{speed}")

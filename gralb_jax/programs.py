@@ -1,0 +1,82 @@
+"""A jitted function compiled once, optionally ahead of its first call and on another thread.
+
+XLA compiles with the GIL released, so programs lowered on the main thread compile side by side on the
+cores (`start_all`), and one compiled on a background thread overlaps whatever the main thread runs next
+(the end-of-training evaluation compiles while training runs; XLA's CPU runtime uses one pool thread per
+process here, leaving the other core free).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import queue
+import threading
+import time
+
+import jax
+
+
+class Program:
+    """`fn` under `jax.jit`, compiled on its first call, or ahead of it: `precompile(*args)` lowers it now (on
+    the calling thread: tracing is not thread-safe against a concurrent trace of the same function) and
+    returns a job that compiles it; a call made while the job runs waits for it instead of compiling again."""
+
+    def __init__(self, fn, compiler_options: dict | None = None, donate_argnums=()):
+        self._jit = jax.jit(fn, donate_argnums=donate_argnums)
+        self._options = compiler_options or {}
+        self._lock = threading.Lock()
+        self._compiled = None
+        self.compile_s: float | None = None
+
+    def precompile(self, *args):
+        """Lower for args (arrays or ShapeDtypeStructs) and return a zero-argument job that compiles."""
+        lowered = self._jit.lower(*args)
+
+        def job():
+            with self._lock:
+                if self._compiled is None:
+                    t0 = time.perf_counter()
+                    self._compiled = lowered.compile(compiler_options=self._options)
+                    self.compile_s = time.perf_counter() - t0
+            return self
+
+        return job
+
+    def __call__(self, *args):
+        if self._compiled is None:
+            with self._lock:  # held by a running job until it has compiled
+                if self._compiled is None:
+                    t0 = time.perf_counter()
+                    self._compiled = self._jit.lower(*args).compile(compiler_options=self._options)
+                    self.compile_s = time.perf_counter() - t0
+        return self._compiled(*args)
+
+
+def start_all(jobs: list, workers: int | None = None) -> list[cf.Future]:
+    """Run `precompile` jobs on up to `workers` daemon threads (default: one per core; an exit does not wait
+    for them), taken in order as threads come free; a Future per job. A call of a Program whose job is still
+    running waits for it; a job that failed leaves the compile to the call, which raises where it is reported."""
+    todo = queue.SimpleQueue()
+    futures = []
+    for job in jobs:
+        futures.append(cf.Future())
+        todo.put((job, futures[-1]))
+
+    def worker():
+        while True:
+            try:
+                job, future = todo.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                future.set_result(job())
+            except Exception as e:  # noqa: BLE001 - handed to whoever waits on the future
+                future.set_exception(e)
+
+    for _ in range(min(len(jobs), workers or os.cpu_count() or 1)):
+        threading.Thread(target=worker, name="precompile", daemon=True).start()
+    return futures
+
+
+__all__ = ["Program", "start_all"]
