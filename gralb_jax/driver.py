@@ -86,7 +86,7 @@ def _restore_extended(workdir, step, saved: Config, state):
 
 def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True, log_fn=None, stop_after=None,
           time_budget_s: float | None = None, collect_sim: bool = False, on_iteration=None, on_event=None,
-          precompile=None):
+          precompile=None, compile_ahead: bool | None = None):
     """Run Algorithm 1 under cfg in workdir; returns (final TrainState, per-iteration metrics, Experiment).
     The workdir is locked while it runs (`runtime.FolderLock`): a second training there is refused.
 
@@ -100,15 +100,16 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
       evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
     on_event(point, iteration, **context): called at each of `SAVE_POINTS`.
     precompile(exp, state) -> [job]: `Program.precompile` jobs of programs to be run after training (its
-      evaluation), compiled beside the training programs and during training.
+      evaluation), compiled beside the training programs and during training where compile_ahead is on
+      (None: off the CPU only; see below).
     """
     with runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}"):
         return _train(cfg, workdir, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
-                      on_event, precompile)
+                      on_event, precompile, compile_ahead)
 
 
 def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
-           on_event, precompile):
+           on_event, precompile, compile_ahead):
     event = on_event or (lambda point, iteration, **context: None)
     with runtime.phase(f"building {cfg.env}/{cfg.algo}'s trainer", progress):
         exp = experiment.build(cfg, collect_sim_data=collect_sim)
@@ -128,12 +129,12 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     options = experiment.compiler_options(cfg)
     # offline envs have no collection to time apart, the model-free baselines one program per iteration
     split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
-    # Side by side, and what `precompile` asks for while training runs, only off the CPU: there XLA's compiler
-    # and the training programs already use every core (ant, small, first run on 2 cores: 112 s with the
-    # evaluation compiled beside the training program and during training, 103 s one after the other).
-    ahead = precompile is not None and jax.default_backend() != "cpu"
-    what = (f"compiling {cfg.env}/{cfg.algo}'s training iteration{' and evaluation' if ahead else ''} (the first "
-            "run on a 2-core CPU takes a minute or more; the compilation cache keeps it for the next)")
+    # compile_ahead: the training programs side by side, and what `precompile` asks for while training runs. By
+    # default only off the CPU: there XLA's compiler and the training programs already use every core (ant,
+    # small, first run on 2 cores: 112 s with it, 103 s one program after the other; benchmarks/README.md).
+    ahead = (jax.default_backend() != "cpu") if compile_ahead is None else compile_ahead
+    what = (f"compiling {cfg.env}/{cfg.algo}'s training iteration{' and evaluation' if ahead and precompile else ''} "
+            "(the first run on a 2-core CPU takes a minute or more; the compilation cache keeps it for the next)")
     with runtime.phase(what, progress):
         t0 = time.perf_counter()
         if split:
@@ -144,7 +145,8 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
         else:
             programs = {"": Program(trainer.iteration, options, donate_argnums=0)}
             jobs = [programs[""].precompile(state)]
-        futures = start_all(jobs + (list(precompile(exp, state)) if ahead else []), workers=None if ahead else 1)
+        futures = start_all(jobs + (list(precompile(exp, state)) if ahead and precompile else []),
+                            workers=None if ahead else 1)
         for f in futures[:len(jobs)]:
             f.result()
         compile_s = {f"compile_{k}_s" if k else "compile_s": p.compile_s for k, p in programs.items()}

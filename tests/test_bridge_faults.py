@@ -159,6 +159,7 @@ def test_a_quiet_robot_is_stopped_within_its_bound():
     link.close()
     robot.close()
     latency = robot.stop_times[-1] - robot.last_sent
+    print(f"safe stop {latency:.3f} s after the last STATE (timeout {cfg.state_timeout} s)")
     assert cfg.state_timeout < latency < cfg.state_timeout + POLL_S + 0.1, latency
 
 

@@ -393,6 +393,7 @@ def test_train_from_data_and_control_the_robot(tmp_path):
     assert summary["reason"] == "completed" and abs(summary["period_median_s"] - 0.1) < 0.005, summary
     first = read_jsonl(os.path.join(rec, "ticks.jsonl"))[:10]  # the first tick as fast as the others
     assert len(first) == 10 and not any(t["missed_deadline"] for t in first), [t["compute_s"] for t in first]
+    print("first ten ticks' compute (s):", [round(t["compute_s"], 4) for t in first])
     print(f"GrBAL control step (tiny): compile {policy.compile_s:.2f} s, per tick p50 {summary['compute_p50_s']} s")
     assert policy.count == summary["ticks"] - 1  # every transition reached the adaptation history
 

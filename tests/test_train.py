@@ -285,3 +285,24 @@ def test_masked_error_stats_against_numpy():
     assert float(median) == 4.0
     mean0, median0 = masked_mean_median(e, np.zeros_like(w))
     assert float(mean0) == 0.0 and np.isnan(float(median0))
+
+
+def test_compiling_ahead_gives_the_same_run_and_a_compiled_evaluation(trained, tmp_path):
+    """compile_ahead (the default off the CPU): the training programs side by side (split timing: two of them)
+    and the evaluation while training runs: the same parameters as compiled one after the other, and an
+    evaluation that runs from the program compiled on the other thread."""
+    cfg, _, state, _ = trained
+    keys = experiment.init_keys(cfg, offset=1)
+    made = {}
+
+    def precompile(exp, st):
+        made["fn"] = experiment.make_evaluator(exp, ["a"], 1, 24)
+        return [made["fn"].precompile(keys, st)]
+
+    split = cfg.replace(**{"execution.split_timing": True})
+    ahead, history, _ = train(split, str(tmp_path / "ahead"), progress=False, precompile=precompile, compile_ahead=True)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6),
+                 ahead.params, state.params)
+    assert {"compile_collect_s", "compile_train_s", "compile_wall_s"} <= set(history[0])
+    res = made["fn"](keys, ahead)
+    assert np.isfinite(res[0]["a"]["return_mean"])
