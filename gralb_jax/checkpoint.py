@@ -12,13 +12,15 @@ import logging
 import os
 import re
 import shutil
+import sys
+import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from gralb_jax.errors import GralbError
+from gralb_jax.errors import GralbError, WriteError
 
 CHECKSUM_FILE = "gralb_sha256.json"
 # Every state carries a leading seed axis [S]. Checkpoints written before that (no "state_layout" in their
@@ -71,14 +73,26 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
     called between orbax's commit and the checksums (the fault tests stop a process there)."""
     meta = {"config": cfg_dict, "state_layout": STATE_LAYOUT, **(extra or {})}
     step_dir = os.path.join(str(mngr.directory), str(step))
+    running = set(threading.enumerate())
     try:
         with _writer_errors_raised_not_logged():
-            mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
-                                                    meta=ocp.args.JsonSave(meta)))
-            mngr.wait_until_finished()
+            try:
+                mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
+                                                        meta=ocp.args.JsonSave(meta)))
+                mngr.wait_until_finished()
+            except Exception:
+                # The save's other writer threads still run and each prints its own failure (tracebacks from
+                # orbax, tensorstore and asyncio) as it ends: wait for them with stderr closed, so that none
+                # writes into the unfinished folder after it is removed and the error is reported once.
+                with _stderr_discarded():
+                    for thread in set(threading.enumerate()) - running:
+                        thread.join(timeout=60)
+                    with contextlib.suppress(Exception):
+                        mngr.close()
+                raise
     except Exception as e:  # orbax reports a failed write (a full disk) as ValueError, OSError or its own types
-        _discard_unfinished(str(mngr.directory), step)
-        raise GralbError(f"could not write the checkpoint of iteration {step} in {mngr.directory}: {_write_error(e)}; "
+        discard_unfinished(str(mngr.directory), step)
+        raise WriteError(f"could not write the checkpoint of iteration {step} in {mngr.directory}: {_write_error(e)}; "
                          "the checkpoints before it are whole (free space, then --resume)") from None
     if after_commit is not None:
         after_commit()
@@ -92,7 +106,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
         # Without its checksums the step is not trusted by --resume, which falls back to the one before.
         if os.path.exists(tmp):
             os.remove(tmp)
-        raise GralbError(f"could not write the checksums of checkpoint {step_dir}: {e.strerror or e}; "
+        raise WriteError(f"could not write the checksums of checkpoint {step_dir}: {e.strerror or e}; "
                          "--resume goes on from the checkpoint before it (free space first)") from None
 
 
@@ -109,12 +123,30 @@ def _writer_errors_raised_not_logged():
         log.setLevel(level)
 
 
-def _discard_unfinished(directory: str, step: int) -> None:
-    """Remove what a failed save of `step` left: orbax's temporary folder (and a step folder without a commit)."""
+@contextlib.contextmanager
+def _stderr_discarded():
+    """File descriptor 2 to /dev/null meanwhile (threads outside Python write there too)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def discard_unfinished(directory: str, step: int | None = None) -> None:
+    """Remove what a failed or killed save of `step` (None: of any step) left: orbax's temporary folders (and a step
+    folder without its commit marker)."""
     for name in os.listdir(directory) if os.path.isdir(directory) else []:
         path = os.path.join(directory, name)
-        if name.startswith(f"{step}.orbax-checkpoint-tmp") or (
-                name == str(step) and not os.path.exists(os.path.join(path, "commit_success.txt"))):
+        unfinished = ".orbax-checkpoint-tmp" in name if step is None else (
+            name.startswith(f"{step}.orbax-checkpoint-tmp")
+            or (name == str(step) and not os.path.exists(os.path.join(path, "commit_success.txt"))))
+        if unfinished:
             shutil.rmtree(path, ignore_errors=True)
 
 

@@ -18,7 +18,7 @@ from tensorboardX import SummaryWriter
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import experiment, runtime
 from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
-from gralb_jax.errors import GralbError
+from gralb_jax.errors import GralbError, WriteError
 from gralb_jax.programs import Program, start_all
 
 
@@ -115,6 +115,8 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
         exp = experiment.build(cfg, collect_sim_data=collect_sim)
     trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
+    # What a save that failed (a full disk) or was killed left half-written; the checkpoints before it are whole.
+    ckpt.discard_unfinished(os.path.join(workdir, "checkpoints"))
     mngr = ckpt.manager(workdir)
     state = trainer.init(experiment.init_keys(cfg))
     start = 0
@@ -202,7 +204,7 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
                 except OSError as e:  # a half-written row is dropped and restored from the checkpoint on resume
                     with contextlib.suppress(OSError):
                         log.close()  # closes even where its flush fails again; leaving the `with` then cannot raise
-                    raise GralbError(f"could not write iteration {it}'s row of {metrics_path}: {e.strerror or e}; "
+                    raise WriteError(f"could not write iteration {it}'s row of {metrics_path}: {e.strerror or e}; "
                                      f"its checkpoint is whole (free space, then --resume)") from None
                 event("after_row", it)
                 for k, v in row.items():
@@ -221,9 +223,15 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
                 bar.set_postfix(**shown)
                 if log_fn:
                     log_fn(row)
-    finally:
-        writer.close()
-        mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
+    except BaseException:
+        # After a failure (a full disk fails the event file's flush and the manager's pending work too) the
+        # closing must not replace the error being reported.
+        for close in (writer.close, mngr.close):
+            with contextlib.suppress(Exception):
+                close()
+        raise
+    writer.close()
+    mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
     return state, history, exp
 
 

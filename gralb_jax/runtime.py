@@ -13,7 +13,7 @@ import time
 import warnings
 from importlib import metadata
 
-from gralb_jax.errors import GralbError
+from gralb_jax.errors import GralbError, WriteError
 
 # XLA's command-buffer command types: kernels and library calls, plus loops and conditionals as CUDA graph
 # conditional nodes (benchmarks.latency's `command_buffer_with_loops`). A per-executable option replaces
@@ -140,7 +140,7 @@ def write_text(path: str, text: str) -> None:
     except OSError as e:
         if os.path.exists(tmp):
             os.remove(tmp)
-        raise GralbError(f"could not write {path}: {e.strerror or e}") from None
+        raise WriteError(f"could not write {path}: {e.strerror or e}") from None
 
 
 def write_json(path: str, obj, indent: int | None = 1) -> None:
@@ -274,6 +274,13 @@ def run_cli(main_fn) -> None:
     """Run main_fn(); user errors become one line on stderr and exit status 2."""
     try:
         main_fn()
+    except WriteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # Orbax's and tensorboardX's writer threads of the failed write would print their own failures while
+        # the interpreter shuts down (a traceback each); nothing they hold is needed: end here.
+        os._exit(2)
     except GralbError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

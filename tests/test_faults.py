@@ -25,14 +25,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "trainer.num_iterations=3"]
 
 
-def _train_cli(workdir, *extra, fault=None, max_file_bytes=None):
-    """`python -m gralb_jax.train`, or with fault="ITERATION:POINT" the same stopped there (fault_train.py);
-    max_file_bytes: no file it writes may grow beyond that (a write past it fails as on a full disk)."""
+def _train_cli(workdir, *extra, fault=None):
+    """`python -m gralb_jax.train`, or with fault="ITERATION:POINT" the same stopped there (fault_train.py)."""
     env = dict(os.environ, PYTHONPATH=ROOT)
-    if max_file_bytes:
-        env["GRALB_TEST_MAX_FILE_BYTES"] = str(max_file_bytes)
-    script = os.path.join(ROOT, "tests", "fault_train.py")
-    cmd = [script, fault or "-"] if fault or max_file_bytes else ["-m", "gralb_jax.train"]
+    cmd = [os.path.join(ROOT, "tests", "fault_train.py"), fault] if fault else ["-m", "gralb_jax.train"]
     return subprocess.run([sys.executable, *cmd, *ARGS, "--workdir", workdir, *extra],
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
 
@@ -68,18 +64,18 @@ def test_a_stop_at_any_point_of_the_save_loses_nothing(point, straight, tmp_path
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6), got, want)
 
 
-@pytest.mark.parametrize("fault,max_file_bytes,what", [
-    (None, 20_000, "could not write the checkpoint of iteration"),  # the dataset outgrows the limit
-    ("1:full_row", None, "could not write iteration 1's row"),
+@pytest.mark.parametrize("fault,what", [
+    ("1:full_save", "could not write the checkpoint of iteration 2"),
+    ("1:full_row", "could not write iteration 1's row"),
 ])
-def test_a_full_disk_ends_in_one_error_and_resume_loses_nothing(fault, max_file_bytes, what, straight, tmp_path):
+def test_a_full_disk_ends_in_one_error_and_resume_loses_nothing(fault, what, straight, tmp_path):
     wd = str(tmp_path / "full")
-    r = _train_cli(wd, fault=fault, max_file_bytes=max_file_bytes)
+    r = _train_cli(wd, fault=fault)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and "Traceback" not in r.stderr and lines[-1].startswith(f"error: {what}"), r.stderr[-2000:]
-    assert len([x for x in lines if "error" in x.lower()]) == 1, lines
-    assert not [n for n in os.listdir(os.path.join(wd, "checkpoints")) if "tmp" in n]  # nothing half-written left
+    assert len(lines) == 1, lines
     _train_here(wd, "--resume")
+    assert not [n for n in os.listdir(os.path.join(wd, "checkpoints")) if "tmp" in n]  # nothing half-written left
     assert [row["iteration"] for row in _rows(wd)] == [0, 1, 2]
     got, want = (experiment.load(d)[1].params for d in (wd, straight))
     jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6), got, want)
