@@ -140,23 +140,17 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     with runtime.phase(what, progress):
         t0 = time.perf_counter()
         if split:
-            programs = {"collect": Program(trainer.collect, options, donate_argnums=0),
-                        "train": Program(trainer.meta_train, options, donate_argnums=0)}
-            jobs = [programs["collect"].precompile(state),
-                    programs["train"].precompile(jax.eval_shape(trainer.collect, state)[0])]
+            collect = Program(trainer.collect, options, donate_argnums=0)
+            meta_train = Program(trainer.meta_train, options, donate_argnums=0)
+            jobs = [collect.precompile(state), meta_train.precompile(jax.eval_shape(trainer.collect, state)[0])]
         else:
-            programs = {"": Program(trainer.iteration, options, donate_argnums=0)}
-            jobs = [programs[""].precompile(state)]
-        futures = start_all(jobs + (list(precompile(exp, state)) if ahead and precompile else []),
-                            workers=None if ahead else 1)
-        for f in futures[:len(jobs)]:
+            iteration = Program(trainer.iteration, options, donate_argnums=0)
+            jobs = [iteration.precompile(state)]
+        later = list(precompile(exp, state)) if ahead and precompile else []
+        for f in start_all(jobs + later, workers=None if ahead else 1)[:len(jobs)]:
             f.result()
-        compile_s = {f"compile_{k}_s" if k else "compile_s": p.compile_s for k, p in programs.items()}
-        if split:
-            compile_s["compile_wall_s"] = time.perf_counter() - t0
-            collect, meta_train = programs["collect"], programs["train"]
-        else:
-            iteration = programs[""]
+        compile_s = ({"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
+                      "compile_wall_s": time.perf_counter() - t0} if split else {"compile_s": iteration.compile_s})
 
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb"))

@@ -1,9 +1,9 @@
 """A jitted function compiled once, optionally ahead of its first call and on another thread.
 
-XLA compiles with the GIL released, so programs lowered on the main thread compile side by side on the
-cores (`start_all`), and one compiled on a background thread overlaps whatever the main thread runs next
-(the end-of-training evaluation compiles while training runs; XLA's CPU runtime uses one pool thread per
-process here, leaving the other core free).
+XLA compiles with the GIL released, so programs lowered on the main thread can compile side by side
+(`start_all`), and one compiled on a background thread overlaps whatever the main thread runs next (the
+end-of-training evaluation while training runs). Where the compiler and the programs already use every core
+(this 2-core CPU) that gains nothing: `driver.train` does it only off the CPU.
 """
 
 from __future__ import annotations
@@ -32,25 +32,20 @@ class Program:
     def precompile(self, *args):
         """Lower for args (arrays or ShapeDtypeStructs) and return a zero-argument job that compiles."""
         lowered = self._jit.lower(*args)
-
-        def job():
-            with self._lock:
-                if self._compiled is None:
-                    t0 = time.perf_counter()
-                    self._compiled = lowered.compile(compiler_options=self._options)
-                    self.compile_s = time.perf_counter() - t0
-            return self
-
-        return job
+        return lambda: self._compile(lambda: lowered)
 
     def __call__(self, *args):
         if self._compiled is None:
-            with self._lock:  # held by a running job until it has compiled
-                if self._compiled is None:
-                    t0 = time.perf_counter()
-                    self._compiled = self._jit.lower(*args).compile(compiler_options=self._options)
-                    self.compile_s = time.perf_counter() - t0
+            self._compile(lambda: self._jit.lower(*args))
         return self._compiled(*args)
+
+    def _compile(self, lower):
+        with self._lock:  # held by a running job until it has compiled: a call waits for it
+            if self._compiled is None:
+                t0 = time.perf_counter()
+                self._compiled = lower().compile(compiler_options=self._options)
+                self.compile_s = time.perf_counter() - t0
+        return self
 
 
 def start_all(jobs: list, workers: int | None = None) -> list[cf.Future]:

@@ -341,9 +341,9 @@ class MJXEnv(Env):
                                     unroll=True)[0]
             diverged = self.diverged(data)
             # C's mj_resetData: qpos0 at rest and every other field cleared (a NaN warm start would poison the
-            # next solve), the task's data effects kept. Selected before the kinematics the step computes anyway.
-            rest = self._apply_task_data(self._data0, params)
-            data = jax.tree.map(lambda r, d: jnp.where(diverged, r, d), rest, data)
+            # next solve); the next step applies the task's data effects again. Selected before the kinematics
+            # the step computes anyway.
+            data = jax.tree.map(lambda r, d: jnp.where(diverged, r, d), self._data0, data)
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
             data = self._kinematics(model, data)
         obs = self.observation(data)
