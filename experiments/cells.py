@@ -5,6 +5,8 @@ A cell is one (env, algorithm, variant) with all its seeds and one results file 
   random             uniform random actions on the test tasks: the 0 anchor of Fig. 4's normalisation
   grbal, rebal, mb   Algorithm 1 with the preset, evaluated on every test task after every iteration
                      (Fig. 3) and at the end (Figs. 4, 8, 9)
+  grbal_paper        GrBAL with the paper's step sizes: psi itself, free in sign, one per parameter (Eq. 3,
+                     Algorithm 1 line 14), where `grbal` has one bounded psi_max * sigmoid per tensor
   mbde               MB+DE: the mb cell's models with the test-time gradient step, written by the mb cell
   mb_oracle_<task>   MB trained on that test task alone (its switching schedule included) with three times
                      MB's data per iteration (num_envs x 3): the 1 anchor of Fig. 4 for that task
@@ -27,7 +29,7 @@ GRID_ENVS = ("hc_disabled", "ant_crippled", "arm_force", "hc_pier", "hc_slope")
 # The order the figures and tables list the envs in.
 ENV_ORDER = ("hc_disabled", "hc_slope", "hc_pier", "ant_crippled", "arm_force")
 # The kinds of cell `--algos` chooses, in the order they run: the anchors and baselines first.
-KINDS = ("random", "mb", "mbde", "grbal", "rebal", "oracle", "fig7", "trpo", "trpo_converged", "maml", "ppo")
+KINDS = ("random", "mb", "mbde", "grbal", "grbal_paper", "rebal", "oracle", "fig7", "trpo", "trpo_converged", "maml", "ppo")
 # Fig. 7's training force ranges of g (the object's weight is m g): none, narrow, the training range, wide.
 FIG7_RANGES = {"none": (0.0, 0.0), "narrow": (0.5, 1.0), "train": (0.1, 2.0), "wide": (0.0, 6.0)}
 ORACLE_DATA = 3  # the oracle's data per iteration, in multiples of MB's
@@ -37,6 +39,7 @@ _KIND = {
     "mb": ("mb", "", "MB", "tab:blue"),
     "mbde": ("mbde", "", "MB+DE", "tab:green"),
     "grbal": ("grbal", "", "GrBAL", "tab:red"),
+    "grbal_paper": ("grbal", "", "GrBAL (paper's psi)", "tab:pink"),
     "rebal": ("rebal", "", "ReBAL", "tab:orange"),
     "oracle": ("mb", "", "MB oracle", "k"),
     "fig7": ("grbal", "", "GrBAL", "tab:red"),
@@ -45,6 +48,8 @@ _KIND = {
     "maml": ("maml", "converged", "MAML-RL (converged)", "tab:brown"),
     "ppo": ("ppo", "converged", "brax PPO (converged)", "tab:gray"),
 }
+# Settings a kind lays over its algorithm's preset.
+OVERRIDES = {"grbal_paper": {"learner.psi_param": "free", "learner.psi_shape": "parameter"}}
 LABELS = {kind: v[2] for kind, v in _KIND.items()}
 COLORS = {kind: v[3] for kind, v in _KIND.items()}
 
@@ -120,7 +125,7 @@ class Cell:
         if self.budget:
             return get_config(self.env, self.algo, preset, budget=self.budget, **over)
         cfg = get_config(self.env, "mb" if self.kind == "mbde" else self.algo, preset, **{"execution.split_timing": True},
-                         **over)
+                         **OVERRIDES.get(self.kind, {}), **over)
         if self.kind == "oracle":
             return cfg.replace(**{"data.train_task": self.variant, "trainer.num_envs": ORACLE_DATA * cfg.trainer.num_envs})
         if self.kind == "fig7":
@@ -144,4 +149,4 @@ def cells_of(env_name: str, kinds=KINDS) -> list[Cell]:
     return out
 
 
-__all__ = ["COLORS", "Cell", "ENV_ORDER", "LABELS", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]
+__all__ = ["COLORS", "OVERRIDES", "Cell", "ENV_ORDER", "LABELS", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]

@@ -102,8 +102,27 @@ def _header(exp, cell: Cell) -> dict:
             "preset": cfg.preset, "oracle_task": (cfg.data.train_task or None) if cfg.data else None,
             "train_force_range": (list(cfg.data.train_force_range) or None) if cfg.data else None, "seeds": list(exp.seeds), "config": cfg.to_dict(),
             "card": jax.devices()[0].device_kind, "devices": jax.device_count(), "versions": _versions(),
-            "date": datetime.date.today().isoformat(), "dt": exp.env.dt,
-            "env_steps_per_iteration": cfg.steps_per_iteration}
+            "date": datetime.date.today().isoformat(), "code": runtime.code_version(), "dt": exp.env.dt,
+            "env_steps_per_iteration": cfg.steps_per_iteration, **task_levels(exp.env)}
+
+
+def task_levels(env) -> dict:
+    """{"task_levels": {name: shift level}} of a shift family's test tasks (`envs.ShiftFamily`), else {}."""
+    if not isinstance(env, envs.ShiftFamily):
+        return {}
+    return {"task_levels": {name: env.task_level(name) for name in env.test_tasks(100)}}
+
+
+def save_episodes(path: str, letters, episodes: int, results) -> None:
+    """The evaluated episodes of every seed (`evaluation` detail's `_episodes`) as one npz: each field
+    [S, len(letters) * episodes, T, ...] in (task, episode) order, with the task of each episode."""
+    import numpy as np  # noqa: PLC0415
+
+    arrays = {k: np.stack([r["_episodes"][k] for r in results]) for k in evaluation.EPISODE_FIELDS}
+    tasks = np.asarray([k for k in letters for _ in range(episodes)])
+    tmp = f"{path}.tmp{os.getpid()}.npz"
+    np.savez_compressed(tmp, tasks=tasks, **arrays)
+    os.replace(tmp, path)
 
 
 def _write(path: str, obj: dict) -> None:
@@ -214,6 +233,7 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
             result["budget"] = cfg.budget
         if c.kind == "mbde":
             result["trained_as"] = "mb (the mb cell's models, with the test-time step)"
+        save_episodes(os.path.join(workdir, f"episodes_{c.name}.npz"), letters, cfg.eval.episodes, res)
         path = os.path.join(out, c.file)
         _write(path, result)
         written.append(path)
@@ -234,18 +254,36 @@ def run_cell(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: int 
 
 
 def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0, eval_episodes: int | None = None,
-             iteration_episodes: int = 1, progress: bool = True, log=print, jobs: int = 1) -> list[str]:
-    """Every missing cell of the kinds on the envs, in order (`jobs` at once, one process each); returns the
-    cells run."""
+             iteration_episodes: int = 1, progress: bool = True, log=print, jobs: int = 1,
+             cells: list[Cell] | None = None) -> list[str]:
+    """Every missing cell of the kinds on the envs, in order, or of `cells` in their order (`jobs` at once, one
+    process each); returns the cells run."""
     os.makedirs(out, exist_ok=True)
+    if cells is None:
+        cells = [c for env_name in env_names for c in cells_of(env_name, kinds)]
     with runtime.FolderLock(out, f"the {preset} grid"):
-        return _run_grid(preset, seeds, env_names, kinds, out, seed, eval_episodes, iteration_episodes, progress, log,
-                         jobs)
+        return _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs)
 
 
-def _run_grid(preset, seeds, env_names, kinds, out, seed, eval_episodes, iteration_episodes, progress, log, jobs):
+def parse_cells(spec: str) -> list[Cell]:
+    """The cells of "env__name,env__name" (results files' stems), each checked."""
+    out = []
+    for item in (s.strip() for s in spec.split(",") if s.strip()):
+        env, sep, name = item.partition("__")
+        if not sep or env not in envs.SIMULATED_ENVS:
+            raise GralbError(f"--cells: {item!r} is not <env>__<cell> with env one of {list(envs.SIMULATED_ENVS)}")
+        cell = Cell.parse(env, name)
+        if cell.kind == "mbde":
+            raise GralbError(f"--cells: {item!r} is written by {env}__mb (the same models): name that cell")
+        out.append(cell)
+    if not out:
+        raise GralbError(f"--cells: no cell in {spec!r}")
+    return out
+
+
+def _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs):
     todo = []
-    for c in (c for env_name in env_names for c in cells_of(env_name, kinds)):
+    for c in cells:
         why = {o.file: usable(os.path.join(out, o.file), expected_config(o, preset, seeds, seed, eval_episodes))
                for o in c.outputs}
         bad = {f: w for f, w in why.items() if w is not None}
@@ -276,6 +314,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--envs", default=",".join(GRID_ENVS))
     p.add_argument("--algos", default=",".join(KINDS), help=f"kinds of cell to run, of {list(KINDS)}")
+    p.add_argument("--cells", default=None, help="cells to run, in this order, as <env>__<cell> (results files' "
+                   "stems; instead of --envs and --algos)")
     p.add_argument("--out", default=None, help="results folder (default: results/<preset>)")
     p.add_argument("--eval-episodes", type=int, default=None, help="final episodes per task and seed (default: preset's)")
     p.add_argument("--iteration-episodes", type=int, default=1, help="episodes per task and seed after each iteration "
@@ -292,11 +332,12 @@ def main(argv=None):
         raise GralbError(f"--jobs must be at least 1, got {args.jobs}")
     env_names = _names(args.envs, envs.SIMULATED_ENVS, "env")
     algos = _names(args.algos, KINDS, "cell kind")
+    cells = parse_cells(args.cells) if args.cells is not None else None
     runtime.setup()
     out = runtime.check_output_dir(args.out or os.path.join("results", args.preset), "--out")
     t0 = time.perf_counter()
     ran = run_grid(args.preset, args.seeds, env_names, algos, out, args.seed, args.eval_episodes,
-                   args.iteration_episodes, not args.no_progress, jobs=args.jobs)
+                   args.iteration_episodes, not args.no_progress, jobs=args.jobs, cells=cells)
     print(f"ran {len(ran)} cells in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s); results in {out}")
 
 

@@ -87,10 +87,15 @@ def _per_seed(tree, s: int):
     return jax.tree.map(lambda x: x[s], tree)
 
 
+# What detail keeps of each evaluated episode (`_episodes`): enough to score a model on it afterwards.
+EPISODE_FIELDS = ("obs", "act", "next_obs", "reward", "diverged")
+
+
 def make_model_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, letters: list[str],
                    episodes: int, episode_length: int, compiler_options: dict | None = None, detail: bool = False):
     """`evaluate_fn(keys, params, norm, explore=False)`: the results of `evaluate` from one program compiled
-    once, for evaluating a run after every iteration."""
+    once, for evaluating a run after every iteration. With detail, each seed's results also hold
+    `_episodes`: {EPISODE_FIELDS: [len(letters) * episodes, T, ...]} host arrays of its episodes."""
     T = episode_length
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
@@ -100,8 +105,12 @@ def make_model_evaluator(env: envs.Env, learner, planner_cfg: planners.PlannerCo
         t0 = time.perf_counter()
         roll = run(keys, params, norm, explore)
         seconds = time.perf_counter() - t0
-        return [{**summarise(env, _per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
-                 "_seconds": seconds} for s in range(roll.reward.shape[0])]
+        out = [{**summarise(env, _per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
+                "_seconds": seconds} for s in range(roll.reward.shape[0])]
+        if detail:  # the episodes themselves, [len(table) * episodes, T, ...] in (task, episode) order
+            for s, r in enumerate(out):
+                r["_episodes"] = {k: np.asarray(getattr(roll, k)[s]) for k in EPISODE_FIELDS}
+        return out
 
     evaluate_fn.precompile = run.precompile
     return evaluate_fn
@@ -286,5 +295,5 @@ def format_table(title: str, results: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate_model", "format_table", "make_model_evaluator", "make_rollouts",
+__all__ = ["EPISODE_FIELDS", "make_policy_evaluator", "summarise_paths", "HIST_EDGES", "VALIDATION_ROOT", "task_table", "validation_tasks", "evaluate_model", "format_table", "make_model_evaluator", "make_rollouts",
            "resolve_tasks", "rollouts", "summarise"]

@@ -150,6 +150,23 @@ def write_json(path: str, obj, indent: int | None = 1) -> None:
     write_text(path, json.dumps(obj, indent=indent))
 
 
+def code_version(path: str | None = None) -> dict:
+    """{"commit": the git HEAD of the checkout holding `path` (default: this package), "dirty": whether its
+    tracked files differ from HEAD}; both None outside a git checkout (an installed wheel)."""
+    import subprocess  # noqa: PLC0415
+
+    where = os.path.dirname(os.path.abspath(path or __file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=30)
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
+                                capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    if commit.returncode or status.returncode:
+        return {"commit": None, "dirty": None}
+    return {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
+
+
 class FolderLock:
     """One writer per folder: `with FolderLock(folder, "training"):` holds `folder/.lock` (the holder's PID, host
     and purpose) while it runs. A second writer meets a one-line error naming the holder; a lock whose

@@ -8,7 +8,9 @@ from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
 from gralb_jax.envs.millirobot import MillirobotSpec
 from gralb_jax.envs.registry import ENV_NAMES, OFFLINE_ENVS, REGISTRY, SIMULATED_ENVS, make, test_task
+from gralb_jax.envs.shifts import AntMassEnv, HalfCheetahMassDampingEnv, HalfCheetahUnseenJointEnv, ShiftFamily
 
-__all__ = ["ENV_NAMES", "OFFLINE_ENVS", "REGISTRY", "SIMULATED_ENVS", "AntEnv", "ArmEnv", "Env", "EnvSpec", "EnvState",
-           "HalfCheetahEnv", "HalfCheetahPierEnv", "HalfCheetahSlopeEnv", "MJXEnv", "MillirobotSpec", "Task", "make",
+__all__ = ["ENV_NAMES", "OFFLINE_ENVS", "REGISTRY", "SIMULATED_ENVS", "AntEnv", "AntMassEnv", "ArmEnv", "Env", "EnvSpec", "EnvState",
+           "HalfCheetahEnv", "HalfCheetahMassDampingEnv", "HalfCheetahPierEnv",
+           "HalfCheetahUnseenJointEnv", "ShiftFamily", "HalfCheetahSlopeEnv", "MJXEnv", "MillirobotSpec", "Task", "make",
            "make_schedule", "test_task"]

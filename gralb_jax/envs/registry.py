@@ -13,6 +13,7 @@ from gralb_jax.envs.half_cheetah import HalfCheetahEnv
 from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
 from gralb_jax.envs.millirobot import MillirobotSpec
+from gralb_jax.envs.shifts import AntMassEnv, HalfCheetahMassDampingEnv, HalfCheetahUnseenJointEnv
 from gralb_jax.errors import GralbError, did_you_mean
 
 REGISTRY: dict[str, tuple[Callable[[], EnvSpec], str]] = {
@@ -21,6 +22,9 @@ REGISTRY: dict[str, tuple[Callable[[], EnvSpec], str]] = {
     "hc_pier": (HalfCheetahPierEnv, "half-cheetah on 8 floating blocks (train: damping and friction per block)"),
     "ant_crippled": (AntEnv, "ant, one leg crippled (train legs 0-2)"),
     "arm_force": (ArmEnv, "7-DoF arm carrying an object to a goal under a downward force (train g in [0.1, 2])"),
+    "hc_mass_damping": (HalfCheetahMassDampingEnv, "half-cheetah, every mass x m and damping x d (CaDM; shift levels 0-2)"),
+    "hc_unseen_joint": (HalfCheetahUnseenJointEnv, "half-cheetah, train joints 0-3 disabled, test 4, 5, both (shift levels 0-2)"),
+    "ant_mass": (AntMassEnv, "ant, legs 0-1 mass x s and legs 2-3 x 1/s (CaDM; shift levels 0-2)"),
     "millirobot": (MillirobotSpec, "six-legged millirobot, trained from recorded runs (Appendix C)"),
 }
 ENV_NAMES = tuple(REGISTRY)
