@@ -155,18 +155,117 @@ def make_scorer(learner, M: int, K: int, scale, adapt: bool = True):
     return score
 
 
-def score_run(exp, state, data, scale, M: int, K: int) -> dict:
-    """{variant: [S, N, T] errors} of one run's checkpoint: grbal and grbal:pre, mb and mbde, rebal."""
-    past, future = windows_at(data, M, K)
+def open_loop_windows(data, M: int, H: int):
+    """Per episode and start step t = 0..T-1: the adaptation window tau(t-M, t-1) (Transitions [N, T, M, ...],
+    masked before the episode began), the state s_t [N, T, O], the episode's next H actions a_t..a_{t+H-1}
+    [N, T, H, A] and states s_{t+1}..s_{t+H} [N, T, H, O] (the last steps' beyond the episode repeat its end;
+    `open_loop_steps` leaves them out)."""
+    obs, act, nxt = (jnp.asarray(data[k]) for k in ("obs", "act", "next_obs"))
+    N, T = obs.shape[:2]
+    t = jnp.arange(T)
+    back = t[:, None] - M + jnp.arange(M)[None, :]  # [T, M]
+    pad = lambda x: jnp.concatenate([jnp.zeros((N, M) + x.shape[2:], x.dtype), x], axis=1)  # noqa: E731
+    past = Transitions(pad(obs)[:, back + M], pad(act)[:, back + M], pad(nxt)[:, back + M],
+                       jnp.broadcast_to((back >= 0).astype(jnp.float32), (N, T, M)))
+    ahead = jnp.minimum(t[:, None] + jnp.arange(H)[None, :], T - 1)  # [T, H]
+    return past, obs, act[:, ahead], nxt[:, ahead]
+
+
+def open_loop_steps(T: int, M: int, K: int, H: int) -> np.ndarray:
+    """[T] start steps the open-loop error scores: a full window behind (t >= M + K, as the K-step error's full
+    windows) and the whole horizon inside the episode (t + H <= T)."""
+    t = np.arange(T)
+    return (t >= M + K) & (t + H <= T)
+
+
+def make_open_loop_scorer(learner, scale, adapt: bool = True):
+    """score(params, norm, past [N, T, M], obs0 [N, T, O], acts [N, T, H, A], targets [N, T, H, O]) -> [N, T]:
+    the open-loop H-step error the planner relies on. At each start step: adapt on `past` as Algorithm 2 does
+    before planning (adapt=False: the unadapted model), predict H states from obs0 under `acts` with the
+    model's own step (each prediction fed back, no teacher forcing), and average over the H predictions the
+    squared error of the predicted state, each entry in the common scale."""
+    inv = jnp.where(jnp.isfinite(scale), 1.0 / jnp.asarray(scale), 0.0)
+    entries = jnp.maximum(jnp.sum(inv > 0), 1)
+
+    def one(params, norm, past, obs0, acts, targets):
+        model = adapt_or_keep(learner, params, norm, past) if adapt else learner.unadapted(params)
+
+        def step(c, x):
+            o, carry = c
+            a, target = x
+            pred, carry = learner.predict(model.theta, norm, carry, o, a)
+            return (pred, carry), jnp.sum(jnp.square((pred - target) * inv)) / entries
+
+        _, err = jax.lax.scan(step, (obs0, model.carry), (acts, targets))
+        return jnp.mean(err)
+
+    per_t = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))
+
+    def score(params, norm, past, obs0, acts, targets):
+        return jax.lax.map(lambda x: per_t(params, norm, *x), (past, obs0, acts, targets))
+
+    return score
+
+
+def variants_of(exp) -> dict:
+    """{variant: (experiment, adapt)} scored of one run: grbal and grbal:pre, mb and mbde, rebal."""
     variants = {exp.cfg.algo: (exp, True)}
     if exp.cfg.algo == "grbal":
         variants["grbal:pre"] = (exp, False)
     if exp.cfg.algo == "mb":
         variants["mbde"] = (experiment.for_test_time(exp, "mbde"), True)
+    return variants
+
+
+def score_run(exp, state, data, scale, M: int, K: int, open_loop: int = 0) -> dict:
+    """{variant: [S, N, T] K-step errors} of one run's checkpoint on the recorded set (`variants_of`); with
+    open_loop = H > 0 also {variant + "@open": [S, N, T] open-loop H-step errors} (by start step)."""
+    past, future = windows_at(data, M, K)
     out = {}
-    for name, (e, adapt) in variants.items():
+    for name, (e, adapt) in variants_of(exp).items():
         fn = over_seeds(make_scorer(e.learner, M, K, scale, adapt), in_axes=(0, 0, None, None))
         out[name] = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, past, future)), np.float64)
+    if open_loop:
+        windows = open_loop_windows(data, M, open_loop)
+        for name, (e, adapt) in variants_of(exp).items():
+            fn = over_seeds(make_open_loop_scorer(e.learner, scale, adapt), in_axes=(0, 0, None, None, None, None))
+            out[name + "@open"] = np.asarray(jax.device_get(jax.jit(fn)(state.params, state.norm, *windows)),
+                                             np.float64)
+    return out
+
+
+def score_own(e, adapt: bool, state, episodes: dict, scale, M: int, K: int, H: int) -> dict:
+    """One model scored on its own evaluation episodes (`episodes`: each field [S, N, T, ...], seed s's
+    episodes for seed s's model): {"kstep", "open_loop"} [S, N, T] errors (by end step, as the recorded set's
+    K-step error, and by start step)."""
+    def kstep(params, norm, data):
+        return make_scorer(e.learner, M, K, scale, adapt)(params, norm, *windows_at(data, M, K))
+
+    def open_(params, norm, data):
+        return make_open_loop_scorer(e.learner, scale, adapt)(params, norm, *open_loop_windows(data, M, H))
+
+    data = {k: jnp.asarray(episodes[k]) for k in ("obs", "act", "next_obs")}
+    return {name: np.asarray(jax.device_get(jax.jit(over_seeds(fn))(state.params, state.norm, data)), np.float64)
+            for name, fn in (("kstep", kstep), ("open_loop", open_))}
+
+
+def own_groups(episodes: dict, errors: dict, T: int, M: int, K: int, H: int, reward_fn=None) -> dict:
+    """{task: {"return", "kstep", "open_loop"}: [S] per-seed values} of a model on its own episodes: the mean
+    return of the task's episodes, and the geometric mean errors over its full K-step windows and its
+    scored open-loop start steps. An episode whose physics diverged is left out of the errors."""
+    tasks = np.asarray(episodes["tasks"]).astype(str)
+    ok = ~np.asarray(episodes["diverged"]).any(-1)  # [S, N]
+    full_k = groups(T, M, K)["full"]
+    full_o = open_loop_steps(T, M, K, H)
+    out = {}
+    for task in dict.fromkeys(tasks.tolist()):
+        of = (tasks == task)[None, :] & ok  # [S, N]
+        entry = {"return": np.asarray(episodes["reward"], np.float64).sum(-1)[:, tasks == task].mean(1).tolist()}
+        for name, steps in (("kstep", full_k), ("open_loop", full_o)):
+            v = np.log(np.maximum(errors[name], 1e-12))
+            sel = of[:, :, None] & steps[None, None, :]
+            entry[name] = np.exp((v * sel).sum((1, 2)) / np.maximum(sel.sum((1, 2)), 1)).tolist()
+        out[task] = entry
     return out
 
 
@@ -252,11 +351,30 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
     for name, (workdir, _) in runs.items():
         t0 = time.perf_counter()
         exp, state = experiment.load(workdir)
-        M, K = exp.cfg.learner.M, exp.cfg.learner.K
-        for variant, err in score_run(exp, state, data, scale, M, K).items():
+        M, K, H = exp.cfg.learner.M, exp.cfg.learner.K, exp.cfg.planner.horizon
+        scores = score_run(exp, state, data, scale, M, K, open_loop=H)
+        variants = variants_of(exp)
+        for variant, err in ((v, e) for v, e in scores.items() if not v.endswith("@open")):
             key = f"{name}:pre" if variant == "grbal:pre" else ("mbde" if variant == "mbde" and name == "mb" else
                                                               f"{name}:de" if variant == "mbde" else name)
-            entry = {"run": name, "variant": variant, "seeds": list(exp.seeds), "M": M, "K": K, "groups": {}}
+            entry = {"run": name, "variant": variant, "seeds": list(exp.seeds), "M": M, "K": K, "H": H, "groups": {},
+                     "open_loop": {}}
+            opened, steps = scores[variant + "@open"], open_loop_steps(T, M, K, H)
+            for split in splits:
+                sel = (split_of == split)[:, None] & steps[None, :]
+                entry["open_loop"][split] = geo(opened, sel.astype(np.float64)).tolist()
+            for letter in (k for k, (s, _) in tasks.items() if s in splits):
+                sel = (task_of == letter)[:, None] & steps[None, :]
+                entry["open_loop"][letter] = geo(opened, sel.astype(np.float64)).tolist()
+            own = os.path.join(workdir, f"episodes_{key}.npz")
+            if ":" not in key and os.path.exists(own):  # the model's own evaluation episodes (experiments.reproduce)
+                with np.load(own, allow_pickle=False) as z:
+                    episodes = {k: z[k] for k in z.files}
+                if episodes["obs"].shape[0] != len(exp.seeds) or episodes["obs"].shape[2] != T:
+                    raise GralbError(f"{own}: {episodes['obs'].shape[0]} seeds of {episodes['obs'].shape[2]} steps, "
+                                     f"not the run's {len(exp.seeds)} of {T}")
+                e, adapt = variants[variant]
+                entry["own"] = own_groups(episodes, score_own(e, adapt, state, episodes, scale, M, K, H), T, M, K, H)
             for g, gmask in groups(T, M, K).items():
                 for split in splits:
                     sel = (split_of == split)[:, None] & gmask[None, :]

@@ -370,8 +370,9 @@ def test_arm_stronger_force_pulls_object_lower():
 def test_every_registered_task_steps_without_nan():
     """Every registered env has a float32 parity-and-test-task test above except hc_slope: its test
     tasks and a train task step without NaN here, and new task values do not recompile."""
-    assert set(envs.SIMULATED_ENVS) == {"hc_disabled", "ant_crippled", "hc_slope", "hc_pier", "arm_force"}
-    assert {c[0] for c in CASES} == set(envs.SIMULATED_ENVS) - {"hc_slope"}
+    shifts = {"hc_mass_damping", "hc_unseen_joint", "ant_mass"}  # tests/test_shifts.py
+    assert set(envs.SIMULATED_ENVS) == {"hc_disabled", "ant_crippled", "hc_slope", "hc_pier", "arm_force"} | shifts
+    assert {c[0] for c in CASES} == set(envs.SIMULATED_ENVS) - {"hc_slope"} - shifts
     env = envs.make("hc_slope")
     tasks = [t for _, t in env.test_tasks(STEPS).values()] + [env.sample_train_task(jax.random.PRNGKey(1))]
     acts = np.repeat(0.5 * np.sin(np.arange(STEPS)[:, None] * 0.3 + np.arange(6))[None], len(tasks), 0)
