@@ -274,7 +274,7 @@ def main(argv=None):
         runtime.write_text(os.path.join(out, "README.md"), text)
         print(text)
         return
-    with runtime.FolderLock(out, f"ablations of {args.env} at {args.preset}"):
+    with runtime.FolderLock(out, f"ablations of {args.env} at {args.preset}") as lock:
         todo = [n for n in names if args.force or not os.path.exists(os.path.join(out, f"{n}.json"))]
         # An eval ablation needs its source's checkpoint: a source not trained yet trains first.
         sources = {ABLATIONS[n][3] for n in todo if ABLATIONS[n][0] == "eval"}
@@ -284,7 +284,7 @@ def main(argv=None):
         for kind in ("train", "eval"):
             workers.run_jobs([(n, run_ablation, (n, args.env, args.preset, args.seeds, base, out, args.validation,
                                                  args.episodes), {"progress": not args.no_progress})
-                              for n in todo if ABLATIONS[n][0] == kind], args.jobs)
+                              for n in todo if ABLATIONS[n][0] == kind], args.jobs, on_workers=lock.cover)
             runtime.write_text(os.path.join(out, "README.md"), readme(out))
         print(readme(out))
     print(f"ran {len(todo)} ablations in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s)")

@@ -261,8 +261,10 @@ def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0,
     os.makedirs(out, exist_ok=True)
     if cells is None:
         cells = [c for env_name in env_names for c in cells_of(env_name, kinds)]
-    with runtime.FolderLock(out, f"the {preset} grid"):
-        return _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs)
+    # The lock covers the workers too (released last, after they have ended): no rerun while one lives.
+    with runtime.FolderLock(out, f"the {preset} grid") as lock:
+        return _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs,
+                         lock.cover)
 
 
 def parse_cells(spec: str) -> list[Cell]:
@@ -281,7 +283,8 @@ def parse_cells(spec: str) -> list[Cell]:
     return out
 
 
-def _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs):
+def _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs,
+              on_workers=None):
     todo = []
     for c in cells:
         why = {o.file: usable(os.path.join(out, o.file), expected_config(o, preset, seeds, seed, eval_episodes))
@@ -295,7 +298,8 @@ def _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes
     # (several processes print their phases and iterations as lines: `runtime.Bar`)
     names = [c.id for c in todo]
     results = workers.run_jobs([(n, run_cell, (c, preset, seeds, seed, eval_episodes, iteration_episodes, out, progress),
-                                 {"log": log} if jobs == 1 else {}) for n, c in zip(names, todo, strict=True)], jobs, log)
+                                 {"log": log} if jobs == 1 else {}) for n, c in zip(names, todo, strict=True)], jobs, log,
+                                on_workers)
     return [n for n in names if n in results]
 
 

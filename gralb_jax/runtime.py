@@ -167,49 +167,116 @@ def code_version(path: str | None = None) -> dict:
     return {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
 
 
+def process_identity(pid: int | None = None) -> dict:
+    """{"pid", "start", "boot"}: a process as a lock names it. start: its start time in clock ticks since boot
+    (/proc/<pid>/stat), boot: this boot's id, so that a PID reused by another process, or after a reboot, is
+    told apart from the one that took the lock (both None where /proc has no such process or none at all)."""
+    pid = os.getpid() if pid is None else pid
+    start = boot = None
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            # the command name (field 2) may hold spaces and parentheses: split after its last ')'
+            start = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            boot = f.read().strip()
+    except (OSError, ValueError, IndexError):
+        pass
+    return {"pid": pid, "start": start, "boot": boot}
+
+
+def holder_alive(holder: dict) -> bool:
+    """Whether the process a lock names (`process_identity` with the same host) still runs: its PID is alive and,
+    where the lock recorded them, it started at the same time in the same boot."""
+    pid = holder.get("pid")
+    if not _alive(pid):
+        return False
+    if holder.get("start") is None:
+        return True  # a lock written without the start time: the PID alone decides
+    now = process_identity(pid)
+    return now["start"] == holder.get("start") and now["boot"] == holder.get("boot")
+
+
 class FolderLock:
-    """One writer per folder: `with FolderLock(folder, "training"):` holds `folder/.lock` (the holder's PID, host
-    and purpose) while it runs. A second writer meets a one-line error naming the holder; a lock whose
-    holder has died (the same host, no such process) is stale and is taken over, saying so."""
+    """One writer per folder: `with FolderLock(folder, "training"):` holds `folder/.lock` (the holder's PID, its
+    start time, the boot, host and purpose) while it runs. A second writer meets a one-line error naming the
+    holder. A lock is taken over, with a warning naming what was found, where its holder no longer runs (the same
+    host, and no process with that PID and start time: it died, or its PID now belongs to another process) and
+    where it cannot be read (it is written whole, through a rename, so a readable one is never half-written).
+    `cover(pids)` adds processes the holder started (a grid's workers): the lock is alive while any of them runs."""
 
     NAME = ".lock"
 
     def __init__(self, folder: str, purpose: str):
         self.path, self.purpose = os.path.join(folder, self.NAME), purpose
+        self._me: dict = {}
 
     def __enter__(self):
         import json  # noqa: PLC0415
         import socket  # noqa: PLC0415
 
         os.makedirs(os.path.dirname(self.path), exist_ok=True)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "purpose": self.purpose}
-        for _ in range(2):
+        self._me = {**process_identity(), "host": socket.gethostname(), "purpose": self.purpose, "covers": []}
+        for _ in range(3):
+            tmp = f"{self.path}.{os.getpid()}.tmp"
+            with open(tmp, "w") as f:
+                json.dump(self._me, f)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+                os.link(tmp, self.path)  # atomic: fails where a lock exists, never leaves a half-written one
             except FileExistsError:
-                holder = self._holder()
-                if holder and holder.get("host") == me["host"] and not _alive(holder.get("pid")):
-                    print(f"warning: taking over the stale lock {self.path} of pid {holder.get('pid')} "
-                          f"({holder.get('purpose')}), which no longer runs", file=sys.stderr)
-                    os.remove(self.path)
+                holder, why = self._holder()
+                stale = self._stale(holder, why)
+                if stale:
+                    print(f"warning: taking over the stale lock {self.path}: {stale}", file=sys.stderr)
+                    with contextlib.suppress(FileNotFoundError):
+                        os.remove(self.path)
                     continue
-                who = (f"pid {holder.get('pid')} on {holder.get('host')} ({holder.get('purpose')})" if holder
-                       else "another process")
+                who = f"pid {holder.get('pid')} on {holder.get('host')} ({holder.get('purpose')})"
                 raise GralbError(f"{os.path.dirname(self.path)} is in use by {who}: one writer at a time (its lock: "
                                  f"{self.path})") from None
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(tmp)
             return self
         raise GralbError(f"could not take the lock {self.path}")
 
-    def _holder(self) -> dict | None:
+    def _stale(self, holder: dict | None, why: str) -> str:
+        """Why the lock found may be taken over ('' where its holder lives, or lives on another host)."""
+        import socket  # noqa: PLC0415
+
+        if holder is None:
+            return f"it cannot be read ({why})"
+        if holder.get("host") != socket.gethostname():
+            return ""
+        processes = [holder] + [c for c in holder.get("covers", []) if isinstance(c, dict)]
+        if any(holder_alive(p) for p in processes):
+            return ""
+        pid = holder.get("pid")
+        reused = _alive(pid)
+        return (f"pid {pid} ({holder.get('purpose')}) " +
+                ("now belongs to another process (its start time differs)" if reused else "no longer runs"))
+
+    def _holder(self) -> tuple[dict | None, str]:
         import json  # noqa: PLC0415
 
         try:
             with open(self.path) as f:
-                return json.load(f)
-        except (OSError, ValueError):
-            return None
+                text = f.read()
+        except OSError as e:
+            return None, e.strerror or str(e)
+        try:
+            holder = json.loads(text)
+        except ValueError:
+            return None, f"not JSON: {text[:60]!r}"
+        if not isinstance(holder, dict) or not isinstance(holder.get("pid"), int):
+            return None, f"no holder's pid in {text[:60]!r}"
+        return holder, ""
+
+    def cover(self, pids) -> None:
+        """Name the processes `pids` (started by the holder) in the lock, so that it stays alive while they run."""
+        import json  # noqa: PLC0415
+
+        self._me = {**self._me, "covers": [process_identity(p) for p in pids]}
+        write_text(self.path, json.dumps(self._me))
 
     def __exit__(self, *exc):
         try:

@@ -141,3 +141,16 @@ def test_a_step_that_hurts_drives_a_free_psi_negative_and_a_bounded_one_to_zero(
         assert sizes.min() < 0
     else:
         assert sizes.min() > 0 and sizes.max() < 1.0
+
+
+def test_small_ant_meta_batch_differs_from_mbs_as_stated():
+    """K = 10 does not divide MB's 64 targets: the small ant's GrBAL takes 8 windows (6.4 rounded up to an even
+    count), 80 targets per step at 0.8x MB's steps, the same targets per epoch (the README states it)."""
+    mb, grbal = get_config("ant_crippled", "mb", "small"), get_config("ant_crippled", "grbal", "small")
+    assert (grbal.trainer.batch_size, grbal.learner.K, mb.trainer.batch_size) == (8, 10, 64)
+    assert grbal.trainer.batch_size * grbal.learner.K / mb.trainer.batch_size == 1.25
+    ds = ds_lib.Dataset.create(40, 150, 2, 1).replace(num_paths=jnp.int32(40))  # 6000 transitions
+    steps_mb = int(ds_lib.steps_per_epoch(ds, mb.trainer.batch_size, 1))
+    steps_grbal = int(ds_lib.steps_per_epoch(ds, grbal.trainer.batch_size, grbal.learner.K))
+    assert (steps_grbal, steps_mb) == (75, 94) and round(steps_grbal / steps_mb, 2) == 0.8
+    assert steps_grbal * 80 == pytest.approx(steps_mb * 64, rel=0.01)  # each transition once a target per epoch

@@ -113,3 +113,33 @@ def test_an_ablation_readme_is_not_lost_to_a_truncated_file(tmp_path, capsys):
     line = _main("experiments.ablate", ["--preset", "tiny", "--readme", "--out", str(tmp_path)], capsys)
     assert "grbal.json does not parse" in line, line
     assert (tmp_path / "README.md").read_text() == "the previous README"
+
+
+def test_a_lock_names_its_holder_by_pid_and_start_time(tmp_path, capsys):
+    """A lock whose PID now belongs to another process (its start time differs), or that cannot be read, is taken
+    over with a warning naming what was found; a live holder, or a live process it covers, keeps it."""
+    wd = str(tmp_path)
+    lock = os.path.join(wd, ".lock")
+    me = {**runtime.process_identity(), "host": socket.gethostname(), "purpose": "training"}
+    assert me["start"] is not None and me["boot"]
+    cases = [({**me, "start": me["start"] + 1}, "now belongs to another process"),
+             ("{not json", "cannot be read (not JSON"), ("", "cannot be read"), ('{"pid": "x"}', "no holder's pid"),
+             ({**me, "pid": 2**22 + 7, "covers": [{"pid": 2**22 + 8, "start": 1, "boot": me["boot"]}]}, "no longer runs")]
+    for content, message in cases:
+        with open(lock, "w") as f:
+            f.write(content if isinstance(content, str) else json.dumps(content))
+        with runtime.FolderLock(wd, "training"):
+            assert json.load(open(lock))["pid"] == os.getpid()
+        err = capsys.readouterr().err
+        assert "taking over the stale lock" in err and message in err, (content, err)
+    for content in (me, {**me, "pid": 2**22 + 7, "covers": [runtime.process_identity()]}):
+        with open(lock, "w") as f:
+            json.dump(content, f)
+        with pytest.raises(GralbError, match="in use by"):
+            with runtime.FolderLock(wd, "training"):
+                pass
+    os.remove(lock)
+    with runtime.FolderLock(wd, "training") as held:  # a holder names the processes it started
+        held.cover([os.getpid()])
+        assert [c["pid"] for c in json.load(open(lock))["covers"]] == [os.getpid()]
+    assert not os.path.exists(lock)

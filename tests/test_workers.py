@@ -24,3 +24,84 @@ def test_a_failed_job_is_reported_and_the_others_finish():
     assert any(s.startswith("bad failed") for s in seen)
     with pytest.raises(GralbError, match="--jobs"):
         workers.run_jobs([("ok", pow, (2, 5), {})], 0)
+
+
+SLEEPER = """
+import sys, time
+from experiments import workers
+from gralb_jax import runtime
+
+def main():
+    with runtime.FolderLock(sys.argv[1], "sleepers") as lock:
+        workers.run_jobs([(f"s{i}", time.sleep, (120,), {}) for i in range(2)], 2, on_workers=lock.cover)
+
+runtime.run_cli(main)
+"""
+
+
+def _start_sleepers(folder):
+    import json
+    import subprocess
+    import sys
+    import time
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.Popen([sys.executable, "-c", SLEEPER, folder], cwd=root, stderr=subprocess.PIPE, text=True)
+    lock = os.path.join(folder, ".lock")
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            covers = json.load(open(lock)).get("covers", [])
+        except (OSError, ValueError):
+            covers = []
+        if len(covers) == 2:
+            return p, [c["pid"] for c in covers]
+        time.sleep(0.2)
+    p.kill()
+    raise AssertionError("the workers never started: " + p.stderr.read())
+
+
+def _gone(pids, within=60.0):
+    import time
+
+    from gralb_jax.runtime import _alive
+
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        if not any(_alive(p) for p in pids):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stopped_parent_stops_its_workers_and_releases_the_lock_last(tmp_path, sig):
+    import signal
+
+    from gralb_jax import runtime
+
+    folder = str(tmp_path)
+    p, pids = _start_sleepers(folder)
+    assert all(runtime._alive(q) for q in pids)
+    with pytest.raises(Exception, match="in use by"):  # the lock holds while the workers live
+        with runtime.FolderLock(folder, "a rerun"):
+            pass
+    p.send_signal(getattr(signal, sig))
+    assert p.wait(timeout=90) == 130, p.stderr.read()
+    assert _gone(pids, within=5.0)  # ended before the parent did
+    assert not os.path.exists(os.path.join(folder, ".lock"))
+
+
+def test_a_killed_parent_takes_its_workers_with_it(tmp_path, capsys):
+    import signal
+
+    from gralb_jax import runtime
+
+    folder = str(tmp_path)
+    p, pids = _start_sleepers(folder)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    assert _gone(pids, within=30.0)  # the parent-death signal
+    with runtime.FolderLock(folder, "a rerun"):  # its lock is stale: parent and workers are gone
+        pass
+    assert "taking over the stale lock" in capsys.readouterr().err
