@@ -101,7 +101,7 @@ class Config(Checked):
     env: str = setting("hc_disabled", ("choice", ENVS))
     algo: str = setting("grbal", ("choice", lambda: tuple(algorithms.ALGORITHMS)))
     preset: str = setting("small", ("choice", PRESETS))
-    seed: int = setting(0, ("int", 0))
+    seed: int = setting(0, ("int", 0, 2**31 - 1))
     num_seeds: int = setting(1, ("int", 1), "seeds seed, seed + 1, ... trained as one program (a leading seed axis)")
     budget: str = setting("converged", ("choice", BUDGETS), "model-free: env steps 'converged' (the paper's two days "
                           "of experience) or 'low_data' (the model-based runs' data); sets trainer.num_iterations",
@@ -152,6 +152,12 @@ class Config(Checked):
         if self.eval.episode_length and self.eval.episode_length < M + K + 1:
             raise GralbError(f"config field eval.episode_length={self.eval.episode_length}: must be 0 (= T) or exceed "
                              f"learner.M + learner.K = {M + K}")
+        T, T_eval = self.trainer.episode_length, self.eval.episode_length or self.trainer.episode_length
+        for name, length, what in (("train_planner", T, "trainer.episode_length"),
+                                   ("planner", T_eval, "the evaluation's episode length")):
+            if getattr(self, name).horizon > length:
+                raise GralbError(f"config field {name}.horizon={getattr(self, name).horizon}: must be at most "
+                                 f"{what} ({length}): a plan beyond the episode is never used")
         if self.algo == "rebal":
             for name in ("train_planner", "planner"):
                 if getattr(self, name).rollout == "fused":

@@ -19,10 +19,10 @@ def main(argv=None):
     p = runtime.ArgumentParser(prog="python -m gralb_jax.eval", description=runtime.summary(__doc__))
     p.add_argument("--checkpoint", required=True, help="training workdir (or its checkpoints/ or checkpoints/N)")
     p.add_argument("--tasks", default="", help="comma-separated test task letters (default: all of the env)")
-    p.add_argument("--validation", type=int, default=0,
+    p.add_argument("--validation", type=runtime.count(0, 4096), default=0,
                    help="evaluate on N validation tasks (held-out draws from the training distribution) instead")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per task (default: the config's eval.episodes)")
-    p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: training T)")
+    p.add_argument("--episodes", type=runtime.count(1, 4096), default=None, help="episodes per task (default: the config's eval.episodes)")
+    p.add_argument("--episode-length", type=runtime.count(2, 100_000), default=None, help="steps per episode (default: training T)")
     p.add_argument("--algo", default=None, help="evaluate an MB checkpoint as MB+DE (mbde) or vice versa")
     p.add_argument("--seed", type=int, default=1, help="evaluation key (seed i of a seed batch: seed + i)")
     p.add_argument("--out", default=None, help="JSON output path (default: <workdir>/eval_<algo>.json, beside the "
@@ -62,6 +62,7 @@ def main(argv=None):
     letters = evaluation.validation_tasks(exp.env, args.validation) if args.validation else \
         evaluation.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval.episodes
+    experiment.check_memory(cfg.replace(**{"eval.episode_length": T, "eval.episodes": episodes}), exp.env)
     keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)])
     what = (f"evaluating on {len(letters)} tasks x {episodes} episodes x {cfg.num_seeds} seed(s) of {T} steps, one "
             "program (compiled first: a minute or more on a 2-core CPU)")

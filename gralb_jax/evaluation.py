@@ -27,6 +27,9 @@ def resolve_tasks(env: envs.Env, spec: str, episode_length: int) -> list[str]:
     letters = [s.strip() for s in spec.split(",") if s.strip()] if spec else sorted(available)
     if not letters:
         raise GralbError(f"no test task in {spec!r}: give letters such as {','.join(sorted(available))}")
+    twice = sorted({k for k in letters if letters.count(k) > 1})
+    if twice:
+        raise GralbError(f"--tasks {spec!r} names {', '.join(f'({k})' for k in twice)} more than once")
     for letter in letters:
         envs.test_task(env, letter, episode_length)  # raises a clear error for unknown letters
     return letters

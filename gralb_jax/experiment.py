@@ -109,11 +109,69 @@ def _offline_data(cfg: Config, env, collect_sim_data: bool):
     return obs, act, nxt
 
 
+def memory_estimate(cfg: Config, env: envs.EnvSpec) -> dict:
+    """{what (the fields that set it): bytes} of the largest arrays a run of cfg holds at once, all seeds: the
+    physics state of its env batch, the paths it collects, the stored dataset, the planner's candidates of one
+    control step (training and evaluation). A lower bound: XLA's own buffers come on top."""
+    S, F = cfg.num_seeds, 4
+    O, A = env.observation_size, env.action_size
+    data0 = getattr(env, "_data0", None)
+    physics = sum(x.nbytes for x in jax.tree.leaves(data0)) if data0 is not None else 0
+    tr = cfg.trainer
+    E, T = tr.num_envs, tr.episode_length
+    out = {"the env batch's physics (trainer.num_envs)": S * E * physics,
+           "the collected paths (trainer.num_envs x trainer.episode_length)": S * E * T * (2 * O + A + 8) * F}
+    if cfg.learner is not None:
+        out["the dataset (trainer.num_iterations x trainer.num_envs x trainer.episode_length)"] = (
+            S * tr.num_iterations * E * T * (2 * O + A + 2) * F)
+        tp, p = cfg.train_planner, cfg.planner
+        out["training plans (trainer.num_envs x train_planner.num_samples x horizon)"] = (
+            S * E * tp.num_samples * tp.horizon * (O + A) * F)
+        n_eval = cfg.eval.episodes * len(env.test_tasks(eval_episode_length(cfg))) if isinstance(env, envs.Env) else 1
+        out["evaluation plans (eval.episodes x test tasks x planner.num_samples x horizon)"] = (
+            S * n_eval * (p.num_samples * p.horizon * (O + A) * F + physics))
+        out["evaluation episodes (eval.episodes x test tasks x eval.episode_length)"] = (
+            S * n_eval * eval_episode_length(cfg) * (2 * O + A + 8) * F)
+    return out
+
+
+def available_memory() -> tuple[int | None, str]:
+    """(bytes, where) the first device can hold: the accelerator's limit, or the host's available memory."""
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        try:
+            stats = dev.memory_stats() or {}
+        except Exception:  # noqa: BLE001 - a backend without memory statistics
+            stats = {}
+        limit = stats.get("bytes_limit")
+        return (int(limit) * jax.device_count() if limit else None), f"{jax.device_count()} x {dev.device_kind}"
+    try:
+        with open("/proc/meminfo") as f:
+            info = dict(line.split(":", 1) for line in f)
+        return int(info["MemAvailable"].split()[0]) * 1024, "this machine's available memory"
+    except (OSError, KeyError, ValueError):
+        return None, "this machine"
+
+
+def check_memory(cfg: Config, env: envs.EnvSpec) -> None:
+    """One line, before anything compiles, where cfg's arrays (`memory_estimate`) exceed what the devices hold."""
+    parts = memory_estimate(cfg, env)
+    need = sum(parts.values())
+    have, where = available_memory()
+    if have is None or need <= have:
+        return
+    what, biggest = max(parts.items(), key=lambda kv: kv[1])
+    raise GralbError(f"this run needs at least {need / 2**30:.1f} GiB, more than {where} ({have / 2**30:.1f} GiB): "
+                     f"{what} alone take {biggest / 2**30:.1f} GiB; make those smaller")
+
+
 def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = False, mesh=None) -> Experiment:
     """The experiment of cfg: its algorithm's (`algorithms.ALGORITHMS`) agent and trainer for cfg.env.
     Offline envs (the millirobot) read data.dataset, or take only its size `num_paths` (to restore a
-    checkpoint); collect_sim_data first fills an empty dataset folder from the simulated robot."""
+    checkpoint); collect_sim_data first fills an empty dataset folder from the simulated robot. A run whose
+    arrays cannot fit the devices is refused here (`check_memory`)."""
     env = envs.make(cfg.env)
+    check_memory(cfg, env)
     algo = algorithms.get(cfg.algo)
     arrays = None
     if env.offline and num_paths is None:
@@ -217,5 +275,5 @@ def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None 
     return ModelPolicy(exp.learner, params, norm, exp.cfg.planner, exp.cfg.learner.M, trajectory, seed)
 
 
-__all__ = ["Experiment", "build", "compiler_options", "eval_episode_length", "evaluate", "for_test_time", "init_keys",
+__all__ = ["available_memory", "check_memory", "memory_estimate", "Experiment", "build", "compiler_options", "eval_episode_length", "evaluate", "for_test_time", "init_keys",
            "load", "load_policy", "make_evaluator", "make_learner", "saved_config", "seeds_of", "workdir_of"]

@@ -5,10 +5,10 @@ when it is built, so a bad value is refused with one line before anything compil
     class PlannerConfig(Checked):
         horizon: int = setting(10, ("int", 1), "H")
 
-A rule is a tuple: ("int", lo) an int >= lo; ("float", lo) a finite number >= lo; ("float>", lo) a
+A rule is a tuple: ("int", lo) an int in [lo, MAX_COUNT] (("int", lo, hi): in [lo, hi]); ("float", lo) a finite number >= lo; ("float>", lo) a
 finite number > lo; ("unit",) a number in [0, 1]; ("unit>",) in (0, 1]; ("choice", values) one of
 values (or of values() where values is callable: a registry filled later); ("bool",); ("sizes",) layer
-widths >= 1; ("letter",) "" or one test task letter; ("letters",) comma-separated letters; ("range",)
+widths in [1, MAX_WIDTH]; ("letter",) "" or one test task letter; ("letters",) comma-separated letters; ("range",)
 empty or two numbers lo <= hi; ("path",) any string. `parse` reads a command line's string by the rule.
 """
 
@@ -21,6 +21,11 @@ from typing import Any
 from gralb_jax.errors import GralbError, did_you_mean
 
 TEST_LETTERS = "abcdefghijklm"
+# Upper bounds of every count and width: far beyond any run these machines hold (a memory estimate refuses the
+# impossible ones below them, `experiment.check_memory`), and below the sizes at which XLA's 32-bit loop and
+# shape arithmetic overflow (a scan of 1e9 steps aborts the process).
+MAX_COUNT = 2**24
+MAX_WIDTH = 2**16
 RULE_KINDS = ("int", "float", "float>", "unit", "unit>", "choice", "bool", "sizes", "letter", "letters", "range",
               "path")
 
@@ -65,8 +70,9 @@ def check_value(name: str, value: Any, rule: tuple) -> None:
 
     number = not isinstance(value, bool) and isinstance(value, (int, float))
     if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int) or value < rule[1]:
-            bad(f"must be an integer >= {rule[1]}")
+        hi = rule[2] if len(rule) > 2 else MAX_COUNT
+        if isinstance(value, bool) or not isinstance(value, int) or not rule[1] <= value <= hi:
+            bad(f"must be an integer in [{rule[1]}, {hi}]")
     elif kind in ("float", "float>", "unit", "unit>"):
         if not number or not math.isfinite(value):
             bad("must be a finite number")
@@ -87,8 +93,9 @@ def check_value(name: str, value: Any, rule: tuple) -> None:
         if not isinstance(value, bool):
             bad("must be true or false")
     elif kind == "sizes":
-        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
-            bad("must be layer widths >= 1, e.g. 64,64")
+        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_WIDTH
+                                               for v in value):
+            bad(f"must be layer widths in [1, {MAX_WIDTH}], e.g. 64,64")
     elif kind == "letter":
         if value and (not isinstance(value, str) or len(value) != 1 or value not in TEST_LETTERS):
             bad(f"must be one test task letter of {TEST_LETTERS}")
@@ -150,4 +157,4 @@ def to_plain(obj) -> dict:
     return {f.name: list(v) if isinstance(v := getattr(obj, f.name), tuple) else v for f in dataclasses.fields(obj)}
 
 
-__all__ = ["Checked", "FieldError", "TEST_LETTERS", "check_value", "choices", "parse", "rule_of", "setting", "to_plain"]
+__all__ = ["Checked", "FieldError", "MAX_COUNT", "MAX_WIDTH", "TEST_LETTERS", "check_value", "choices", "parse", "rule_of", "setting", "to_plain"]

@@ -105,7 +105,8 @@ def main(argv=None):
     p.add_argument("--env", required=True)
     p.add_argument("--task", required=True, help="test task letter")
     p.add_argument("--checkpoint", default=None, help="trained workdir (default: random actions)")
-    p.add_argument("--steps", type=int, default=200)
+    # a frame is 0.7 MB in memory until the GIF is written: 5000 of them take 3.5 GB
+    p.add_argument("--steps", type=runtime.count(1, 5000), default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="GIF path (default: <checkpoint>/render_<task>.gif, or without a "
                    "checkpoint runs/render/<env>_<task>.gif)")

@@ -347,6 +347,21 @@ def summary(doc: str) -> str:
     return " ".join(first.split())
 
 
+def count(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi] (a usage error naming the bounds otherwise)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expects an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {value}")
+        return value
+
+    parse.__name__ = "count"
+    return parse
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """argparse whose usage errors are a GralbError: one `error:` line and exit status 2 through `run_cli`."""
 

@@ -41,6 +41,18 @@ CASES = [
     ("gralb_jax.train", ["--preset", "tiny", "--time-budget", "nan"], "--time-budget must be a finite number"),
     ("gralb_jax.render", ["--env", "hc_disabled", "--task", "a", "--out", "{dir}"], "is a folder; name a file"),
     ("gralb_jax.render", ["--env", "hc_disabled", "--task", "a", "--out", "{missing_dir}"], "does not exist"),
+    ("gralb_jax.render", ["--env", "hc_disabled", "--task", "a", "--steps", "1000000000"], "must be an integer in [1, 5000]"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{dir}/w", "planner.horizon=1000000000"],
+     "planner.horizon=1000000000: must be an integer in [1, 16777216]"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{dir}/w", "planner.horizon=25"],
+     "must be at most the evaluation's episode length (24)"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{dir}/w", "train_planner.horizon=25"],
+     "must be at most trainer.episode_length (24)"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{dir}/w", "trainer.num_envs=16000000"],
+     "this run needs at least"),
+    ("gralb_jax.train", ["--preset", "tiny", "--workdir", "{dir}/w", "learner.hidden_sizes=1000000"],
+     "must be layer widths in [1, 65536]"),
+    ("gralb_jax.eval", ["--checkpoint", "{dir}", "--episodes", "0"], "must be an integer in [1, 4096]"),
     ("experiments.reproduce", ["--preset", "tiny", "--out", "{file}"], "is a file, not a folder"),
     ("experiments.ablate", ["--preset", "tiny", "--out", "{under_file}"], "lies under the file"),
     ("gralb_jax.robot.__main__", ["collect", "--out", "{file}", "--minutes", "0.1"], "is a file, not a folder"),
@@ -143,3 +155,11 @@ def test_a_lock_names_its_holder_by_pid_and_start_time(tmp_path, capsys):
         held.cover([os.getpid()])
         assert [c["pid"] for c in json.load(open(lock))["covers"]] == [os.getpid()]
     assert not os.path.exists(lock)
+
+
+def test_a_task_named_twice_is_refused():
+    from gralb_jax import envs, evaluation
+
+    with pytest.raises(GralbError, match=r"names \(a\) more than once"):
+        evaluation.resolve_tasks(envs.make("hc_disabled"), "a,b,a", 100)
+    assert evaluation.resolve_tasks(envs.make("hc_disabled"), "b,a", 100) == ["b", "a"]
