@@ -34,6 +34,7 @@ import json
 import math
 import os
 import time
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -299,15 +300,30 @@ def ratio_ci(a: np.ndarray, b: np.ndarray, paired: bool) -> tuple[float, float, 
     return float(np.exp(m)), float(np.exp(m - h)), float(np.exp(m + h))
 
 
+def read_transitions(path: str) -> tuple[dict, dict]:
+    """(arrays, {"meta", "sha256"}) of a recorded set's file; a file that is not one (truncated, empty, another
+    kind, without its metadata) is one line naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in ("obs", "act", "next_obs")}
+            saved = json.loads(str(z["meta"]))
+        if not isinstance(saved, dict) or not {"meta", "sha256"} <= set(saved):
+            raise ValueError("no recorded settings")
+    except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile) as e:
+        raise GralbError(f"--transitions {path} is not a recorded set of transitions ({e.__class__.__name__}: "
+                         f"{str(e)[:80]}): delete it to record them again") from None
+    return data, saved
+
+
 def load_or_record(path: str, env, tasks: dict, episodes: int, T: int, seed: int, log=print, behaviour=None) -> dict:
     """The recorded transitions of `tasks`, from `path` if it holds them (checked against a fresh digest of
     its arrays and its recorded settings), else recorded now and saved there."""
     behaviour = behaviour or BEHAVIOUR
     meta = {"tasks": list(tasks), "episodes": episodes, "episode_length": T, "seed": seed, "behaviour": behaviour}
+    if os.path.isdir(path):
+        raise GralbError(f"--transitions {path} is a folder; name the recorded set's .npz file")
     if os.path.exists(path):
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in ("obs", "act", "next_obs")}
-            saved = json.loads(str(z["meta"]))
+        data, saved = read_transitions(path)
         if saved["meta"] != json.loads(json.dumps(meta)) or saved["sha256"] != digest(data):
             raise GralbError(f"{path} holds other or damaged transitions (settings or SHA-256 differ): delete it to "
                              "record them again")
@@ -315,9 +331,14 @@ def load_or_record(path: str, env, tasks: dict, episodes: int, T: int, seed: int
     t0 = time.perf_counter()
     data = record(env, [task for _, task in tasks.values()], episodes, T, seed, behaviour)
     log(f"recorded {data['obs'].shape[0]} episodes of {T} steps in {time.perf_counter() - t0:.0f} s")
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **data, meta=json.dumps({"meta": meta, "sha256": digest(data)}))
-    os.replace(tmp, path)
+    tmp = f"{path}.tmp{os.getpid()}.npz"
+    try:
+        np.savez_compressed(tmp, **data, meta=json.dumps({"meta": meta, "sha256": digest(data)}))
+        os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise GralbError(f"could not write {path}: {e.strerror or e}") from None
     return data
 
 
@@ -368,8 +389,15 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
                 entry["open_loop"][letter] = geo(opened, sel.astype(np.float64)).tolist()
             own = os.path.join(workdir, f"episodes_{key}.npz")
             if ":" not in key and os.path.exists(own):  # the model's own evaluation episodes (experiments.reproduce)
-                with np.load(own, allow_pickle=False) as z:
-                    episodes = {k: z[k] for k in z.files}
+                try:
+                    with np.load(own, allow_pickle=False) as z:
+                        episodes = {k: z[k] for k in z.files}
+                    missing = {"tasks", "obs", "act", "next_obs", "reward", "diverged"} - set(episodes)
+                    if missing:
+                        raise KeyError(f"no {sorted(missing)}")
+                except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+                    raise GralbError(f"{own} is not a run's evaluated episodes ({e.__class__.__name__}): delete it, "
+                                     "or rerun the cell to write it again") from None
                 if episodes["obs"].shape[0] != len(exp.seeds) or episodes["obs"].shape[2] != T:
                     raise GralbError(f"{own}: {episodes['obs'].shape[0]} seeds of {episodes['obs'].shape[2]} steps, "
                                      f"not the run's {len(exp.seeds)} of {T}")
@@ -472,16 +500,14 @@ def main(argv=None):
     out = args.out or os.path.join(base, f"model_check_{args.env}.json")
     if args.transitions is None:
         os.makedirs(os.path.dirname(transitions), exist_ok=True)
-    for path in (transitions, out):
-        if not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            raise GralbError(f"{path}: its folder does not exist")
+    runtime.check_output_file(transitions, "--transitions")
+    runtime.check_output_file(out, "--out")
+    if os.path.exists(transitions):
+        read_transitions(transitions)  # a damaged set ends here, before any model is scored
     runtime.setup()
     cells = {c.strip() for c in args.cells.split(",") if c.strip()}
     result = check(args.env, args.runs, cells, splits, args.episodes, args.validation, args.seed, transitions)
-    tmp = out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f)
-    os.replace(tmp, out)
+    runtime.write_json(out, result, indent=None)
     print("\n".join(table(result)) + "\n")
     for g in splits:
         print("\n".join(table(result, g)) + "\n")

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import stats
 
 from experiments.figures import folder_notes, load, welch_ci
-from experiments.study import paired_ci
+from experiments.study import paired_ci, read_model_check
 from gralb_jax import runtime
 from gralb_jax.errors import GralbError
 
@@ -253,9 +253,7 @@ def family_section(env: str, e: dict, folder: str, results: dict) -> list[str]:
     lines.append("")
     path = os.path.join(folder, f"model_check_{env}.json")
     if os.path.exists(path):
-        with open(path) as f:
-            mc = json.load(f)
-        lines += model_check_section(mc, levels)
+        lines += model_check_section(read_model_check(path), levels)
     return lines
 
 

@@ -135,8 +135,7 @@ def env_section(results: dict, folder: str, env: str) -> list[str]:
               f"{detectable(sa, sb, len(g['seeds']), len(m['seeds'])):.1f} with 80% power (two-sided 5%).", ""]
     path = os.path.join(folder, f"model_check_{env}.json")
     if os.path.exists(path):
-        with open(path) as f:
-            mc = json.load(f)
+        mc = read_model_check(path)
         error_figure(mc, os.path.join(folder, f"model_check_{env}.png"))
         lines += [f"### Model check ({mc['episodes']} recorded episodes per task, SHA-256 {mc['sha256'][:12]})", "",
                   f"![K-step error at every step](model_check_{env}.png)", "",
@@ -148,7 +147,28 @@ def env_section(results: dict, folder: str, env: str) -> list[str]:
     return lines
 
 
+def read_model_check(path: str) -> dict:
+    """A model check's results file (`experiments.model_check`), or one line naming why it is not one."""
+    try:
+        with open(path) as f:
+            mc = json.load(f)
+    except (OSError, ValueError) as e:
+        raise GralbError(f"{path} does not parse ({e.__class__.__name__}): run experiments.model_check again or "
+                         "remove it") from None
+    models = mc.get("models") if isinstance(mc, dict) else None
+    if not isinstance(models, dict) or not models or any(not isinstance(m, dict) or "groups" not in m
+                                                         for m in models.values()):
+        raise GralbError(f"{path} holds no scored model: run experiments.model_check again or remove it")
+    for key in ("env", "episodes", "sha256"):
+        if key not in mc:
+            raise GralbError(f"{path} lacks {key!r}: not a model check's results; run it again or remove it")
+    return mc
+
+
 def readme(folder: str) -> str:
+    if not os.path.exists(os.path.join(folder, "PREREGISTRATION.md")):
+        raise GralbError(f"{folder} has no PREREGISTRATION.md: the README reports its preregistered endpoints, so "
+                         "the preregistration must be there")
     results = load(folder)
     if not results:
         raise GralbError(f"no results files in {folder}")
@@ -168,11 +188,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     if not os.path.isdir(args.folder):
         raise GralbError(f"{args.folder!r} is not a folder")
+    runtime.check_output_file(os.path.join(args.folder, "README.md"), "README")
     text = readme(args.folder)
-    tmp = os.path.join(args.folder, "README.md.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, os.path.join(args.folder, "README.md"))
+    runtime.write_text(os.path.join(args.folder, "README.md"), text)
     print(text)
 
 

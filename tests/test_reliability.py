@@ -163,3 +163,43 @@ def test_a_task_named_twice_is_refused():
     with pytest.raises(GralbError, match=r"names \(a\) more than once"):
         evaluation.resolve_tasks(envs.make("hc_disabled"), "a,b,a", 100)
     assert evaluation.resolve_tasks(envs.make("hc_disabled"), "b,a", 100) == ["b", "a"]
+
+
+def _npz(path, **arrays):
+    import numpy as np
+
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+@pytest.mark.parametrize("kind,message", [
+    ("truncated", "is not a recorded set"), ("garbage", "is not a recorded set"), ("empty", "is not a recorded set"),
+    ("no_meta", "is not a recorded set"), ("folder", "is a folder"), ("out_folder", "--out"),
+    ("out_missing", "does not exist")])
+def test_model_check_refuses_bad_files_before_scoring(tmp_path, kind, message, capsys):
+    import numpy as np
+
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    tr, out = str(tmp_path / "tr.npz"), str(tmp_path / "mc.json")
+    good = {k: np.zeros((1, 3, 2), np.float32) for k in ("obs", "act", "next_obs")}
+    if kind == "truncated":
+        _npz(tr, **good, meta=np.asarray('{"meta": {}, "sha256": ""}'))
+        data = open(tr, "rb").read()
+        open(tr, "wb").write(data[: len(data) // 2])
+    elif kind == "garbage":
+        open(tr, "wb").write(b"not a zip file at all")
+    elif kind == "empty":
+        open(tr, "wb").write(b"")
+    elif kind == "no_meta":
+        _npz(tr, **good)
+    elif kind == "folder":
+        os.mkdir(tr)
+    elif kind == "out_folder":
+        out = str(tmp_path)
+    elif kind == "out_missing":
+        out = str(tmp_path / "nowhere" / "mc.json")
+    line = _main("experiments.model_check", ["--env", "hc_disabled", "--runs", str(runs), "--transitions", tr, "--out",
+                                             out], capsys)
+    assert message in line, line
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]

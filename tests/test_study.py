@@ -27,6 +27,9 @@ def test_primary_and_paired_endpoints(tmp_path):
     _cell(folder, "hc_disabled", "grbal", [100, 101, 102, 103], g.tolist())
     _cell(folder, "hc_disabled", "mb", [100, 101, 102], m.tolist())
     _cell(folder, "hc_disabled", "mbde", [100, 101, 102], de.tolist())
+    with pytest.raises(GralbError, match="no PREREGISTRATION.md"):
+        study.readme(folder)
+    open(os.path.join(folder, "PREREGISTRATION.md"), "w").write("design\n")
     text = study.readme(folder)
     a, b = g.mean(1), m.mean(1)
     va, vb = a.var(ddof=1) / 4, b.var(ddof=1) / 3
@@ -41,4 +44,17 @@ def test_primary_and_paired_endpoints(tmp_path):
     assert "## ant_crippled" in text and "Not complete" in text
     _cell(folder, "hc_disabled", "mbde", [200, 201, 202], de.tolist())
     with pytest.raises(GralbError, match="not the mb cell's"):
+        study.readme(folder)
+
+
+@pytest.mark.parametrize("content,message", [('{"models": {}}', "holds no scored model"), ('{"mod', "does not parse"),
+                                             ("[1, 2]", "holds no scored model"),
+                                             ('{"models": {"mb": {"groups": {}}}}', "lacks 'env'")])
+def test_a_bad_model_check_file_is_one_line(tmp_path, content, message):
+    folder = str(tmp_path)
+    _cell(folder, "hc_disabled", "grbal", [100, 101], [[1.0, 2, 3], [2, 3, 4]])
+    _cell(folder, "hc_disabled", "mb", [100, 101], [[1.0, 2, 3], [2, 3, 5]])
+    open(os.path.join(folder, "PREREGISTRATION.md"), "w").write("design\n")
+    open(os.path.join(folder, "model_check_hc_disabled.json"), "w").write(content)
+    with pytest.raises(GralbError, match=message):
         study.readme(folder)
