@@ -133,6 +133,16 @@ class Cell:
         return cfg
 
 
+def content_digest(result: dict) -> str:
+    """SHA-256 of a results file's content (its canonical JSON without this digest): what `reproduce` writes and
+    `figures.load` checks, so that an edited number is not trusted."""
+    import hashlib  # noqa: PLC0415
+    import json  # noqa: PLC0415
+
+    body = {k: v for k, v in result.items() if k != "content_digest"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
 def cells_of(env_name: str, kinds=KINDS) -> list[Cell]:
     """The cells of an env of the given kinds, in the order they run (mbde only without mb, which writes it)."""
     env = envs.make(env_name)
@@ -149,4 +159,4 @@ def cells_of(env_name: str, kinds=KINDS) -> list[Cell]:
     return out
 
 
-__all__ = ["COLORS", "OVERRIDES", "Cell", "ENV_ORDER", "LABELS", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]
+__all__ = ["COLORS", "OVERRIDES", "Cell", "content_digest", "ENV_ORDER", "LABELS", "FIG7_RANGES", "GRID_ENVS", "KINDS", "ORACLE_DATA", "cells_of"]

@@ -24,7 +24,7 @@ import warnings
 import numpy as np
 from scipy import stats
 
-from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of
+from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of, content_digest
 from gralb_jax import runtime
 from gralb_jax.configs import Config
 from gralb_jax.errors import GralbError
@@ -56,6 +56,9 @@ def load(folder: str) -> dict:
         missing = [k for k in RESULT_KEYS if not isinstance(r, dict) or k not in r]
         if missing:
             raise GralbError(f"{path} is not a results file (no {', '.join(missing)})")
+        if "content_digest" in r and r["content_digest"] != content_digest(r):
+            raise GralbError(f"{path}'s content does not match its digest (edited after it was written): rerun its "
+                             "cell (python -m experiments.reproduce reruns it) or restore the file")
         out[(r["env"], r["cell"])] = r
         presets.setdefault(r.get("preset"), []).append(os.path.basename(path))
     if len({p for p in presets if p is not None}) > 1:

@@ -25,7 +25,7 @@ from importlib import metadata
 import jax
 
 from experiments import workers
-from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of
+from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of, content_digest
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import envs, evaluation, experiment, runtime
 from gralb_jax.configs import MODEL_FREE, PRESETS, Config
@@ -91,6 +91,8 @@ def usable(path: str, want) -> str | None:
         return None
     if r["schema"] != SCHEMA:
         return f"schema {r['schema']}, not {SCHEMA}"
+    if "content_digest" in r and r["content_digest"] != content_digest(r):
+        return "its content does not match its digest (edited after it was written)"
     if r.get("config_digest") != config_digest(want):
         return "computed under another config (preset, seeds or settings)"
     return None
@@ -126,7 +128,8 @@ def save_episodes(path: str, letters, episodes: int, results) -> None:
 
 
 def _write(path: str, obj: dict) -> None:
-    runtime.write_json(path, obj, indent=None)  # a kill mid-write never leaves a half file under the real name
+    """The results file with its content's digest; a kill mid-write never leaves a half file under the real name."""
+    runtime.write_json(path, {**obj, "content_digest": content_digest(obj)}, indent=None)
 
 
 def _curve(history: list[dict], key: str, env_steps: int) -> list[dict]:

@@ -93,7 +93,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
     except Exception as e:  # orbax reports a failed write (a full disk) as ValueError, OSError or its own types
         discard_unfinished(str(mngr.directory), step)
         raise WriteError(f"could not write the checkpoint of iteration {step} in {mngr.directory}: {_write_error(e)}; "
-                         "the checkpoints before it are whole (free space, then --resume)") from None
+                         + _advice(str(mngr.directory), step, "the checkpoints before it are whole")) from None
     if after_commit is not None:
         after_commit()
     digests = _digests(step_dir)
@@ -107,7 +107,23 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
         if os.path.exists(tmp):
             os.remove(tmp)
         raise WriteError(f"could not write the checksums of checkpoint {step_dir}: {e.strerror or e}; "
-                         "--resume goes on from the checkpoint before it (free space first)") from None
+                         + _advice(str(mngr.directory), step, "--resume goes on from the checkpoint before it")) from None
+
+
+def _advice(directory: str, step: int, before: str) -> str:
+    """What to do after a failed save of `step`: resume from an earlier whole checkpoint, or, where there is
+    none (the first save failed), run again from the start."""
+    earlier = [s for s in _step_dirs(directory) if s < step]
+    if earlier:
+        return f"{before} (free space, then --resume)"
+    return "no checkpoint was written before it (free space, then run again without --resume)"
+
+
+def _step_dirs(directory: str) -> list[int]:
+    try:
+        return sorted(int(d) for d in os.listdir(directory) if d.isdigit())
+    except OSError:
+        return []
 
 
 @contextlib.contextmanager

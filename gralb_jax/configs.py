@@ -368,6 +368,8 @@ def parse_overrides(items) -> dict:
         k = k.strip()
         if k in ("env", "algo", "preset"):
             raise GralbError(f"{k} is chosen with --{k}, not as an override {item!r}")
+        if k in out and out[k] != v.strip():
+            print(f"warning: {k} is given twice ({out[k]}, then {v.strip()}): the last one counts", file=sys.stderr)
         out[k] = v.strip()
     return out
 

@@ -44,16 +44,26 @@ def _reconcile_metrics(path: str, start: int, restored_row: dict | None) -> None
     """Make metrics.jsonl hold one row per checkpointed iteration before `start`: rows of later iterations
     (a run stopped after them but whose checkpoint did not survive) and a half-written last line go; the
     row of the restored checkpoint's iteration, if a stop lost it, comes back from the checkpoint."""
-    rows = {}
+    rows, unreadable = {}, 0
     if os.path.exists(path):
         with open(path) as f:
-            for line in f:
-                try:
-                    row = json.loads(line)
-                except ValueError:
-                    continue  # a line the stop cut short
-                if isinstance(row, dict) and isinstance(row.get("iteration"), int) and row["iteration"] < start:
-                    rows[row["iteration"]] = row
+            lines = f.read().splitlines()
+        for i, line in enumerate(lines):
+            try:
+                row = json.loads(line)
+            except ValueError:
+                row = None
+            if not (isinstance(row, dict) and isinstance(row.get("iteration"), int)):
+                # the last line a stop cut short is expected; any other is not, and is reported
+                unreadable += bool(line.strip()) and i < len(lines) - 1
+                continue
+            if row["iteration"] < start:
+                rows[row["iteration"]] = row
+        if unreadable:
+            keep = f"{path}.unreadable"
+            runtime.write_text(keep, "\n".join(lines) + "\n")
+            print(f"warning: {path}: {unreadable} line(s) that are not metrics rows dropped; the file as it was is kept "
+                  f"in {keep}", file=sys.stderr)
     if restored_row is not None and start - 1 not in rows:
         rows[start - 1] = restored_row
     runtime.write_text(path, "".join(json.dumps(rows[it]) + "\n" for it in sorted(rows)))

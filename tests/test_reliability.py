@@ -203,3 +203,50 @@ def test_model_check_refuses_bad_files_before_scoring(tmp_path, kind, message, c
                                              out], capsys)
     assert message in line, line
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
+
+
+def test_smaller_silent_cases_are_said(tmp_path, capsys):
+    """Duplicate overrides get a notice; --resume over unreadable metrics rows says what it dropped and keeps the
+    file as it was; a failed first checkpoint advises a fresh run, not --resume."""
+    from gralb_jax import checkpoint as ckpt
+    from gralb_jax import driver
+    from gralb_jax.configs import parse_overrides
+
+    assert parse_overrides(["learner.M=8", "learner.M=-5", "seed=1", "seed=1"]) == {"learner.M": "-5", "seed": "1"}
+    err = capsys.readouterr().err
+    assert "learner.M is given twice (8, then -5): the last one counts" in err and "seed" not in err
+    path = str(tmp_path / "metrics.jsonl")
+    text = '{"iteration": 0, "a": 1}\nnot json\n[1, 2]\n{"iteration": 1, "a": 2}\n{"iteration": 5}\n{"iter'
+    open(path, "w").write(text)
+    driver._reconcile_metrics(path, 2, None)
+    assert [json.loads(x)["iteration"] for x in open(path)] == [0, 1]
+    err = capsys.readouterr().err
+    assert "2 line(s) that are not metrics rows dropped" in err
+    assert open(path + ".unreadable").read() == text + "\n"
+    open(path, "w").write('{"iteration": 0}\n{"itera')  # only the last line cut short by a stop: no warning
+    driver._reconcile_metrics(path, 1, None)
+    assert capsys.readouterr().err == ""
+    d = tmp_path / "checkpoints"
+    d.mkdir()
+    assert "run again without --resume" in ckpt._advice(str(d), 1, "x")
+    (d / "1").mkdir()
+    assert ckpt._advice(str(d), 2, "the checkpoints before it are whole").endswith("(free space, then --resume)")
+
+
+def test_an_edited_results_file_is_not_trusted(tmp_path):
+    """reproduce writes each results file with its content's digest: an edited return is rerun by reproduce and
+    refused by figures (and so by study and shift_study)."""
+    cell = Cell("hc_disabled", "mb")
+    want = reproduce.expected_config(cell, "tiny", 2, 0)
+    path = str(tmp_path / cell.file)
+    result = {"schema": reproduce.SCHEMA, "config_digest": reproduce.config_digest(want), "config": want.to_dict(),
+              "env": "hc_disabled", "cell": "mb", "preset": "tiny",
+              "per_seed": [{"seed": 0, "tasks": {"a": {"return_mean": 10.0}}}]}
+    reproduce._write(path, result)
+    assert reproduce.usable(path, want) is None and len(figures.load(str(tmp_path))) == 1
+    r = json.load(open(path))
+    r["per_seed"][0]["tasks"]["a"]["return_mean"] = 99.0
+    json.dump(r, open(path, "w"))
+    assert "does not match its digest" in reproduce.usable(path, want)
+    with pytest.raises(GralbError, match="does not match its digest"):
+        figures.load(str(tmp_path))
