@@ -14,11 +14,13 @@ from gralb_jax.errors import GralbError
 
 STEPS = 100
 # Tolerances of |MJX - C| over 100 steps (qpos, qvel), same model, solver settings and task.
-# float64 measures the implementation (measured: ant 8e-8 / 7e-7; half-cheetah 2e-5 / 2e-3, where
-# one contact event's 4-iteration Newton solve ends slightly differently in MJX and C).
+# float64 measures the implementation: with the action map in float64 on both sides the engines agree to
+# rounding (measured: hc 7e-11 / 8e-9, ant 7e-15 / 5e-14, hc_pier 2e-13 / 1e-11, arm 7e-15 / 9e-14). Where 4
+# Newton iterations leave a contact solve unconverged the two engines' iterates differ slightly more
+# (`test_ant_far_off_starts_differ_only_by_unconverged_solves`).
 # float32 adds rounding that contacts amplify (measured: hc 1.2e-3 / 6e-2, ant 5e-4 / 4e-3).
-# hc_pier (boxes on slides) measured: float64 4e-7 / 3e-5, float32 6e-6 / 4e-4.
-TOL64 = {"hc_disabled": (1e-4, 1e-2), "ant_crippled": (1e-6, 1e-5), "hc_pier": (1e-5, 1e-3), "arm_force": (1e-6, 1e-5)}
+# hc_pier (boxes on slides) measured: float32 6e-6 / 4e-4.
+TOL64 = {"hc_disabled": (1e-9, 1e-7), "ant_crippled": (1e-12, 1e-11), "hc_pier": (1e-11, 1e-9), "arm_force": (1e-12, 1e-11)}
 TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2), "hc_pier": (1e-3, 2e-2), "arm_force": (1e-3, 1e-2)}
 
 
@@ -36,7 +38,10 @@ def _c_engine_rollout(env, params, qpos, qvel, actions):
     env.apply_task_to_mj_data(d, params)
     mask = np.asarray(env._ctrl_mask(params))
     lo, hi = m.actuator_ctrlrange.T
-    return _c_steps(m, d, (lo + (np.clip(actions, -1, 1) + 1) * 0.5 * (hi - lo)) * mask)
+    # The action map in float64, as the float64 MJX program computes it (float32 actions made (a + 1) / 2 a
+    # float32 product here: a relative 6e-8 error in every control, 1e-5 in the ant's qvel after 100 steps).
+    a = np.clip(np.asarray(actions, np.float64), -1, 1)
+    return _c_steps(m, d, (lo + (a + 1) * 0.5 * (hi - lo)) * mask)
 
 
 def _c_steps(m, d, ctrls):
@@ -445,3 +450,33 @@ def test_diverged_physics_is_flagged_and_restarts_at_rest_as_in_the_c_engine():
     tasks = {"k": ("calm", None), "x": ("diverging", None)}
     out = evaluation.summarise(env, roll, tasks, episodes=1, episode_length=T)
     assert out["k"]["diverged_episodes"] == 0 and out["x"]["diverged_episodes"] == 1
+
+
+def test_ant_far_off_starts_differ_only_by_unconverged_solves():
+    """From far-off starts (hips beyond their limits, the torso dropped from up to 0.5 m higher) the ant's float64
+    trajectories agree with C to 1e-6 at the env's 4 Newton iterations, and to rounding (1e-11) at 50: the
+    difference is the two engines' unconverged iterates at contact events, not the physics. (The 1.3e-5 seen
+    before came from the C reference's action map computed partly in float32: `_c_engine_rollout`.)"""
+    rng = np.random.default_rng(0)
+    shifts = np.zeros((6, 15))
+    shifts[:, 7:], shifts[:, 2] = rng.normal(0, 0.4, (6, 8)), rng.uniform(0, 0.5, 6)
+    acts = _actions(8)
+    with jax.enable_x64(True):
+        for (it, ls), (tq, tv) in (((4, 10), (1e-6, 5e-6)), ((50, 50), (1e-11, 1e-11))):
+            env = envs.AntEnv(iterations=it, ls_iterations=ls)
+            task = env.constant_task(env.crippled_leg(1))
+
+            def one(shift, env=env, task=task):
+                s = env.reset(jax.random.PRNGKey(3), task)
+                s = s.replace(data=s.data.replace(qpos=s.data.qpos + shift))
+
+                def body(s, a):
+                    s = env.step(s, a)
+                    return s, jnp.concatenate([s.data.qpos, s.data.qvel])
+
+                return s.data.qpos, s.data.qvel, jax.lax.scan(body, s, jnp.asarray(acts))[1]
+
+            q0, v0, traj = (np.asarray(x) for x in jax.jit(jax.vmap(one))(jnp.asarray(shifts)))
+            for i in range(len(shifts)):
+                err = np.abs(traj[i] - _c_engine_rollout(env, env.crippled_leg(1), q0[i], v0[i], acts))
+                assert err[:, :15].max() < tq and err[:, 15:].max() < tv, (it, i, err[:, :15].max(), err[:, 15:].max())

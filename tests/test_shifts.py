@@ -23,11 +23,10 @@ from gralb_jax.models.normalizer import fit_normalizer
 from gralb_jax.transitions import Transitions
 
 STEPS = 100
-# |MJX - C| over 100 float64 steps (qpos, qvel) at the extremes below, vmapped. Measured: hc_mass_damping
-# 6e-6 / 7e-4 (at m 1.6, d 0.4; the half-cheetah's contact events end its 4-iteration Newton solves slightly
-# differently in MJX and C, as on hc_disabled), ant_mass 8e-7 / 1.2e-5 (at s 0.2), hc_unseen_joint
-# 3e-5 / 2e-4 (joint 5).
-TOL64 = {"hc_mass_damping": (1e-4, 1e-2), "ant_mass": (1e-5, 1e-4), "hc_unseen_joint": (1e-4, 1e-2)}
+# |MJX - C| over 100 float64 steps (qpos, qvel) at the extremes below, vmapped, with the action map in float64 on
+# both sides: the engines agree to rounding (measured: hc_mass_damping 4e-11 / 4e-9 at m 1.6, d 0.4; ant_mass
+# 9e-14 / 7e-13; hc_unseen_joint 1e-12 / 6e-11).
+TOL64 = {"hc_mass_damping": (1e-9, 1e-7), "ant_mass": (1e-12, 1e-11), "hc_unseen_joint": (1e-9, 1e-7)}
 # Each level's extremes: the corners of its sets.
 EXTREMES = {
     "hc_mass_damping": lambda e: [e.scaled(m, d) for m, d in ((0.75, 1.25), (1.25, 0.75), (0.4, 1.6), (1.6, 0.4),
@@ -53,7 +52,7 @@ def _c_rollout(env, params, qpos, qvel, actions):
     mask = np.asarray(env._ctrl_mask(params))
     out = []
     for a in actions:
-        d.ctrl[:] = (lo + (np.clip(a, -1, 1) + 1) * 0.5 * (hi - lo)) * mask
+        d.ctrl[:] = (lo + (np.clip(np.float64(a), -1, 1) + 1) * 0.5 * (hi - lo)) * mask
         mujoco.mj_step(m, d)
         out.append(np.concatenate([d.qpos, d.qvel]))
     return np.array(out)
@@ -79,16 +78,17 @@ def test_shift_extremes_match_c_engine_float64(name):
             return s.data.qpos, s.data.qvel, jax.lax.scan(body, s, acts)[1]
 
         q0, v0, traj = (np.asarray(x) for x in jax.jit(jax.vmap(one))(tasks))
-    assert traj.dtype == np.float64
-    nq = env.mj_model.nq
-    finals = []
-    for i, p in enumerate(plist):
-        ref = _c_rollout(env, p, q0[i], v0[i], np.asarray(acts))
-        assert np.abs(ref[-1] - ref[0]).max() > 0.1  # not at rest
-        err = np.abs(traj[i] - ref)
-        assert err[:, :nq].max() < TOL64[name][0] and err[:, nq:].max() < TOL64[name][1], (p, err[:, :nq].max(),
-                                                                                           err[:, nq:].max())
-        finals.append(ref[-1])
+        assert traj.dtype == np.float64
+        nq = env.mj_model.nq
+        finals = []
+        for i, p in enumerate(plist):
+            # in the float64 context: the task's model fields written into C as MJX computes them
+            ref = _c_rollout(env, p, q0[i], v0[i], np.asarray(acts))
+            assert np.abs(ref[-1] - ref[0]).max() > 0.1  # not at rest
+            err = np.abs(traj[i] - ref)
+            assert err[:, :nq].max() < TOL64[name][0] and err[:, nq:].max() < TOL64[name][1], (
+                p, err[:, :nq].max(), err[:, nq:].max())
+            finals.append(ref[-1])
     # The shifts change the physics: no two extremes end in the same state.
     assert min(np.abs(a - b).max() for i, a in enumerate(finals) for b in finals[i + 1:]) > 1e-3
 
