@@ -368,7 +368,8 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
     result = {"env": env_name, "runs": runs_dir, "transitions": os.path.relpath(transitions), "sha256": digest(data),
               "episodes": episodes, "episode_length": T, "splits": list(splits),
               "tasks": {k: s for k, (s, _) in tasks.items() if s in splits},
-              "behaviour": behaviour or BEHAVIOUR, "card": jax.devices()[0].device_kind, "models": {}}
+              "behaviour": behaviour or BEHAVIOUR, "card": jax.devices()[0].device_kind, "code": runtime.code_version(),
+              "models": {}}
     for name, (workdir, _) in runs.items():
         t0 = time.perf_counter()
         exp, state = experiment.load(workdir)

@@ -75,6 +75,8 @@ def _call(fn, args, kwargs):
         raise
     except Exception as e:  # a worker's traceback does not cross the process boundary: keep it as text
         raise RuntimeError(f"{type(e).__name__}: {e}\n{traceback.format_exc()}") from None
+    finally:
+        runtime.unmute_stderr()  # a failed save's muting ends with its job: the next job's messages are seen
 
 
 def run_jobs(jobs: list[tuple[str, callable, tuple, dict]], workers: int, log=print, on_workers=None) -> dict:

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from gralb_jax import runtime
 from gralb_jax.errors import GralbError, WriteError
 
 CHECKSUM_FILE = "gralb_sha256.json"
@@ -75,22 +76,24 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
     step_dir = os.path.join(str(mngr.directory), str(step))
     running = set(threading.enumerate())
     try:
-        with _writer_errors_raised_not_logged():
+        with runtime.stderr_held(), _writer_errors_raised_not_logged():
             try:
                 mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_without_empty(state)),
                                                         meta=ocp.args.JsonSave(meta)))
                 mngr.wait_until_finished()
             except Exception:
                 # The save's other writer threads still run and each prints its own failure (tracebacks from
-                # orbax, tensorstore and asyncio) as it ends: wait for them with stderr closed, so that none
-                # writes into the unfinished folder after it is removed and the error is reported once.
-                with _stderr_discarded():
-                    for thread in set(threading.enumerate()) - running:
-                        thread.join(timeout=60)
-                    with contextlib.suppress(Exception):
-                        mngr.close()
+                # orbax, tensorstore and asyncio), some before this point and some later, from tensorstore's own
+                # threads calling back into a closed event loop: stderr is held from the save's start and stays
+                # muted until the error is reported (`runtime.run_cli`), and the writer threads are waited for,
+                # so that none writes into the unfinished folder after it is removed.
+                for thread in set(threading.enumerate()) - running:
+                    thread.join(timeout=60)
+                with contextlib.suppress(Exception):
+                    mngr.close()
                 raise
     except Exception as e:  # orbax reports a failed write (a full disk) as ValueError, OSError or its own types
+        runtime.mute_stderr()
         discard_unfinished(str(mngr.directory), step)
         raise WriteError(f"could not write the checkpoint of iteration {step} in {mngr.directory}: {_write_error(e)}; "
                          + _advice(str(mngr.directory), step, "the checkpoints before it are whole")) from None
@@ -137,21 +140,6 @@ def _writer_errors_raised_not_logged():
         yield
     finally:
         log.setLevel(level)
-
-
-@contextlib.contextmanager
-def _stderr_discarded():
-    """File descriptor 2 to /dev/null meanwhile (threads outside Python write there too)."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    null = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(null, 2)
-    try:
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
 
 
 def discard_unfinished(directory: str, step: int | None = None) -> None:

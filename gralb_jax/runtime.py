@@ -369,11 +369,70 @@ class ArgumentParser(argparse.ArgumentParser):
         raise GralbError(f"{self.prog}: {message}")
 
 
+_MUTED: list = []  # the saved file descriptor 2 while stderr is muted (`mute_stderr`)
+
+
+def mute_stderr() -> None:
+    """File descriptor 2 to /dev/null until `unmute_stderr` (threads outside Python write there too): after a
+    failed write, background writer threads print their own failures, some of them later; the one error line
+    is written to the real stderr when it is reported. Muting twice keeps the first saved descriptor."""
+    if _MUTED:
+        return
+    sys.stderr.flush()
+    _MUTED.append(os.dup(2))
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    os.close(null)
+
+
+@contextlib.contextmanager
+def stderr_held():
+    """File descriptor 2 into a temporary file meanwhile: on success what was written there is passed on to the
+    real stderr; on an exception it is dropped and stderr stays muted (`mute_stderr`) until the error is
+    reported. For writes whose background threads print their own failures (orbax, tensorstore)."""
+    import tempfile  # noqa: PLC0415
+
+    if _MUTED:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        except BaseException:
+            _MUTED.append(saved)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
+            os.close(null)
+            raise
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        held.seek(0)
+        text = held.read()
+    if text:
+        sys.stderr.write(text.decode(errors="replace"))
+        sys.stderr.flush()
+
+
+def unmute_stderr() -> None:
+    """The real stderr back where `mute_stderr` took it (nothing where it is not muted)."""
+    if not _MUTED:
+        return
+    sys.stderr.flush()
+    saved = _MUTED.pop()
+    os.dup2(saved, 2)
+    os.close(saved)
+
+
 def run_cli(main_fn) -> None:
     """Run main_fn(); user errors become one line on stderr and exit status 2."""
     try:
         main_fn()
     except WriteError as e:
+        unmute_stderr()
         print(f"error: {e}", file=sys.stderr)
         sys.stdout.flush()
         sys.stderr.flush()
