@@ -20,6 +20,14 @@ every model, so errors compare across algorithms (each model's own normaliser di
 `--runs` (a folder of training workdirs: a grid's `runs/` or an ablation's), all seeds of each; GrBAL before
 (`:pre`) and after its step, MB as MB and as MB+DE, ReBAL after its window.
 
+Beside it, what the planner relies on: the open-loop H-step error (H the test planner's horizon). At every start
+step t with a full window behind and the horizon inside the episode, adapt on tau(t-M, t-1) as Algorithm 2 does
+before it plans, then predict s_{t+1} .. s_{t+H} from s_t under the episode's own actions, each prediction fed
+back (no teacher forcing), and average the squared state errors over the H steps, in the same common scale. It is
+scored on the recorded set and, where a run kept them (`experiments.reproduce` does, `episodes_<cell>.npz`), on
+each model's own evaluation episodes, the states its own plans visited, with their returns beside it (`own`). A
+prediction that overflows counts as ERROR_CEILING, and the share of such steps is reported.
+
 Statistics: per seed, the geometric mean error over the windows of a group (full windows: M past and K future
 transitions; partial: fewer than M past); across two models, the ratio of geometric means with a 95% interval
 over seeds (Welch on the log, the models' seeds independent), paired by construction on the transitions (every
@@ -263,9 +271,11 @@ def own_groups(episodes: dict, errors: dict, T: int, M: int, K: int, H: int, rew
         of = (tasks == task)[None, :] & ok  # [S, N]
         entry = {"return": np.asarray(episodes["reward"], np.float64).sum(-1)[:, tasks == task].mean(1).tolist()}
         for name, steps in (("kstep", full_k), ("open_loop", full_o)):
-            v = np.log(np.maximum(errors[name], 1e-12))
+            v = log_error(errors[name])
             sel = of[:, :, None] & steps[None, None, :]
             entry[name] = np.exp((v * sel).sum((1, 2)) / np.maximum(sel.sum((1, 2)), 1)).tolist()
+            entry[f"{name}_nonfinite"] = (((~np.isfinite(errors[name])) & sel).sum((1, 2))
+                                          / np.maximum(sel.sum((1, 2)), 1)).tolist()
         out[task] = entry
     return out
 
@@ -276,9 +286,21 @@ def groups(T: int, M: int, K: int) -> dict:
     return {"full": e >= M + K, "partial": (e >= K + 1) & (e < M + K)}
 
 
+# An error that is not finite (an open-loop prediction that overflowed: a model fed its own predictions can
+# diverge) counts as this much, the dataset's bound on any observation squared: the geometric mean then says a
+# model diverged instead of becoming NaN, or forgetting the windows where it did.
+ERROR_CEILING = 1e12
+
+
+def log_error(err: np.ndarray) -> np.ndarray:
+    """log of errors, non-finite ones at ERROR_CEILING and all within [1e-12, ERROR_CEILING]."""
+    e = np.where(np.isfinite(err), err, ERROR_CEILING)
+    return np.log(np.clip(e, 1e-12, ERROR_CEILING))
+
+
 def geo(err: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """[S] per-seed geometric mean of err [S, N, T] over the selected (episode, step) windows."""
-    v = np.log(np.maximum(err, 1e-12))
+    """[S] per-seed geometric mean of err [S, N, T] over the selected (episode, step) windows (`log_error`)."""
+    v = log_error(err)
     return np.exp((v * sel).sum((1, 2)) / sel.sum())
 
 
@@ -385,6 +407,7 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
             for split in splits:
                 sel = (split_of == split)[:, None] & steps[None, :]
                 entry["open_loop"][split] = geo(opened, sel.astype(np.float64)).tolist()
+                entry["open_loop"][f"{split}/nonfinite"] = float((~np.isfinite(opened[:, sel])).mean())
             for letter in (k for k, (s, _) in tasks.items() if s in splits):
                 sel = (task_of == letter)[:, None] & steps[None, :]
                 entry["open_loop"][letter] = geo(opened, sel.astype(np.float64)).tolist()
@@ -411,7 +434,7 @@ def check(env_name: str, runs_dir: str, cells, splits, episodes: int, validation
                 for letter in (k for k, (s, _) in tasks.items() if s in splits):
                     sel = (task_of == letter)[:, None] & gmask[None, :]
                     entry["groups"][f"{letter}/{g}"] = geo(err, sel.astype(np.float64)).tolist()
-            entry["per_step"] = {split: np.exp(np.log(np.maximum(err[:, split_of == split], 1e-12)).mean((0, 1))).tolist()
+            entry["per_step"] = {split: np.exp(log_error(err[:, split_of == split]).mean((0, 1))).tolist()
                                  for split in splits}
             result["models"][key] = entry
         log(f"{name}: scored {len(exp.seeds)} seeds in {time.perf_counter() - t0:.0f} s")

@@ -262,9 +262,10 @@ def model_check_section(mc: dict, levels: dict) -> list[str]:
     lines = [f"### Model check: open-loop H-step against K-step error (H = "
              f"{next(iter(mc['models'].values()))['H']})", "",
              "Geometric mean error over seeds (recorded set's scale), on each model's own test episodes and on the "
-             f"recorded set ({mc['episodes']} true-physics episodes per task, SHA-256 {mc['sha256'][:12]}):", "",
-             "| model | level | own: K-step | own: open-loop | recorded: K-step | recorded: open-loop |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             f"recorded set ({mc['episodes']} true-physics episodes per task, SHA-256 {mc['sha256'][:12]}); an "
+             "open-loop prediction that overflowed counts as 1e12 (its share of the scored steps is given):", "",
+             "| model | level | own: K-step | own: open-loop | own: open-loop overflowed | recorded: K-step | "
+             "recorded: open-loop |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, m in mc["models"].items():
         for lvl in LEVELS:
             tasks = [t for t, v in levels.items() if v == lvl]
@@ -273,7 +274,9 @@ def model_check_section(mc: dict, levels: dict) -> list[str]:
             o = own.get(name)
             ok = f"{np.exp(np.log(o['kstep'][:, lvl]).mean()):.4f}" if o else "-"
             oo = f"{np.exp(np.log(o['open_loop'][:, lvl]).mean()):.4f}" if o else "-"
-            lines.append(f"| {name} | {lvl} | {ok} | {oo} | {rec_k:.4f} | {rec_o:.4f} |")
+            share = (np.mean([m["own"][t].get("open_loop_nonfinite", [0.0]) for t in tasks]) if o else None)
+            of = f"{100 * share:.1f}%" if share is not None else "-"
+            lines.append(f"| {name} | {lvl} | {ok} | {oo} | {of} | {rec_k:.4f} | {rec_o:.4f} |")
     if own:
         tr = tracking(own)
         lo_d, hi_d = tr["difference"][1], tr["difference"][2]

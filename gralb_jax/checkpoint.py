@@ -12,7 +12,6 @@ import logging
 import os
 import re
 import shutil
-import sys
 import threading
 
 import jax
@@ -87,10 +86,11 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
                 # threads calling back into a closed event loop: stderr is held from the save's start and stays
                 # muted until the error is reported (`runtime.run_cli`), and the writer threads are waited for,
                 # so that none writes into the unfinished folder after it is removed.
-                for thread in set(threading.enumerate()) - running:
-                    thread.join(timeout=60)
+                # The manager first: its metadata store's thread lives until it closes.
                 with contextlib.suppress(Exception):
                     mngr.close()
+                for thread in set(threading.enumerate()) - running:
+                    thread.join(timeout=60)
                 raise
     except Exception as e:  # orbax reports a failed write (a full disk) as ValueError, OSError or its own types
         runtime.mute_stderr()

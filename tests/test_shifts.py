@@ -317,3 +317,10 @@ def test_every_test_task_and_a_training_draw_step_in_float32(name):
     obs = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), len(tasks)), batch))
     assert obs.dtype == np.float32 and np.isfinite(obs).all()
     assert np.abs(obs[:-1, -1] - obs[1:, -1]).max() > 1e-3  # the tasks differ
+
+
+def test_an_overflowed_prediction_counts_at_the_ceiling():
+    err = np.ones((2, 1, 4))
+    err[1, 0, 2] = np.inf
+    g = model_check.geo(err, np.ones((1, 4)))
+    assert g[0] == 1.0 and g[1] == pytest.approx(model_check.ERROR_CEILING ** 0.25)
