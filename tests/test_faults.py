@@ -179,3 +179,16 @@ def test_a_malformed_dataset_schema_is_refused(tmp_path):
         with pytest.raises(GralbError, match=pattern):
             mr.read_dataset(str(tmp_path), 10)
 
+
+
+def test_a_failed_save_ends_in_its_one_line_every_time(tmp_path):
+    """A checkpoint save under a 1 KB file-size limit (tests/fault_save.py), ten processes in a row: each ends with
+    exactly the one error line, none with the writer threads' tracebacks (before the fix, 5 of 10 printed them)."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    for i in range(10):
+        r = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "fault_save.py"), str(tmp_path / f"w{i}")],
+                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1, (i, r.returncode, r.stderr[-2000:])
+        assert lines[0].startswith("error: could not write the checkpoint of iteration 1") and \
+            "run again without --resume" in lines[0], lines[0]

@@ -105,3 +105,42 @@ def test_a_killed_parent_takes_its_workers_with_it(tmp_path, capsys):
     with runtime.FolderLock(folder, "a rerun"):  # its lock is stale: parent and workers are gone
         pass
     assert "taking over the stale lock" in capsys.readouterr().err
+
+
+def test_a_grid_stopped_mid_cell_leaves_no_worker_and_a_rerun_completes_it(tmp_path):
+    """A real `experiments.reproduce --jobs 2` stopped with SIGTERM while both cells train: no worker outlives it,
+    its lock is gone, no results file is half-written; the same command then completes the grid (each stopped
+    cell resuming from its checkpoints)."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from gralb_jax import runtime
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = str(tmp_path / "grid")
+    cmd = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny", "--seeds", "1", "--envs", "hc_disabled",
+           "--algos", "mb,grbal", "--iteration-episodes", "0", "--eval-episodes", "1", "--jobs", "2", "--no-progress",
+           "--out", out]
+    p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rows = [os.path.join(out, "runs", f"hc_disabled__{c}", "metrics.jsonl") for c in ("mb", "grbal")]
+    deadline = time.monotonic() + 400
+    while time.monotonic() < deadline and not all(os.path.exists(r) and os.path.getsize(r) for r in rows):
+        assert p.poll() is None, p.communicate()
+        time.sleep(0.5)
+    workers = [c["pid"] for c in json.load(open(os.path.join(out, ".lock")))["covers"]]
+    assert len(workers) == 2 and all(runtime._alive(w) for w in workers)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    assert not any(runtime._alive(w) for w in workers)
+    assert not os.path.exists(os.path.join(out, ".lock"))
+    for f in (f for f in os.listdir(out) if f.endswith(".json")):  # a cell that had finished wrote a whole file
+        assert json.load(open(os.path.join(out, f)))["per_seed"]
+    assert not [f for f in os.listdir(out) if ".tmp" in f]
+    r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(f for f in os.listdir(out) if f.endswith(".json")) == [
+        "hc_disabled__grbal.json", "hc_disabled__mb.json", "hc_disabled__mbde.json"]
