@@ -236,7 +236,8 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
             result["budget"] = cfg.budget
         if c.kind == "mbde":
             result["trained_as"] = "mb (the mb cell's models, with the test-time step)"
-        save_episodes(os.path.join(workdir, f"episodes_{c.name}.npz"), letters, cfg.eval.episodes, res)
+        if all("_episodes" in r for r in res):  # the model-based evaluator's (a policy's has none)
+            save_episodes(os.path.join(workdir, f"episodes_{c.name}.npz"), letters, cfg.eval.episodes, res)
         path = os.path.join(out, c.file)
         _write(path, result)
         written.append(path)

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import stats
 
 from experiments.figures import folder_notes, load, welch_ci
-from experiments.study import paired_ci, read_model_check
+from experiments.study import paired_ci, read_model_check, readme_cli
 from gralb_jax import runtime
 from gralb_jax.errors import GralbError
 
@@ -320,15 +320,7 @@ def readme(folder: str) -> str:
 
 
 def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.shift_study", description=runtime.summary(__doc__))
-    p.add_argument("folder")
-    args = p.parse_args(argv)
-    if not os.path.isdir(args.folder):
-        raise GralbError(f"{args.folder!r} is not a folder")
-    runtime.check_output_file(os.path.join(args.folder, "README.md"), "README")
-    text = readme(args.folder)
-    runtime.write_text(os.path.join(args.folder, "README.md"), text)
-    print(text)
+    readme_cli("python -m experiments.shift_study", __doc__, readme, argv)
 
 
 if __name__ == "__main__":

@@ -182,16 +182,21 @@ def readme(folder: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None):
-    p = runtime.ArgumentParser(prog="python -m experiments.study", description=runtime.summary(__doc__))
+def readme_cli(prog: str, doc: str, readme_fn, argv=None) -> None:
+    """A study's command line: `prog FOLDER` writes FOLDER/README.md from readme_fn(FOLDER) and prints it."""
+    p = runtime.ArgumentParser(prog=prog, description=runtime.summary(doc))
     p.add_argument("folder")
     args = p.parse_args(argv)
     if not os.path.isdir(args.folder):
         raise GralbError(f"{args.folder!r} is not a folder")
     runtime.check_output_file(os.path.join(args.folder, "README.md"), "README")
-    text = readme(args.folder)
+    text = readme_fn(args.folder)
     runtime.write_text(os.path.join(args.folder, "README.md"), text)
     print(text)
+
+
+def main(argv=None):
+    readme_cli("python -m experiments.study", __doc__, readme, argv)
 
 
 if __name__ == "__main__":

@@ -118,7 +118,7 @@ def memory_estimate(cfg: Config, env: envs.EnvSpec) -> dict:
     data0 = getattr(env, "_data0", None)
     physics = sum(x.nbytes for x in jax.tree.leaves(data0)) if data0 is not None else 0
     tr = cfg.trainer
-    E, T = tr.num_envs, tr.episode_length
+    E, T = getattr(tr, "num_envs", 0), getattr(tr, "episode_length", 0)  # an algorithm's trainer may have neither
     out = {"the env batch's physics (trainer.num_envs)": S * E * physics,
            "the collected paths (trainer.num_envs x trainer.episode_length)": S * E * T * (2 * O + A + 8) * F}
     if cfg.learner is not None:

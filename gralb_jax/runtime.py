@@ -432,10 +432,11 @@ def run_cli(main_fn) -> None:
     try:
         main_fn()
     except WriteError as e:
-        unmute_stderr()
-        print(f"error: {e}", file=sys.stderr)
         sys.stdout.flush()
+        # Straight to the real stderr, which stays muted for everything else: a writer thread of the failed save
+        # may still print as the process ends.
         sys.stderr.flush()
+        os.write(_MUTED[0] if _MUTED else 2, f"error: {e}\n".encode())
         # Orbax's and tensorboardX's writer threads of the failed write would print their own failures while
         # the interpreter shuts down (a traceback each); nothing they hold is needed: end here.
         os._exit(2)

@@ -1,5 +1,6 @@
 """Environments: parity with MuJoCo's C engine, task effects, batching, no recompilation."""
 
+import contextlib
 import functools
 
 import jax
@@ -22,6 +23,19 @@ STEPS = 100
 # hc_pier (boxes on slides) measured: float32 6e-6 / 4e-4.
 TOL64 = {"hc_disabled": (1e-9, 1e-7), "ant_crippled": (1e-12, 1e-11), "hc_pier": (1e-11, 1e-9), "arm_force": (1e-12, 1e-11)}
 TOL32 = {"hc_disabled": (5e-3, 0.2), "ant_crippled": (5e-3, 5e-2), "hc_pier": (1e-3, 2e-2), "arm_force": (1e-3, 1e-2)}
+
+
+@contextlib.contextmanager
+def float64():
+    """jax_enable_x64 for a test that runs after float32 programs in the same process: MJX's inner jitted helpers
+    (a `tril` in its RK4) keep their float32 traces across the switch and fail to lower in float64, so the jit
+    caches are cleared on the way in and out."""
+    jax.clear_caches()
+    try:
+        with jax.enable_x64(True):
+            yield
+    finally:
+        jax.clear_caches()
 
 
 def _actions(nu, steps=STEPS):
@@ -461,7 +475,7 @@ def test_ant_far_off_starts_differ_only_by_unconverged_solves():
     shifts = np.zeros((6, 15))
     shifts[:, 7:], shifts[:, 2] = rng.normal(0, 0.4, (6, 8)), rng.uniform(0, 0.5, 6)
     acts = _actions(8)
-    with jax.enable_x64(True):
+    with float64():
         for (it, ls), (tq, tv) in (((4, 10), (1e-6, 5e-6)), ((50, 50), (1e-11, 1e-11))):
             env = envs.AntEnv(iterations=it, ls_iterations=ls)
             task = env.constant_task(env.crippled_leg(1))

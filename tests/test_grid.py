@@ -60,12 +60,17 @@ def test_grid_cells_results_and_figures(grid, tmp_path):
     _figures_with_crafted_anchors(out, tmp_path)
 
 
+def _crafted(r: dict) -> dict:
+    """A results file edited by hand: without reproduce's content digest (which it no longer matches)."""
+    return {k: v for k, v in r.items() if k != "content_digest"}
+
+
 def _set_returns(folder: str, cell: str, letter: str, values) -> None:
     path = os.path.join(folder, f"hc_disabled__{cell}.json")
     r = json.load(open(path))
     for s, v in zip(r["per_seed"], values, strict=True):
         s["tasks"][letter]["return_mean"] = v
-    json.dump(r, open(path, "w"))
+    json.dump(_crafted(r), open(path, "w"))
 
 
 def _figures_with_crafted_anchors(out: str, tmp_path) -> None:
@@ -82,12 +87,13 @@ def _figures_with_crafted_anchors(out: str, tmp_path) -> None:
         # Stand-ins built from the MB cell for the figures this grid has no cells for: a GrBAL cell (Figs. 8, 9)
         # and the arm's Fig. 7 cells (the tasks renamed k, l, m).
         mb_file = json.load(open(os.path.join(folder, "hc_disabled__mb.json")))
-        json.dump({**mb_file, "cell": "grbal", "algo": "grbal"}, open(os.path.join(folder, "hc_disabled__grbal.json"), "w"))
+        json.dump(_crafted({**mb_file, "cell": "grbal", "algo": "grbal"}),
+                  open(os.path.join(folder, "hc_disabled__grbal.json"), "w"))
         for rng, bounds in FIG7_RANGES.items():
             arm = {**mb_file, "env": "arm_force", "cell": f"fig7_{rng}", "train_force_range": list(bounds),
                    "per_seed": [{**s, "tasks": dict(zip("klm", s["tasks"].values(), strict=True))}
                                 for s in mb_file["per_seed"]]}
-            json.dump(arm, open(os.path.join(folder, f"arm_force__fig7_{rng}.json"), "w"))
+            json.dump(_crafted(arm), open(os.path.join(folder, f"arm_force__fig7_{rng}.json"), "w"))
         _set_returns(folder, "random", "a", [0.0, 1.0])
         _set_returns(folder, "mb_oracle_a", "a", oracle)
         _set_returns(folder, "mb", "a", [5.0, 6.0])

@@ -7,10 +7,10 @@ import functools
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import optax
 import pytest
+from test_envs import _c_engine_rollout, float64  # the C reference of the env tests
 
 from experiments import model_check, reproduce
 from experiments.cells import Cell
@@ -43,26 +43,11 @@ def _actions(nu):
     return (0.8 * np.sin(0.1 * t + np.arange(nu)[None])).astype(np.float32)
 
 
-def _c_rollout(env, params, qpos, qvel, actions):
-    m = env._build_mj_model()
-    env.apply_task_to_mj_model(m, params)
-    d = mujoco.MjData(m)
-    d.qpos[:], d.qvel[:] = qpos, qvel
-    lo, hi = m.actuator_ctrlrange.T
-    mask = np.asarray(env._ctrl_mask(params))
-    out = []
-    for a in actions:
-        d.ctrl[:] = (lo + (np.clip(np.float64(a), -1, 1) + 1) * 0.5 * (hi - lo)) * mask
-        mujoco.mj_step(m, d)
-        out.append(np.concatenate([d.qpos, d.qvel]))
-    return np.array(out)
-
-
 @pytest.mark.parametrize("name", sorted(CLASSES))
 def test_shift_extremes_match_c_engine_float64(name):
     """Every level's extreme tasks in one vmapped float64 program, each against C's mj_step with the task's
     model fields written in: the scaled masses and dampings are the physics both engines run."""
-    with jax.enable_x64(True):
+    with float64():
         env = CLASSES[name]()
         plist = EXTREMES[name](env)
         tasks = jax.tree.map(lambda *x: jnp.stack(x), *[env.constant_task(p) for p in plist])
@@ -83,7 +68,7 @@ def test_shift_extremes_match_c_engine_float64(name):
         finals = []
         for i, p in enumerate(plist):
             # in the float64 context: the task's model fields written into C as MJX computes them
-            ref = _c_rollout(env, p, q0[i], v0[i], np.asarray(acts))
+            ref = _c_engine_rollout(env, p, q0[i], v0[i], np.asarray(acts))
             assert np.abs(ref[-1] - ref[0]).max() > 0.1  # not at rest
             err = np.abs(traj[i] - ref)
             assert err[:, :nq].max() < TOL64[name][0] and err[:, nq:].max() < TOL64[name][1], (

@@ -95,13 +95,23 @@ class ShiftFamily:
         raise NotImplementedError
 
 
+class PhysicalShift(ShiftFamily):
+    """A shift of physical parameters (masses, dampings): every actuator works and no body is drawn apart."""
+
+    def _ctrl_mask(self, params):
+        return jnp.ones((self.action_size,), jnp.float32)
+
+    def highlight_geoms(self, m, params):
+        return np.zeros((0,), np.int64)
+
+
 @struct.dataclass
 class MassDampingParams:
     mass_scale: jax.Array  # scalar: every body's mass times this
     damping_scale: jax.Array  # scalar: every joint's damping times this
 
 
-class HalfCheetahMassDampingEnv(ShiftFamily, HalfCheetahEnv):
+class HalfCheetahMassDampingEnv(PhysicalShift, HalfCheetahEnv):
     """The half-cheetah with every body mass x m and every joint damping x d (CaDM's HalfCheetah)."""
 
     name = "hc_mass_damping"
@@ -122,12 +132,6 @@ class HalfCheetahMassDampingEnv(ShiftFamily, HalfCheetahEnv):
     def _apply_task(self, model, params):
         return model.replace(body_mass=self._mass0 * params.mass_scale.astype(self._mass0.dtype),
                              dof_damping=self._damping0 * params.damping_scale.astype(self._damping0.dtype))
-
-    def _ctrl_mask(self, params):
-        return jnp.ones((self.action_size,), jnp.float32)
-
-    def highlight_geoms(self, m, params):
-        return np.zeros((0,), np.int64)
 
     def sample_task(self, key, level) -> base.Task:
         _check_level(level)
@@ -178,7 +182,7 @@ class LegMassParams:
     scale: jax.Array  # scalar s: legs 0-1's bodies' masses x s, legs 2-3's x 1/s
 
 
-class AntMassEnv(ShiftFamily, AntEnv):
+class AntMassEnv(PhysicalShift, AntEnv):
     """The healthy ant with legs 0-1 made s times and legs 2-3 1/s times as heavy (CaDM's Ant)."""
 
     name = "ant_mass"
@@ -204,12 +208,6 @@ class AntMassEnv(ShiftFamily, AntEnv):
     def _apply_task(self, model, params):
         return model.replace(body_mass=self._mass0 * self._factors(params.scale))
 
-    def _ctrl_mask(self, params):
-        return jnp.ones((self.action_size,), jnp.float32)
-
-    def highlight_geoms(self, m, params):
-        return np.zeros((0,), np.int64)
-
     def sample_task(self, key, level) -> base.Task:
         _check_level(level)
         return self.constant_task(LegMassParams(scale=draw(key, level_table(ANT_SCALES), level)))
@@ -224,4 +222,4 @@ class AntMassEnv(ShiftFamily, AntEnv):
 
 
 __all__ = ["ANT_SCALES", "AntMassEnv", "HC_SCALES", "HC_TEST", "HalfCheetahMassDampingEnv", "HalfCheetahUnseenJointEnv",
-           "JOINT_SETS", "LEVEL_NAMES", "LegMassParams", "MassDampingParams", "ShiftFamily", "draw", "level_table"]
+           "JOINT_SETS", "LEVEL_NAMES", "LegMassParams", "MassDampingParams", "PhysicalShift", "ShiftFamily", "draw", "level_table"]
