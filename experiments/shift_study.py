@@ -18,8 +18,8 @@ import os
 import numpy as np
 from scipy import stats
 
-from experiments.figures import folder_notes, load, welch_ci
-from experiments.study import paired_ci, read_model_check, readme_cli
+from experiments.figures import folder_notes, welch_ci
+from experiments.study import paired_ci, preregistered_results, read_model_check, readme_cli
 from gralb_jax import runtime
 from gralb_jax.errors import GralbError
 
@@ -294,12 +294,7 @@ def model_check_section(mc: dict, levels: dict) -> list[str]:
 
 
 def readme(folder: str) -> str:
-    if not os.path.exists(os.path.join(folder, "PREREGISTRATION.md")):
-        raise GralbError(f"{folder} has no PREREGISTRATION.md: this study's README reports its preregistered "
-                         "endpoints, so the preregistration must be there")
-    results = load(folder)
-    if not results:
-        raise GralbError(f"no results files in {folder}")
+    results = preregistered_results(folder)
     ends = endpoints(results)
     if not ends:
         raise GralbError(f"{folder}: no shift family has its mb cell yet")

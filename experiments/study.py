@@ -165,13 +165,20 @@ def read_model_check(path: str) -> dict:
     return mc
 
 
-def readme(folder: str) -> str:
+def preregistered_results(folder: str) -> dict:
+    """The results files of a preregistered study's folder (`figures.load`); one line where the folder has no
+    PREREGISTRATION.md (its README reports that file's endpoints) or no results file."""
     if not os.path.exists(os.path.join(folder, "PREREGISTRATION.md")):
         raise GralbError(f"{folder} has no PREREGISTRATION.md: the README reports its preregistered endpoints, so "
                          "the preregistration must be there")
     results = load(folder)
     if not results:
         raise GralbError(f"no results files in {folder}")
+    return results
+
+
+def readme(folder: str) -> str:
+    results = preregistered_results(folder)
     lines = ["# The adaptation study at `small`: GrBAL against MB, preregistered", "",
              "The design, the endpoints and the decision rules are fixed in `PREREGISTRATION.md` (committed before any "
              "of these runs). Reproduce: the commands there, then `python -m experiments.study " +
