@@ -201,7 +201,7 @@ class FolderLock:
     start time, the boot, host and purpose) while it runs. A second writer meets a one-line error naming the
     holder. A lock is taken over, with a warning naming what was found, where its holder no longer runs (the same
     host, and no process with that PID and start time: it died, or its PID now belongs to another process) and
-    where it cannot be read (it is written whole, through a rename, so a readable one is never half-written).
+    where it cannot be read (it is written whole and linked into place, so a readable one is never half-written).
     `cover(pids)` adds processes the holder started (a grid's workers): the lock is alive while any of them runs."""
 
     NAME = ".lock"

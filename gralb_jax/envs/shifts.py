@@ -53,7 +53,8 @@ def level_table(sets) -> tuple[np.ndarray, np.ndarray]:
 
 
 def draw(key: jax.Array, table: tuple[np.ndarray, np.ndarray], level) -> jax.Array:
-    """One value drawn uniformly from the set of `level` (a scalar, may be traced) of `table`."""
+    """One entry drawn uniformly from the set of `level` (a scalar, may be traced) of `table` (`level_table`):
+    values [L, n_max, ...] padded, counts [L]."""
     values, counts = (jnp.asarray(t) for t in table)
     level = jnp.asarray(level, jnp.int32)
     i = jax.random.randint(key, (), 0, counts[level])
@@ -152,21 +153,19 @@ class HalfCheetahUnseenJointEnv(ShiftFamily, HalfCheetahEnv):
 
     name = "hc_unseen_joint"
 
-    def disabled_joints(self, joints) -> DisabledJointParams:
+    @staticmethod
+    def _mask(joints) -> np.ndarray:
         mask = np.ones((6,), np.float32)
         mask[list(joints)] = 0.0
-        return DisabledJointParams(action_mask=jnp.asarray(mask))
+        return mask
+
+    def disabled_joints(self, joints) -> DisabledJointParams:
+        return DisabledJointParams(action_mask=jnp.asarray(self._mask(joints)))
 
     def sample_task(self, key, level) -> base.Task:
         _check_level(level)
-        masks = np.ones((len(JOINT_SETS), max(len(s) for s in JOINT_SETS), 6), np.float32)
-        for lvl, sets in enumerate(JOINT_SETS):
-            for i in range(masks.shape[1]):
-                masks[lvl, i, list(sets[i % len(sets)])] = 0.0
-        counts = jnp.asarray([len(s) for s in JOINT_SETS], jnp.int32)
-        level = jnp.asarray(level, jnp.int32)
-        i = jax.random.randint(key, (), 0, counts[level])
-        return self.constant_task(DisabledJointParams(action_mask=jnp.asarray(masks)[level, i]))
+        masks = level_table([[self._mask(js) for js in sets] for sets in JOINT_SETS])
+        return self.constant_task(DisabledJointParams(action_mask=draw(key, masks, level)))
 
     def _names(self):
         return _named(JOINT_SETS)
