@@ -50,7 +50,7 @@ def test_contrast_is_paired_by_seed_with_welch_beside_it(tmp_path):
     # The paired interval is the narrower: the arms share each seed's draw.
     assert h < hw
     # Holm over one primary endpoint is the p itself.
-    ends = shift_study.endpoints(shift_study.load(folder))
+    ends = shift_study.endpoints(shift_study.preregistered_results(folder))
     row = ends["hc_mass_damping"]["contrasts"]["grbal"]
     assert row["p_holm"] == pytest.approx(row["p"]) == pytest.approx(stats.ttest_1samp(C, 0).pvalue)
     # Unpaired seeds are refused; so is a file without task levels.
