@@ -1,38 +1,51 @@
 #!/usr/bin/env bash
-# Issue 45's GPU work in one device call of under ten minutes, in its order, under a global deadline: each
-# step's timeout is cut to the time left, and whatever finished is packed into $OUT/00_grid.tgz (one archive:
-# the device returns at most 8 files). A cell that does not finish inside the call is lost (the machine goes
-# back bare), so STEPS names only what fits; the seed batch comes first so later cells are sized from it.
-#   SEED_BATCH=1   python -m benchmarks.seed_batch --env hc_disabled --algo grbal --preset "${PRESET:-paper}" --seeds 1,5 --iterations 3
-#   CELLS="env:algos ..."   python -m experiments.reproduce --preset paper --seeds ${SEEDS:-5} --envs env --algos algos,
-#                  one cell at a time (e.g. CELLS="hc_disabled:grbal hc_disabled:mb"), then make figures
+# One device call of `experiments.gpu_plan`'s plan, under a global deadline: its parts (one reproduce program
+# each: a cell's seeds seed..seed+n-1) in order. A part starts only if its estimate fits the time left, and its
+# timeout is the time left, so the call ends with whole results files; whatever finished is packed into
+# $OUT/00_grid.tgz (one archive: the device returns at most 8 files). Locally, then:
+#   tar xzf 00_grid.tgz && python -m experiments.merge results/paper results/paper/seeds/*
+#   PARTS="env__cell:seed:n:estimate_s ..."   (python -m experiments.gpu_plan ... --command K writes it)
+#   COMPILE_COST="env:algo:S ..."   first, python -m benchmarks.compile_cost --compile per item (the per-program
+#                  compile seconds at $PRESET; these compiles land in the cache the parts then read)
+#   SEED_BATCH=1   first, python -m benchmarks.seed_batch --env hc_disabled --algo grbal --seeds 1,5 --iterations 3
 # PRESET (default paper) runs it at tiny size on a CPU to check it.
-# Usage (on the GPU machine, wheels carried in .whl):  [SEED_BATCH=1] [CELLS=...] [SEEDS=N] [PRESET=...] bash experiments/gpu_grid.sh DEADLINE_S
+# Usage (on the GPU machine, wheels carried in .whl):  [PARTS=...] [COMPILE_COST=...] [SEED_BATCH=1] [PRESET=...] bash experiments/gpu_grid.sh DEADLINE_S
 set -uo pipefail
-DEADLINE=$1
+DEADLINE=$1; PRESET=${PRESET:-paper}
 OUTDIR=${OUT:-runs/gpu_grid}; mkdir -p "$OUTDIR"
-export PYTHONUNBUFFERED=1 GRALB_JAX_CACHE=/tmp/jax_cache XLA_PYTHON_CLIENT_PREALLOCATE=false
+RESULTS=results/$PRESET/seeds; mkdir -p "$RESULTS"
+export PYTHONUNBUFFERED=1 GRALB_JAX_CACHE=${GRALB_JAX_CACHE:-/tmp/jax_cache} XLA_PYTHON_CLIENT_PREALLOCATE=false
 START=$(date +%s)
 left() { echo $(( DEADLINE - ($(date +%s) - START) )); }
-cap() { local l; l=$(( $(left) - 20 )); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }  # 20 s kept for packing
+cap() { local l; l=$(( $(left) - 15 )); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }  # 15 s kept for packing
 quiet() { grep -v -i "warp\|settotalmass\|compile()"; }
 python3 -c "import jax, mujoco; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+for SPEC in ${COMPILE_COST:-}; do
+  IFS=: read -r E A S <<< "$SPEC"
+  echo "== $(( $(date +%s) - START )) s: compile cost $E $A S=$S (timeout $(cap 200) s)"
+  timeout "$(cap 200)" python3 -m benchmarks.compile_cost --env "$E" --algo "$A" --preset "$PRESET" --seeds "$S" --compile \
+    --out "$OUTDIR/compile_cost_${E}_${A}_s$S.json" 2>&1 | quiet | tail -8
+done
 if [ -n "${SEED_BATCH:-}" ]; then
   echo "== $(( $(date +%s) - START )) s: seed batch (timeout $(cap 240) s)"
-  timeout "$(cap 240)" python3 -m benchmarks.seed_batch --env hc_disabled --algo grbal --preset "${PRESET:-paper}" --seeds 1,5 \
+  timeout "$(cap 240)" python3 -m benchmarks.seed_batch --env hc_disabled --algo grbal --preset "$PRESET" --seeds 1,5 \
     --iterations 3 --out "$OUTDIR/seed_batch.json" 2>&1 | quiet | tail -20
 fi
-for SPEC in ${CELLS:-}; do
-  ENVNAME=${SPEC%%:*}; ALGOS=${SPEC##*:}
-  T=$(cap 600); [ "$T" -le 30 ] && { echo "== no time left for $SPEC"; break; }
-  echo "== $(( $(date +%s) - START )) s: reproduce ${PRESET:-paper} $ENVNAME $ALGOS, ${SEEDS:-5} seeds (timeout $T s)"
-  timeout "$T" python3 -m experiments.reproduce --preset "${PRESET:-paper}" --seeds "${SEEDS:-5}" --envs "$ENVNAME" --algos "$ALGOS" \
-    --jobs 1 --no-progress --out "results/${PRESET:-paper}" 2>&1 | quiet | tail -12
+for SPEC in ${PARTS:-}; do
+  IFS=: read -r CELL SEED N EST <<< "$SPEC"
+  LAST=$(( SEED + N - 1 )); NAME=${CELL}_s$SEED; [ "$LAST" -ne "$SEED" ] && NAME=$NAME-$LAST
+  if [ "$(( $(left) - 15 ))" -lt "$EST" ]; then
+    echo "== not started: $NAME (estimated $EST s, $(( $(left) - 15 )) s left)"; continue
+  fi
+  echo "== $(( $(date +%s) - START )) s: $NAME, $PRESET, estimated $EST s (timeout $(cap 100000) s)"
+  T0=$(date +%s)
+  timeout "$(cap 100000)" python3 -m experiments.reproduce --preset "$PRESET" --cells "$CELL" --seed "$SEED" --seeds "$N" \
+    --iteration-episodes 0 --jobs 1 --no-progress --out "$RESULTS/$NAME" 2>&1 | quiet | tail -12
+  echo "== $NAME: exit ${PIPESTATUS[0]} after $(( $(date +%s) - T0 )) s (estimated $EST s)"
 done
-if ls results/${PRESET:-paper}/*.json >/dev/null 2>&1; then
-  timeout "$(cap 60)" python3 -m experiments.figures results/${PRESET:-paper} 2>&1 | quiet | tail -5
-fi
-tar czf "$OUTDIR/00_grid.tgz" $(ls results/${PRESET:-paper}/*.json results/${PRESET:-paper}/*.png results/${PRESET:-paper}/README.md 2>/dev/null) \
-  $(ls "$OUTDIR"/*.json 2>/dev/null) $(ls results/${PRESET:-paper}/runs/*/metrics.jsonl 2>/dev/null) 2>/dev/null
+du -sh "$GRALB_JAX_CACHE" 2>/dev/null | sed 's/^/compilation cache: /'
+# Results files, their metrics and evaluated episodes; not the checkpoints (hundreds of MB at paper size).
+tar czf "$OUTDIR/00_grid.tgz" $(ls "$RESULTS"/*/*.json "$RESULTS"/*/runs/*/metrics.jsonl "$RESULTS"/*/runs/*/episodes_*.npz \
+  "$OUTDIR"/*.json 2>/dev/null) 2>/dev/null
 ls -la "$OUTDIR"

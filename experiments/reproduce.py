@@ -87,7 +87,7 @@ def usable(path: str, want) -> str | None:
             same = False
         if not same:
             return "written before results carried a schema, under another config"
-        _write(path, {**r, "schema": SCHEMA, "config_digest": config_digest(want)})
+        write_results(path, {**r, "schema": SCHEMA, "config_digest": config_digest(want)})
         return None
     if r["schema"] != SCHEMA:
         return f"schema {r['schema']}, not {SCHEMA}"
@@ -127,7 +127,7 @@ def save_episodes(path: str, letters, episodes: int, results) -> None:
     os.replace(tmp, path)
 
 
-def _write(path: str, obj: dict) -> None:
+def write_results(path: str, obj: dict) -> None:
     """The results file with its content's digest; a kill mid-write never leaves a half file under the real name."""
     runtime.write_json(path, {**obj, "content_digest": content_digest(obj)}, indent=None)
 
@@ -176,7 +176,7 @@ def run_random(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: in
                               detail=True, explore=True)
     result = {**_header(exp, cell), "algo": "random", "eval_episodes": cfg.eval.episodes,
               "wall_s": {"final_eval": time.perf_counter() - t0}, "curve": [], "per_seed": _per_seed(exp, res)}
-    _write(os.path.join(out, cell.file), result)
+    write_results(os.path.join(out, cell.file), result)
     log(f"{cell.id}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters))
 
 
@@ -239,7 +239,7 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
         if all("_episodes" in r for r in res):  # the model-based evaluator's (a policy's has none)
             save_episodes(os.path.join(workdir, f"episodes_{c.name}.npz"), letters, cfg.eval.episodes, res)
         path = os.path.join(out, c.file)
-        _write(path, result)
+        write_results(path, result)
         written.append(path)
         log(f"{c.id}: " + ", ".join(f"{k} {_mean_return(result, k):.1f}" for k in letters) +
             f"  ({train_s:.0f} s training, {result['wall_s']['final_eval']:.0f} s evaluation)")

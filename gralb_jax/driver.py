@@ -110,8 +110,7 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
       evaluation on the test tasks); what it returns is added to the row, its time as "hook_s".
     on_event(point, iteration, **context): called at each of `SAVE_POINTS`.
     precompile(exp, state) -> [job]: `Program.precompile` jobs of programs to be run after training (its
-      evaluation), compiled beside the training programs and during training where compile_ahead is on
-      (None: off the CPU only; see below).
+      evaluation), compiled during training where compile_ahead is on (None: off the CPU only; see below).
     """
     with runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}"):
         return _train(cfg, workdir, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
@@ -141,11 +140,11 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     options = experiment.compiler_options(cfg)
     # offline envs have no collection to time apart, the model-free baselines one program per iteration
     split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
-    # compile_ahead: the training programs side by side, and what `precompile` asks for while training runs. By
+    # compile_ahead: the training programs side by side, then what `precompile` asks for while training runs. By
     # default only off the CPU: there XLA's compiler and the training programs already use every core (ant,
     # small, first run on 2 cores: 112 s with it, 103 s one program after the other; benchmarks/README.md).
     ahead = (jax.default_backend() != "cpu") if compile_ahead is None else compile_ahead
-    what = (f"compiling {cfg.env}/{cfg.algo}'s training iteration{' and evaluation' if ahead and precompile else ''} "
+    what = (f"compiling {cfg.env}/{cfg.algo}'s training iteration{' (its evaluation compiles during training)' if ahead and precompile else ''} "
             "(the first run on a 2-core CPU takes a minute or more; the compilation cache keeps it for the next)")
     with runtime.phase(what, progress):
         t0 = time.perf_counter()
@@ -156,9 +155,14 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
         else:
             iteration = Program(trainer.iteration, options, donate_argnums=0)
             jobs = [iteration.precompile(state)]
+        started = start_all(jobs, workers=None if ahead else 1)
+        # What runs after training is lowered here while the training programs compile, and compiled once they
+        # have, during training: compiled beside them, MB's two evaluations had the paper MB iteration compile
+        # in 253.8 s on an H100, against 126.9 s for GrBAL's training programs alone (benchmarks/README.md).
         later = list(precompile(exp, state)) if ahead and precompile else []
-        for f in start_all(jobs + later, workers=None if ahead else 1)[:len(jobs)]:
+        for f in started:
             f.result()
+        start_all(later)
         compile_s = ({"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
                       "compile_wall_s": time.perf_counter() - t0} if split else {"compile_s": iteration.compile_s})
 

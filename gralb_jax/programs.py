@@ -29,10 +29,20 @@ class Program:
         self._compiled = None
         self.compile_s: float | None = None
 
+    def lower(self, *args):
+        """jax's Lowered program for args (arrays or ShapeDtypeStructs): traced and lowered, not compiled."""
+        return self._jit.lower(*args)
+
     def precompile(self, *args):
-        """Lower for args (arrays or ShapeDtypeStructs) and return a zero-argument job that compiles."""
-        lowered = self._jit.lower(*args)
-        return lambda: self._compile(lambda: lowered)
+        """Lower for args (arrays or ShapeDtypeStructs) and return a zero-argument job that compiles (and
+        returns this Program); the job's `lowered` is what it compiles."""
+        lowered = self.lower(*args)
+
+        def job():
+            return self._compile(lambda: lowered)
+
+        job.lowered = lowered
+        return job
 
     def __call__(self, *args):
         if self._compiled is None:

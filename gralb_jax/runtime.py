@@ -79,11 +79,35 @@ def setup(matmul_precision: str = "default") -> None:
     quiet()
 
 
-def compiler_options(cuda_graph_loops: bool) -> dict:
-    """XLA compile options (jax.jit's compiler_options) of the training and evaluation programs:
-    `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph. The CPU compiler
-    ignores GPU options."""
-    return {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if cuda_graph_loops else {}
+def gpu_autotune_level() -> int | None:
+    """XLA's GPU autotune level for gralb_jax's programs: GRALB_JAX_GPU_AUTOTUNE (0-4), else 0 (off), or None
+    (XLA's own default, 4) where that variable is `xla` or XLA_FLAGS names the flag. Off, a `paper` GrBAL
+    iteration compiled in 42.3 s instead of 126.9 s on an H100 and ran in the same time (benchmarks/README.md)."""
+    if "xla_gpu_autotune_level" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    value = os.environ.get("GRALB_JAX_GPU_AUTOTUNE", "0").strip()
+    if value == "xla":
+        return None
+    if value not in ("0", "1", "2", "3", "4"):
+        raise GralbError(f"GRALB_JAX_GPU_AUTOTUNE={value!r}: give an autotune level 0-4, or xla for XLA's default")
+    return int(value)
+
+
+def compiler_options(cuda_graph_loops: bool, backend: str | None = None) -> dict:
+    """XLA compile options (jax.jit's compiler_options) of the training and evaluation programs on `backend`
+    (default: jax's): `cuda_graph_loops` puts while loops and conditionals inside the CUDA graph, and on a
+    GPU autotuning is at `gpu_autotune_level`. The CPU gets none of these."""
+    if backend is None:
+        import jax  # noqa: PLC0415 - the backend is known only once jax runs
+
+        backend = jax.default_backend()
+    if backend not in ("gpu", "cuda", "rocm"):
+        return {}
+    out = {"xla_gpu_enable_command_buffer": LOOP_COMMAND_BUFFER} if cuda_graph_loops else {}
+    level = gpu_autotune_level()
+    if level is not None:
+        out["xla_gpu_autotune_level"] = level
+    return out
 
 
 def quiet() -> None:

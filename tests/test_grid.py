@@ -219,3 +219,103 @@ def test_one_cell_type_names_parses_and_configures_every_cell():
                 ("hc_disabled", "mb", "a")):
         with pytest.raises(GralbError):
             Cell(*bad)
+
+
+def _part(folder: str, src: str, name: str, i: int, out: str) -> str:
+    """Seed i of a results file (and of its episodes) as the file a one-seed run of that seed writes: the inverse
+    of a merge, written by hand from the file's layout."""
+    from experiments import reproduce
+    from gralb_jax.configs import Config
+
+    r = json.load(open(os.path.join(src, name)))
+    s = r["seeds"][i]
+    pick = lambda v: ([v[i]] if isinstance(v, list) else {k: pick(x) for k, x in v.items()} if isinstance(v, dict)  # noqa: E731
+                      else v)
+    cfg = Config.from_dict(r["config"]).replace(seed=s, num_seeds=1)
+    part = {**{k: v for k, v in r.items() if k != "content_digest"}, "seeds": [s], "per_seed": [r["per_seed"][i]],
+            "curve": [pick(c) for c in r["curve"]], "config": cfg.to_dict(), "config_digest": reproduce.config_digest(cfg)}
+    os.makedirs(os.path.join(out, folder), exist_ok=True)
+    reproduce.write_results(os.path.join(out, folder, name), part)
+    stem = name[:-len(".json")].split("__", 1)[1]
+    episodes = os.path.join(src, "runs", "hc_disabled__mb", f"episodes_{stem}.npz")
+    if os.path.exists(episodes):
+        with np.load(episodes) as z:
+            dest = os.path.join(out, folder, "runs", "hc_disabled__mb")
+            os.makedirs(dest, exist_ok=True)
+            np.savez(os.path.join(dest, f"episodes_{stem}.npz"), tasks=z["tasks"],
+                     **{k: z[k][i:i + 1] for k in z.files if k != "tasks"})
+    return os.path.join(out, folder)
+
+
+def test_a_cells_seeds_run_apart_merge_into_the_whole_cells_file(grid, tmp_path):
+    """Seeds run as separate programs (`--seed s --seeds 1`) merge into the file of one run of them all: the
+    random anchor's parts really run, and compute what the two-seed run computed; the MB cell's two-seed file
+    split by hand and merged back is that file again; overlapping, gapped, mismatched or edited parts are
+    refused with OUT left as it was."""
+    from experiments import merge, reproduce
+    from gralb_jax.errors import GralbError
+
+    out, _ = grid
+    quiet = dict(log=lambda *_: None)
+    parts = []
+    for s in (0, 1):
+        parts.append(str(tmp_path / f"random{s}"))
+        reproduce.run_grid("tiny", 1, ["hc_disabled"], ["random"], parts[-1], seed=s, progress=False, **quiet)
+    merged = str(tmp_path / "merged")
+    merge.main([merged, *parts])
+    whole = json.load(open(os.path.join(out, "hc_disabled__random.json")))
+    got = json.load(open(os.path.join(merged, "hc_disabled__random.json")))
+    assert got["seeds"] == [0, 1] and [p["seeds"] for p in got["parts"]] == [[0], [1]]
+    for a, b in zip(got["per_seed"], whole["per_seed"], strict=True):
+        assert a["seed"] == b["seed"]
+        for k in ("a", "b", "c"):
+            np.testing.assert_allclose(a["tasks"][k]["returns"], b["tasks"][k]["returns"], rtol=1e-5, atol=1e-4)
+    # The grid trusts the merged file for the two-seed cell: nothing runs again.
+    assert reproduce.run_grid("tiny", 2, ["hc_disabled"], ["random"], merged, progress=False, **quiet) == []
+
+    # MB (and MB+DE) split by seed and merged back: the whole file, curve and episodes included.
+    split = []
+    for i in (0, 1):
+        for c in ("mb", "mbde"):
+            folder = _part(f"mb{i}", out, f"hc_disabled__{c}.json", i, str(tmp_path))
+        split.append(folder)
+    back = str(tmp_path / "back")
+    written = merge.merge(back, split, **quiet)
+    assert sorted(os.path.basename(w) for w in written) == ["hc_disabled__mb.json", "hc_disabled__mbde.json"]
+    for c in ("mb", "mbde"):
+        a, b = (json.load(open(os.path.join(d, f"hc_disabled__{c}.json"))) for d in (back, out))
+        for k in ("per_seed", "curve", "seeds", "config", "config_digest", "task_levels"):
+            assert a.get(k) == b.get(k), k
+        assert reproduce.usable(os.path.join(back, f"hc_disabled__{c}.json"),
+                                reproduce.expected_config(Cell("hc_disabled", c), "tiny", 2, 0)) is None
+        with np.load(os.path.join(back, "runs", "hc_disabled__mb", f"episodes_{c}.npz")) as x, \
+                np.load(os.path.join(out, "runs", "hc_disabled__mb", f"episodes_{c}.npz")) as y:
+            assert sorted(x.files) == sorted(y.files) and all(np.array_equal(x[k], y[k]) for k in x.files)
+
+    # Refusals, each before anything is written.
+    before = sorted(os.listdir(back))
+    assert merge.merge(back, [split[1]], **quiet) == []  # merged there already: left as it is
+    dup = _part("dup", out, "hc_disabled__random.json", 1, str(tmp_path))  # seed 1 again, from another run
+    with pytest.raises(GralbError, match=r"seed\(s\) \[1\] are in more than one part"):
+        merge.merge(merged, [dup], **quiet)
+    gap = _part("gap", out, "hc_disabled__random.json", 1, str(tmp_path))
+    r = json.load(open(os.path.join(gap, "hc_disabled__random.json")))
+    cfg = reproduce.Config.from_dict(r["config"]).replace(seed=2)
+    r = {**r, "seeds": [2], "config": cfg.to_dict(), "config_digest": reproduce.config_digest(cfg)}
+    reproduce.write_results(os.path.join(gap, "hc_disabled__random.json"), r)
+    with pytest.raises(GralbError, match=r"lack \[1\]"):
+        merge.merge(str(tmp_path / "g"), [parts[0], gap], **quiet)
+    other = _part("other", out, "hc_disabled__random.json", 1, str(tmp_path))
+    r = json.load(open(os.path.join(other, "hc_disabled__random.json")))
+    cfg = reproduce.Config.from_dict(r["config"]).replace(**{"eval.episodes": 5})
+    reproduce.write_results(os.path.join(other, "hc_disabled__random.json"),
+                            {**r, "config": cfg.to_dict(), "config_digest": reproduce.config_digest(cfg)})
+    with pytest.raises(GralbError, match=r"config differs .* in \['eval'\]"):
+        merge.merge(str(tmp_path / "o"), [parts[0], other], **quiet)
+    edited = os.path.join(parts[1], "hc_disabled__random.json")
+    r = json.load(open(edited))
+    r["per_seed"][0]["tasks"]["a"]["return_mean"] += 1.0
+    json.dump(r, open(edited, "w"))
+    with pytest.raises(GralbError, match="does not match its digest"):
+        merge.merge(str(tmp_path / "e"), [parts[0], parts[1]], **quiet)
+    assert sorted(os.listdir(back)) == before and not os.path.exists(str(tmp_path / "g" / "hc_disabled__random.json"))

@@ -242,7 +242,7 @@ def test_an_edited_results_file_is_not_trusted(tmp_path):
     result = {"schema": reproduce.SCHEMA, "config_digest": reproduce.config_digest(want), "config": want.to_dict(),
               "env": "hc_disabled", "cell": "mb", "preset": "tiny",
               "per_seed": [{"seed": 0, "tasks": {"a": {"return_mean": 10.0}}}]}
-    reproduce._write(path, result)
+    reproduce.write_results(path, result)
     assert reproduce.usable(path, want) is None and len(figures.load(str(tmp_path))) == 1
     r = json.load(open(path))
     r["per_seed"][0]["tasks"]["a"]["return_mean"] = 99.0

@@ -51,17 +51,28 @@ def test_iteration_compiles_once(hc):
     assert state.iteration.tolist() == [3]
 
 
-def test_cuda_graph_loops_compiles_and_changes_no_result(hc):
-    """`cuda_graph_loops` is a compile option only: XLA accepts it here (the CPU compiler ignores GPU
-    options) and an iteration gives the same state as without it."""
+def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
+    """The GPU compile options (`cuda_graph_loops`, autotuning off) are compile options only: XLA accepts them
+    here and an iteration gives the same state as without them; the CPU's programs get none."""
     cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 2})
     on = cfg.replace(**{"execution.cuda_graph_loops": True})
-    assert experiment.compiler_options(cfg) == {} == runtime.compiler_options(False)
-    assert "WHILE" in experiment.compiler_options(on)["xla_gpu_enable_command_buffer"].split(",")
+    assert experiment.compiler_options(on) == {} == runtime.compiler_options(True, backend="cpu")
+    gpu = runtime.compiler_options(True, backend="gpu")
+    assert "WHILE" in gpu["xla_gpu_enable_command_buffer"].split(",") and gpu["xla_gpu_autotune_level"] == 0
+    assert runtime.compiler_options(False, backend="gpu") == {"xla_gpu_autotune_level": 0}
+    monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "xla")
+    assert runtime.compiler_options(False, backend="gpu") == {}
+    monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "2")
+    assert runtime.compiler_options(False, backend="gpu") == {"xla_gpu_autotune_level": 2}
+    monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "high")
+    with pytest.raises(GralbError, match="GRALB_JAX_GPU_AUTOTUNE='high'"):
+        runtime.compiler_options(False, backend="gpu")
+    monkeypatch.delenv("GRALB_JAX_GPU_AUTOTUNE")
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_gpu_autotune_level=3")
+    assert runtime.compiler_options(False, backend="gpu") == {}  # the user's flag is left to rule
     trainer = experiment.build(cfg).trainer
     state = trainer.init(jax.random.PRNGKey(0)[None])
-    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=experiment.compiler_options(c))(state)
-            for c in (cfg, on)]
+    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=o)(state) for o in ({}, gpu)]
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
 
 

@@ -1,0 +1,129 @@
+"""Where a cell's compile time goes: each program it compiles, traced, lowered and (optionally) compiled apart.
+
+    python -m benchmarks.compile_cost --env hc_disabled --algo grbal --preset paper --seeds 1,5 [--compile] [--out F]
+
+Per seed count S and program (collection, meta-training, and the final evaluation of each results file the
+cell writes: MB's run also writes MB+DE's): seconds to trace and lower, the StableHLO program's size (ops,
+while loops, characters) and, with --compile, XLA's compile seconds on this backend and the optimised HLO's
+instruction count. The state is given as shapes, so lowering at `paper` size needs no device memory: on the
+CPU this measures the lowering and the program's size at the GPU's shapes, without running them. Autotuning
+and the other GPU compiler options come from XLA_FLAGS as in any run.
+"""
+
+from __future__ import annotations
+
+import datetime
+import re
+import time
+
+import jax
+
+from benchmarks.run import write_json
+from gralb_jax import evaluation, experiment, runtime
+from gralb_jax.configs import get_config, parse_overrides
+from gralb_jax.errors import GralbError
+from gralb_jax.programs import Program
+
+_OP = re.compile(r"\b(?:stablehlo|chlo|mhlo)\.[a-z_]+")
+
+
+def program_size(text: str) -> dict:
+    """{ops, while_loops, chars} of a StableHLO module's text."""
+    ops = _OP.findall(text)
+    return {"ops": len(ops), "while_loops": sum(op.endswith(".while") for op in ops), "chars": len(text)}
+
+
+def optimised_size(text: str) -> dict:
+    """{instructions, fusions} of an optimised HLO module's text (XLA's `as_text` of a compiled program)."""
+    lines = [ln for ln in text.splitlines() if re.match(r"\s+(?:ROOT )?%?[\w.-]+ = ", ln)]
+    return {"instructions": len(lines), "fusions": sum(" fusion(" in ln for ln in lines)}
+
+
+def measure(name: str, lower, compile_too: bool, options: dict, log=print) -> dict:
+    """One program: `lower()` -> jax Lowered, timed; then its compile on this backend where asked."""
+    t0 = time.perf_counter()
+    lowered = lower()
+    row = {"program": name, "lower_s": time.perf_counter() - t0, **program_size(lowered.as_text())}
+    if compile_too:
+        t1 = time.perf_counter()
+        compiled = lowered.compile(compiler_options=options)
+        row["compile_s"] = time.perf_counter() - t1
+        row.update(optimised_size(compiled.as_text() or ""))
+    log(f"  {name}: lower {row['lower_s']:.1f} s, {row['ops']} ops ({row['while_loops']} while loops)"
+        + (f", compile {row['compile_s']:.1f} s, {row['instructions']} optimised instructions" if compile_too else ""))
+    return row
+
+
+def cell_programs(cfg) -> list[tuple[str, callable]]:
+    """(name, lower) of every program a cell of cfg compiles, in the driver's order, with the state as shapes."""
+    exp = experiment.build(cfg)
+    keys = experiment.init_keys(cfg)
+    state = jax.eval_shape(exp.trainer.init, keys)
+    options = experiment.compiler_options(cfg)
+    out = []
+    if cfg.execution.split_timing and not exp.model_free:
+        after = jax.eval_shape(exp.trainer.collect, state)[0]
+        out += [("collect", lambda: Program(exp.trainer.collect, options, donate_argnums=0).lower(state)),
+                ("meta_train", lambda: Program(exp.trainer.meta_train, options, donate_argnums=0).lower(after))]
+    else:
+        out.append(("iteration", lambda: Program(exp.trainer.iteration, options, donate_argnums=0).lower(state)))
+    T = experiment.eval_episode_length(cfg)
+    letters = evaluation.resolve_tasks(exp.env, "", T)
+    variants = {cfg.algo: exp}
+    if cfg.algo == "mb":
+        variants["mbde"] = experiment.for_test_time(exp, "mbde")
+    for name, e in variants.items():
+        fn = experiment.make_evaluator(e, letters, cfg.eval.episodes, T, detail=True)
+        out.append((f"evaluation_{name}", lambda fn=fn: fn.precompile(keys, state).lowered))
+    return out
+
+
+def bench(env: str, algo: str, preset: str, seeds: list[int], compile_too: bool, overrides: dict, log=print) -> dict:
+    rows = []
+    for S in seeds:
+        cfg = get_config(env, algo, preset, num_seeds=S, **{"execution.split_timing": True, **overrides})
+        log(f"S={S}:")
+        options = experiment.compiler_options(cfg)
+        for name, lower in cell_programs(cfg):
+            rows.append({"seeds": S, **measure(name, lower, compile_too, options, log)})
+    return {"bench": "compile_cost", "env": env, "algo": algo, "preset": preset, "overrides": overrides,
+            "backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+            "date": datetime.date.today().isoformat(), "code": runtime.code_version(), "rows": rows}
+
+
+def table(result: dict) -> str:
+    compiled = any("compile_s" in r for r in result["rows"])
+    lines = [f"compile cost: {result['env']} {result['algo']} {result['preset']} on {result['device']}",
+             "| seeds | program | lower s | StableHLO ops | while loops |" + (" compile s | optimised instructions |" if compiled else ""),
+             "| --- | --- | --- | --- | --- |" + (" --- | --- |" if compiled else "")]
+    for r in result["rows"]:
+        lines.append(f"| {r['seeds']} | {r['program']} | {r['lower_s']:.1f} | {r['ops']} | {r['while_loops']} |"
+                     + (f" {r['compile_s']:.1f} | {r['instructions']} |" if compiled else ""))
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = runtime.ArgumentParser(prog="python -m benchmarks.compile_cost", description=runtime.summary(__doc__))
+    p.add_argument("--env", default="hc_disabled")
+    p.add_argument("--algo", default="grbal")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--seeds", default="1,5", help="comma-separated seed counts")
+    p.add_argument("--compile", action="store_true", help="also compile each program on this backend")
+    p.add_argument("--out", default=None)
+    p.add_argument("overrides", nargs="*", help="config overrides, field=value")
+    args = p.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 1:
+        raise GralbError(f"--seeds {args.seeds!r}: give comma-separated seed counts >= 1")
+    runtime.setup()
+    result = bench(args.env, args.algo, args.preset, seeds, args.compile, parse_overrides(args.overrides))
+    if args.out:
+        write_json(args.out, result)
+    print(table(result))
+
+
+if __name__ == "__main__":
+    runtime.run_cli(main)
