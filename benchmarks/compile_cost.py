@@ -28,9 +28,12 @@ _OP = re.compile(r"\b(?:stablehlo|chlo|mhlo)\.[a-z_]+")
 
 
 def program_size(text: str) -> dict:
-    """{ops, while_loops, chars} of a StableHLO module's text."""
+    """{ops, while_loops, dots, dot_shapes, chars} of a StableHLO module's text: dots are the matrix products
+    (a GPU compiler autotunes each distinct one), dot_shapes their distinct operand and result types."""
     ops = _OP.findall(text)
-    return {"ops": len(ops), "while_loops": sum(op.endswith(".while") for op in ops), "chars": len(text)}
+    dots = [ln.split(":", 1)[-1].strip() for ln in text.splitlines() if "stablehlo.dot_general" in ln]
+    return {"ops": len(ops), "while_loops": sum(op.endswith(".while") for op in ops), "dots": len(dots),
+            "dot_shapes": len(set(dots)), "chars": len(text)}
 
 
 def optimised_size(text: str) -> dict:
@@ -49,7 +52,8 @@ def measure(name: str, lower, compile_too: bool, options: dict, log=print) -> di
         compiled = lowered.compile(compiler_options=options)
         row["compile_s"] = time.perf_counter() - t1
         row.update(optimised_size(compiled.as_text() or ""))
-    log(f"  {name}: lower {row['lower_s']:.1f} s, {row['ops']} ops ({row['while_loops']} while loops)"
+    log(f"  {name}: lower {row['lower_s']:.1f} s, {row['ops']} ops ({row['while_loops']} while loops, {row['dots']} "
+        f"matrix products of {row['dot_shapes']} shapes)"
         + (f", compile {row['compile_s']:.1f} s, {row['instructions']} optimised instructions" if compile_too else ""))
     return row
 
@@ -94,10 +98,12 @@ def bench(env: str, algo: str, preset: str, seeds: list[int], compile_too: bool,
 def table(result: dict) -> str:
     compiled = any("compile_s" in r for r in result["rows"])
     lines = [f"compile cost: {result['env']} {result['algo']} {result['preset']} on {result['device']}",
-             "| seeds | program | lower s | StableHLO ops | while loops |" + (" compile s | optimised instructions |" if compiled else ""),
-             "| --- | --- | --- | --- | --- |" + (" --- | --- |" if compiled else "")]
+             "| seeds | program | lower s | StableHLO ops | while loops | matrix products (shapes) |"
+             + (" compile s | optimised instructions |" if compiled else ""),
+             "| --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if compiled else "")]
     for r in result["rows"]:
-        lines.append(f"| {r['seeds']} | {r['program']} | {r['lower_s']:.1f} | {r['ops']} | {r['while_loops']} |"
+        lines.append(f"| {r['seeds']} | {r['program']} | {r['lower_s']:.1f} | {r['ops']} | {r['while_loops']} | "
+                     f"{r['dots']} ({r['dot_shapes']}) |"
                      + (f" {r['compile_s']:.1f} | {r['instructions']} |" if compiled else ""))
     return "\n".join(lines)
 

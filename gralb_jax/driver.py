@@ -120,14 +120,55 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
 def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
            on_event, precompile, compile_ahead):
     event = on_event or (lambda point, iteration, **context: None)
+    exp, mngr, state, start, metrics_path = _open_run(cfg, workdir, resume, collect_sim, progress)
+    step, compile_s = _compile_training(exp, state, precompile, compile_ahead, progress)
+    history = []
+    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    try:
+        end = cfg.trainer.num_iterations if stop_after is None else min(cfg.trainer.num_iterations, start + stop_after)
+        bar = runtime.Bar(range(start, end), cfg.trainer.num_iterations, f"{cfg.env}/{cfg.algo}", progress, initial=start)
+        loop_start = time.perf_counter()
+        with open(metrics_path, "a") as log:
+            for it in bar:
+                if time_budget_s is not None and history and \
+                        time.perf_counter() - loop_start + history[-1]["iteration_s"] > time_budget_s:
+                    print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
+                    break
+                state, metrics, timing = step(state)
+                row = {"iteration": it, "seeds": list(exp.seeds), **metrics, **timing, **(compile_s if it == start else {})}
+                _check_finite(metrics, it, workdir)
+                if on_iteration is not None:
+                    t_hook = time.perf_counter()
+                    row.update(on_iteration(it, state, exp) or {})
+                    row["hook_s"] = time.perf_counter() - t_hook
+                _save(mngr, event, it, state, cfg, row, exp.trainer.checkpoint_extra)
+                _write_row(log, event, it, row, metrics_path)
+                _add_scalars(writer, row, exp.seeds, it)
+                history.append(row)
+                bar.set_postfix(**_shown(metrics))
+                if log_fn:
+                    log_fn(row)
+    except BaseException:
+        # After a failure (a full disk fails the event file's flush and the manager's pending work too) the
+        # closing must not replace the error being reported.
+        for close in (writer.close, mngr.close):
+            with contextlib.suppress(Exception):
+                close()
+        raise
+    writer.close()
+    mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
+    return state, history, exp
+
+
+def _open_run(cfg: Config, workdir: str, resume: bool, collect_sim: bool, progress: bool):
+    """(Experiment, checkpoint manager, state, first iteration, metrics path) of a new or resumed run in workdir."""
     with runtime.phase(f"building {cfg.env}/{cfg.algo}'s trainer", progress):
         exp = experiment.build(cfg, collect_sim_data=collect_sim)
-    trainer = exp.trainer
     os.makedirs(workdir, exist_ok=True)
     # What a save that failed (a full disk) or was killed left half-written; the checkpoints before it are whole.
     ckpt.discard_unfinished(os.path.join(workdir, "checkpoints"))
     mngr = ckpt.manager(workdir)
-    state = trainer.init(experiment.init_keys(cfg))
+    state = exp.trainer.init(experiment.init_keys(cfg))
     start = 0
     metrics_path = os.path.join(workdir, "metrics.jsonl")
     if resume:
@@ -136,9 +177,15 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
     else:
         _reconcile_metrics(metrics_path, 0, None)  # rows a run stopped before its first checkpoint left
+    return exp, mngr, state, start, metrics_path
 
+
+def _compile_training(exp, state, precompile, compile_ahead, progress):
+    """Compile the training programs; returns (step(state) -> (state, host metrics, timing), compile seconds).
+    Collection and meta-training are two programs timed apart where cfg.execution.split_timing asks (offline envs
+    have no collection, the model-free baselines one program per iteration)."""
+    cfg, trainer = exp.cfg, exp.trainer
     options = experiment.compiler_options(cfg)
-    # offline envs have no collection to time apart, the model-free baselines one program per iteration
     split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
     # compile_ahead: the training programs side by side, then what `precompile` asks for while training runs. By
     # default only off the CPU: there XLA's compiler and the training programs already use every core (ant,
@@ -163,84 +210,77 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
         for f in started:
             f.result()
         start_all(later)
-        compile_s = ({"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
-                      "compile_wall_s": time.perf_counter() - t0} if split else {"compile_s": iteration.compile_s})
+    if not split:
+        def one_program(state):
+            t0 = time.perf_counter()
+            state, metrics = iteration(state)
+            metrics = _host(metrics)
+            return state, metrics, {"iteration_s": time.perf_counter() - t0}
 
-    history = []
-    writer = SummaryWriter(os.path.join(workdir, "tb"))
+        return one_program, {"compile_s": iteration.compile_s}
+
+    def two_programs(state):
+        t0 = time.perf_counter()
+        state, m1 = collect(state)
+        jax.block_until_ready(state)
+        t1 = time.perf_counter()
+        state, m2 = meta_train(state)
+        metrics = _host({**m1, **m2})
+        t2 = time.perf_counter()
+        return state, metrics, {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
+
+    return two_programs, {"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
+                  "compile_wall_s": time.perf_counter() - t0}
+
+
+def _check_finite(metrics: dict, it: int, workdir: str) -> None:
+    if "params_finite" in metrics and min(np.ravel(metrics["params_finite"])) < 1.0:
+        raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
+                         f"checkpoint in {workdir} is the one after {it} iterations")
+
+
+def _save(mngr, event, it: int, state, cfg: Config, row: dict, extra: dict) -> None:
+    """Iteration it's checkpoint (step it + 1), with its row and the trainer's extras, between its events."""
+    event("before_save", it)
+    ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **extra},
+              after_commit=lambda: event("after_commit", it))
+    event("after_save", it)
+
+
+def _write_row(log, event, it: int, row: dict, metrics_path: str) -> None:
+    """Iteration it's row of metrics.jsonl, flushed; a failed write ends the run with one line."""
+    line = json.dumps(row) + "\n"
+    event("before_row", it, log=log, line=line)
     try:
-        end = cfg.trainer.num_iterations if stop_after is None else min(cfg.trainer.num_iterations, start + stop_after)
-        bar = runtime.Bar(range(start, end), cfg.trainer.num_iterations, f"{cfg.env}/{cfg.algo}", progress, initial=start)
-        loop_start = time.perf_counter()
-        with open(metrics_path, "a") as log:
-            for it in bar:
-                t0 = time.perf_counter()
-                if time_budget_s is not None and history:
-                    if t0 - loop_start + history[-1]["iteration_s"] > time_budget_s:
-                        print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
-                        break
-                if split:
-                    state, m1 = collect(state)
-                    jax.block_until_ready(state)
-                    t1 = time.perf_counter()
-                    state, m2 = meta_train(state)
-                    metrics = _host({**m1, **m2})
-                    t2 = time.perf_counter()
-                    timing = {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
-                else:
-                    state, metrics = iteration(state)
-                    metrics = _host(metrics)
-                    timing = {"iteration_s": time.perf_counter() - t0}
-                row = {"iteration": it, "seeds": list(exp.seeds), **metrics, **timing,
-                       **(compile_s if it == start else {})}
-                if "params_finite" in metrics and min(np.ravel(metrics["params_finite"])) < 1.0:
-                    raise GralbError(f"iteration {it} produced non-finite parameters: not checkpointed; the newest "
-                                     f"checkpoint in {workdir} is the one after {it} iterations")
-                if on_iteration is not None:
-                    t_hook = time.perf_counter()
-                    row.update(on_iteration(it, state, exp) or {})
-                    row["hook_s"] = time.perf_counter() - t_hook
-                event("before_save", it)
-                ckpt.save(mngr, it + 1, state, cfg.to_dict(), {"metrics": row, **trainer.checkpoint_extra},
-                          after_commit=lambda it=it: event("after_commit", it))
-                event("after_save", it)
-                line = json.dumps(row) + "\n"
-                event("before_row", it, log=log, line=line)
-                try:
-                    log.write(line)
-                    log.flush()
-                except OSError as e:  # a half-written row is dropped and restored from the checkpoint on resume
-                    with contextlib.suppress(OSError):
-                        log.close()  # closes even where its flush fails again; leaving the `with` then cannot raise
-                    raise WriteError(f"could not write iteration {it}'s row of {metrics_path}: {e.strerror or e}; "
-                                     f"its checkpoint is whole (free space, then --resume)") from None
-                event("after_row", it)
-                for k, v in row.items():
-                    if isinstance(v, list) and k != "seeds":
-                        for s, x in zip(exp.seeds, v, strict=True):
-                            if math.isfinite(x):
-                                writer.add_scalar(f"{k}/seed{s}", x, it)
-                    elif isinstance(v, (int, float)) and math.isfinite(v):  # PPO's return: NaN where no episode ended
-                        writer.add_scalar(k, v, it)
-                writer.flush()
-                history.append(row)
-                shown = {"ret": f"{_mean(metrics.get('return', float('nan'))):.1f}"}
-                for name, key in (("pre", "train_loss_pre"), ("post", "train_loss_post"), ("kl", "kl")):
-                    if key in metrics:
-                        shown[name] = f"{_mean(metrics[key]):.3f}"
-                bar.set_postfix(**shown)
-                if log_fn:
-                    log_fn(row)
-    except BaseException:
-        # After a failure (a full disk fails the event file's flush and the manager's pending work too) the
-        # closing must not replace the error being reported.
-        for close in (writer.close, mngr.close):
-            with contextlib.suppress(Exception):
-                close()
-        raise
-    writer.close()
-    mngr.close()  # an open manager's background threads otherwise fail at interpreter exit
-    return state, history, exp
+        log.write(line)
+        log.flush()
+    except OSError as e:  # a half-written row is dropped and restored from the checkpoint on resume
+        with contextlib.suppress(OSError):
+            log.close()  # closes even where its flush fails again; leaving the `with` then cannot raise
+        raise WriteError(f"could not write iteration {it}'s row of {metrics_path}: {e.strerror or e}; "
+                         f"its checkpoint is whole (free space, then --resume)") from None
+    event("after_row", it)
+
+
+def _add_scalars(writer, row: dict, seeds, it: int) -> None:
+    """The row's finite numbers as TensorBoard scalars (per-seed lists as <key>/seed<s>)."""
+    for k, v in row.items():
+        if isinstance(v, list) and k != "seeds":
+            for s, x in zip(seeds, v, strict=True):
+                if math.isfinite(x):
+                    writer.add_scalar(f"{k}/seed{s}", x, it)
+        elif isinstance(v, (int, float)) and math.isfinite(v):  # PPO's return: NaN where no episode ended
+            writer.add_scalar(k, v, it)
+    writer.flush()
+
+
+def _shown(metrics: dict) -> dict:
+    """The progress bar's figures: return, and the losses or the KL where the algorithm has them."""
+    shown = {"ret": f"{_mean(metrics.get('return', float('nan'))):.1f}"}
+    for name, key in (("pre", "train_loss_pre"), ("post", "train_loss_post"), ("kl", "kl")):
+        if key in metrics:
+            shown[name] = f"{_mean(metrics[key]):.3f}"
+    return shown
 
 
 def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):

@@ -6,7 +6,6 @@ the env's test tasks.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 
@@ -26,6 +25,30 @@ def sections_help() -> str:
     lines = [f"{', '.join(algos)}: {', '.join(secs)}." for secs, algos in groups.items()]
     return ("Overrides set one field of a config section as section.field=value, or the run's seed=, num_seeds= "
             "and budget= (the model-free budget). The sections of each algorithm: " + " ".join(lines))
+
+
+# The console's columns: (title, metrics row key, format); a key the algorithm does not log shows "-".
+COLUMNS = (("iteration", "iteration", "{:d}"), ("return", "return", "{:.1f}"), ("loss pre", "train_loss_pre", "{:.4f}"),
+           ("loss post", "train_loss_post", "{:.4f}"), ("psi", "psi_mean", "{:.4f}"), ("seconds", "iteration_s", "{:.1f}"))
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None:
+        return "-"
+    vals = value if isinstance(value, list) else [value]
+    mean = sum(vals) / len(vals)
+    return fmt.format(int(mean) if fmt == "{:d}" else float(mean))
+
+
+def iteration_table(history: list[dict]) -> str:
+    """The training iterations as a compact text table: each column the mean over the seeds."""
+    rows = [[_cell(r.get(key), fmt) for _, key, fmt in COLUMNS] for r in history]
+    widths = [max(len(t), *(len(r[i]) for r in rows)) for i, (t, _, _) in enumerate(COLUMNS)]
+    seeds = len(history[0].get("seeds") or [0])
+    lines = [("  ".join(t.rjust(w) for (t, _, _), w in zip(COLUMNS, widths, strict=True))
+              + (f"   (means over {seeds} seeds)" if seeds > 1 else ""))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(lines)
 
 
 def main(argv=None, on_event=None):
@@ -71,8 +94,9 @@ def main(argv=None, on_event=None):
     state, history, exp = train(cfg, workdir, resume=args.resume, progress=not args.no_progress,
                                 time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event,
                                 precompile=None if args.no_eval else precompile)
-    for row in history:
-        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+    if history:
+        print(iteration_table(history))
+        print(f"every metric of each iteration: {os.path.join(workdir, 'metrics.jsonl')} and TensorBoard ({workdir}/tb)")
     if args.no_eval:
         return
     if exp.env.offline:

@@ -173,6 +173,13 @@ def test_cli_train_then_eval(tmp_path):
              "--no-progress", "eval.tasks=a")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "evaluation: env=hc_disabled algo=mb" in r.stdout and "(a)" in r.stdout
+    # The iterations as a compact table (the full rows are in metrics.jsonl), not JSON on the console.
+    lines = r.stdout.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.split()[:3] == ["iteration", "return", "loss"])
+    rows = [json.loads(ln) for ln in open(os.path.join(wd, "metrics.jsonl"))]
+    for row, ln in zip(rows, lines[head + 1:head + 1 + len(rows)], strict=True):
+        assert ln.split()[:2] == [str(row["iteration"]), f"{row['return'][0]:.1f}"]
+    assert not any(ln.startswith("{") for ln in lines) and max(map(len, lines)) < 200
     r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner.kind=rs")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
