@@ -80,12 +80,13 @@ def setup(matmul_precision: str = "default") -> None:
 
 
 def gpu_autotune_level() -> int | None:
-    """XLA's GPU autotune level for gralb_jax's programs: GRALB_JAX_GPU_AUTOTUNE (0-4), else 0 (off), or None
-    (XLA's own default, 4) where that variable is `xla` or XLA_FLAGS names the flag. Off, a `paper` GrBAL
-    iteration compiled in 42.3 s instead of 126.9 s on an H100 and ran in the same time (benchmarks/README.md)."""
+    """XLA's GPU autotune level for gralb_jax's programs: GRALB_JAX_GPU_AUTOTUNE (0-4), else None (XLA's own
+    default, 4), also where that variable is `xla` or XLA_FLAGS names the flag. Off (0), a `paper` GrBAL
+    iteration compiled in 42.3 s instead of 126.9 s on an H100, but a whole `paper` MB run with it off collected
+    at 65.7 s an iteration on an H200 against 5-8 s autotuned (benchmarks/README.md), so it stays opt-in."""
     if "xla_gpu_autotune_level" in os.environ.get("XLA_FLAGS", ""):
         return None
-    value = os.environ.get("GRALB_JAX_GPU_AUTOTUNE", "0").strip()
+    value = os.environ.get("GRALB_JAX_GPU_AUTOTUNE", "xla").strip()
     if value == "xla":
         return None
     if value not in ("0", "1", "2", "3", "4"):

@@ -11,9 +11,10 @@ COMMANDS = [
     ("gralb_jax.train", []), ("gralb_jax.eval", []), ("gralb_jax.render", []),
     ("gralb_jax.robot.__main__", []), *(("gralb_jax.robot.__main__", [c]) for c in ("sim", "collect", "bridge", "evaluate")),
     *((f"experiments.{m}", []) for m in ("reproduce", "figures", "ablate", "model_check", "study", "per_part",
-                                          "summarize")),
+                                          "summarize", "merge", "gpu_plan", "shift_study")),
     *((f"benchmarks.{m}", []) for m in ("run", "cpu_threads", "fused_sweep", "jobs", "latency", "model_free",
-                                         "obs_pass", "oracle_planner", "precision", "profile", "scaling", "seed_batch")),
+                                         "obs_pass", "oracle_planner", "precision", "profile", "scaling", "seed_batch",
+                                         "compile_cost")),
 ]
 
 

@@ -52,14 +52,16 @@ def test_iteration_compiles_once(hc):
 
 
 def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
-    """The GPU compile options (`cuda_graph_loops`, autotuning off) are compile options only: XLA accepts them
+    """The GPU compile options (`cuda_graph_loops`, an autotune level) are compile options only: XLA accepts them
     here and an iteration gives the same state as without them; the CPU's programs get none."""
     cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 2})
     on = cfg.replace(**{"execution.cuda_graph_loops": True})
     assert experiment.compiler_options(on) == {} == runtime.compiler_options(True, backend="cpu")
+    monkeypatch.delenv("GRALB_JAX_GPU_AUTOTUNE", raising=False)
+    assert runtime.compiler_options(False, backend="gpu") == {}  # XLA's own autotuning unless asked
+    monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "0")
     gpu = runtime.compiler_options(True, backend="gpu")
     assert "WHILE" in gpu["xla_gpu_enable_command_buffer"].split(",") and gpu["xla_gpu_autotune_level"] == 0
-    assert runtime.compiler_options(False, backend="gpu") == {"xla_gpu_autotune_level": 0}
     monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "xla")
     assert runtime.compiler_options(False, backend="gpu") == {}
     monkeypatch.setenv("GRALB_JAX_GPU_AUTOTUNE", "2")
