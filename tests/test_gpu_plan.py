@@ -57,8 +57,14 @@ def test_measured_seconds_and_seeds_already_run(tmp_path):
     assert got == {("hc_disabled", "mb", "paper"): {"seconds": {2: 275.0}, "source": "measured on X", "startup_s": 30.0}}
     calls = gpu_plan.plan([Cell("hc_disabled", "mb")], 4, 0, "paper", got, results=str(tmp_path / "results"))
     assert [(p.seed, p.seeds) for c in calls for p in c] == [(2, 2)]  # seeds 0 and 1 are in a part folder
-    with pytest.raises(GralbError, match=r"--command 9: the plan has 2 call\(s\)"):
-        gpu_plan.main(["--cells", "hc_disabled__mb", "--command", "9"])  # the table: 3 seeds, then 2
+    table = tmp_path / "costs.json"
+    table.write_text(json.dumps({"startup_s": 30, "entries": [
+        {"env": "hc_disabled", "kind": "mb", "preset": "paper", "seconds": {"1": 200, "5": 600}, "source": "test"}]}))
+    with pytest.raises(GralbError, match=r"--command 9: the plan has 2 call\(s\)"):  # 3 seeds (506 s), then 2
+        gpu_plan.main(["--cells", "hc_disabled__mb", "--costs", str(table), "--command", "9"])
+    table.write_text("{}")
+    with pytest.raises(GralbError, match="not a readable cost table"):
+        gpu_plan.main(["--cells", "hc_disabled__mb", "--costs", str(table)])
 
 
 def test_the_call_script_runs_whole_parts_at_tiny_and_they_merge(tmp_path):
