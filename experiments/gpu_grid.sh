@@ -4,6 +4,7 @@
 # timeout is the time left, so the call ends with whole results files; whatever finished is packed into
 # $OUT/00_grid.tgz (one archive: the device returns at most 8 files). Locally, then:
 #   tar xzf 00_grid.tgz && python -m experiments.merge results/paper results/paper/seeds/*
+#   mkdir -p .gpu_cache && tar xzf 01_cache.tgz -C .gpu_cache    (and carry ".gpu_cache" into the next call)
 #   PARTS="env__cell:seed:n:estimate_s ..."   (python -m experiments.gpu_plan ... --command K writes it)
 #   COMPILE_COST="env:algo:S ..."   first, python -m benchmarks.compile_cost --compile per item (the per-program
 #                  compile seconds at $PRESET; these compiles land in the cache the parts then read)
@@ -14,7 +15,11 @@ set -uo pipefail
 DEADLINE=$1; PRESET=${PRESET:-paper}
 OUTDIR=${OUT:-runs/gpu_grid}; mkdir -p "$OUTDIR"
 RESULTS=results/$PRESET/seeds; mkdir -p "$RESULTS"
-export PYTHONUNBUFFERED=1 GRALB_JAX_CACHE=${GRALB_JAX_CACHE:-/tmp/jax_cache} XLA_PYTHON_CLIENT_PREALLOCATE=false
+# The compilation cache: .gpu_cache/ where an earlier call's cache was unpacked and carried in (carry
+# ".gpu_cache"; it only hits on the same card kind, XLA flags and code), else a fresh one. It goes back in
+# $OUT/01_cache.tgz (a few MB: 2.9 MB after a paper MB run).
+[ -d .gpu_cache ] && DEFAULT_CACHE=$PWD/.gpu_cache || DEFAULT_CACHE=/tmp/jax_cache
+export PYTHONUNBUFFERED=1 GRALB_JAX_CACHE=${GRALB_JAX_CACHE:-$DEFAULT_CACHE} XLA_PYTHON_CLIENT_PREALLOCATE=false
 START=$(date +%s)
 left() { echo $(( DEADLINE - ($(date +%s) - START) )); }
 cap() { local l; l=$(( $(left) - 15 )); [ "$l" -lt "$1" ] && echo "$l" || echo "$1"; }  # 15 s kept for packing
@@ -45,6 +50,7 @@ for SPEC in ${PARTS:-}; do
   echo "== $NAME: exit ${PIPESTATUS[0]} after $(( $(date +%s) - T0 )) s (estimated $EST s)"
 done
 du -sh "$GRALB_JAX_CACHE" 2>/dev/null | sed 's/^/compilation cache: /'
+[ -d "$GRALB_JAX_CACHE" ] && tar czf "$OUTDIR/01_cache.tgz" -C "$GRALB_JAX_CACHE" . 2>/dev/null
 # Results files, their metrics and evaluated episodes; not the checkpoints (hundreds of MB at paper size).
 tar czf "$OUTDIR/00_grid.tgz" $(ls "$RESULTS"/*/*.json "$RESULTS"/*/runs/*/metrics.jsonl "$RESULTS"/*/runs/*/episodes_*.npz \
   "$OUTDIR"/*.json 2>/dev/null) 2>/dev/null

@@ -69,7 +69,7 @@ def test_measured_seconds_and_seeds_already_run(tmp_path):
 
 def test_the_call_script_runs_whole_parts_at_tiny_and_they_merge(tmp_path):
     env = {**os.environ, "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"],
-           "PRESET": "tiny", "OUT": str(tmp_path / "out"),
+           "PRESET": "tiny", "OUT": str(tmp_path / "out"), "GRALB_JAX_CACHE": str(tmp_path / "cache"),
            "PARTS": "hc_disabled__random:0:1:5 hc_disabled__random:1:1:5 hc_disabled__random:2:1:100000"}
     work = tmp_path / "tree"
     work.mkdir()
@@ -82,6 +82,8 @@ def test_the_call_script_runs_whole_parts_at_tiny_and_they_merge(tmp_path):
     with tarfile.open(tmp_path / "out" / "00_grid.tgz") as t:
         names = t.getnames()
         t.extractall(tmp_path / "back", filter="data")
+    with tarfile.open(tmp_path / "out" / "01_cache.tgz") as t:  # the compilation cache, for a later call to carry
+        assert any(n.endswith("-cache") or "jit_" in n for n in t.getnames()), t.getnames()[:5]
     assert sorted(names) == ["results/tiny/seeds/hc_disabled__random_s0/hc_disabled__random.json",
                              "results/tiny/seeds/hc_disabled__random_s1/hc_disabled__random.json"]
     parts = [str(tmp_path / "back" / os.path.dirname(n)) for n in sorted(names)]
