@@ -60,3 +60,4 @@ scaling:
 lint:
 	$(PY) -m ruff check gralb_jax tests benchmarks experiments
 	$(VENV)/bin/lint-imports
+	$(PY) -m experiments.check_links

@@ -2,5 +2,5 @@
 
 Importing the package changes nothing in the process. Entry points call `gralb_jax.runtime.setup()`
 (XLA flags, compilation cache, logging); a script of your own that runs MJX on the CPU should call
-`runtime.configure_xla()` before its first JAX computation (see README, "Physics settings").
+`runtime.configure_xla()` before its first JAX computation (docs/definitions.md, "Physics settings").
 """

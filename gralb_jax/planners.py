@@ -32,7 +32,7 @@ class PlannerConfig(Checked):
     num_samples: int = setting(1000, ("int", 1), "n_A")
     horizon: int = setting(10, ("int", 1), "H")
     # MPPI's lambda as a fraction of the spread (std) of the candidates' predicted returns: the same
-    # setting means the same selectivity in every env, whatever its reward scale (README, Definitions).
+    # setting means the same selectivity in every env, whatever its reward scale (docs/definitions.md).
     temperature: float = setting(0.1, ("float>", 0.0), "MPPI's lambda: in units of return, or of the returns' std")
     temperature_scale: str = setting("std", ("choice", TEMPERATURE_SCALES),
                                      "'absolute', or 'std' (lambda = temperature x std of the candidates' returns)")

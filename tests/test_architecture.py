@@ -173,3 +173,18 @@ def test_a_new_baseline_is_one_module_and_one_registry_line(monkeypatch, tmp_pat
     np.testing.assert_allclose(np.asarray(state.params["action"]), 0.5)  # two iterations, one of them resumed
     res, = experiment.evaluate(exp, state, ["a"], 1, experiment.init_keys(exp.cfg, offset=1), 4)
     assert res["a"]["episodes"] == 1 and np.isfinite(res["a"]["return_mean"])
+
+
+def test_the_link_checker_finds_dead_relative_links(tmp_path):
+    """`make lint`'s link check: a relative link to a missing file is reported, live links, URLs, anchors and
+    code blocks are not; the repository's own Markdown has no dead link."""
+    from experiments import check_links
+
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "a.md").write_text("[up](../README.md) [gone](missing.md#x) [web](https://x.org) [here](#top)\n"
+                                            "```\n[not a link](nowhere.md)\n```\n![fig](../fig.png)\n")
+    (tmp_path / "README.md").write_text("[page](docs/a.md#part)\n")
+    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(["git", "add", "."], cwd=tmp_path, check=True)
+    assert check_links.dead_links(str(tmp_path)) == ["docs/a.md: missing.md#x", "docs/a.md: ../fig.png"]
+    assert check_links.dead_links(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) == []

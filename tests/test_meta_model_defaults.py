@@ -145,7 +145,7 @@ def test_a_step_that_hurts_drives_a_free_psi_negative_and_a_bounded_one_to_zero(
 
 def test_small_ant_meta_batch_differs_from_mbs_as_stated():
     """K = 10 does not divide MB's 64 targets: the small ant's GrBAL takes 8 windows (6.4 rounded up to an even
-    count), 80 targets per step at 0.8x MB's steps, the same targets per epoch (the README states it)."""
+    count), 80 targets per step at 0.8x MB's steps, the same targets per epoch (docs/definitions.md states it)."""
     mb, grbal = get_config("ant_crippled", "mb", "small"), get_config("ant_crippled", "grbal", "small")
     assert (grbal.trainer.batch_size, grbal.learner.K, mb.trainer.batch_size) == (8, 10, 64)
     assert grbal.trainer.batch_size * grbal.learner.K / mb.trainer.batch_size == 1.25

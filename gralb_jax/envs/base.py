@@ -361,7 +361,7 @@ class MJXEnv(Env):
         return mjx.com_pos(model, data)
 
     def _set_solver(self, spec: mujoco.MjSpec, env_dt: float, integrator) -> None:
-        """Solver settings chosen deliberately (see README, 'Physics settings'): Newton with the
+        """Solver settings chosen deliberately (docs/definitions.md, 'Physics settings'): Newton with the
         subclass's `_solver` = (iterations, ls_iterations), and a physics timestep of the env step
         `env_dt` divided by `frame_skip`, so the env step keeps its duration."""
         iterations, ls_iterations = self._solver
