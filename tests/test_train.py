@@ -181,7 +181,8 @@ def test_cli_train_then_eval(tmp_path):
     rows = [json.loads(ln) for ln in open(os.path.join(wd, "metrics.jsonl"))]
     for row, ln in zip(rows, lines[head + 1:head + 1 + len(rows)], strict=True):
         assert ln.split()[:2] == [str(row["iteration"]), f"{row['return'][0]:.1f}"]
-    assert not any(ln.startswith("{") for ln in lines) and max(map(len, lines)) < 200
+    assert not any(ln.startswith("{") for ln in lines)
+    assert all(len(ln) < 120 for ln in lines[head:head + 1 + len(rows)])  # a row is a line, not 1,700 characters
     r = _cli("gralb_jax.eval", "--checkpoint", wd, "--tasks", "b,c", "--episodes", "2", "--algo", "mbde", "planner.kind=rs")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "(b)" in r.stdout and "(c)" in r.stdout and "algo=mbde" in r.stdout
