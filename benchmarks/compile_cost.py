@@ -21,8 +21,8 @@ import jax
 from benchmarks.run import write_json
 from gralb_jax import evaluation, experiment, runtime
 from gralb_jax.configs import get_config, parse_overrides
+from gralb_jax.driver import training_programs
 from gralb_jax.errors import GralbError
-from gralb_jax.programs import Program
 
 _OP = re.compile(r"\b(?:stablehlo|chlo|mhlo)\.[a-z_]+")
 
@@ -63,14 +63,7 @@ def cell_programs(cfg) -> list[tuple[str, callable]]:
     exp = experiment.build(cfg)
     keys = experiment.init_keys(cfg)
     state = jax.eval_shape(exp.trainer.init, keys)
-    options = experiment.compiler_options(cfg)
-    out = []
-    if cfg.execution.split_timing and not exp.model_free:
-        after = jax.eval_shape(exp.trainer.collect, state)[0]
-        out += [("collect", lambda: Program(exp.trainer.collect, options, donate_argnums=0).lower(state)),
-                ("meta_train", lambda: Program(exp.trainer.meta_train, options, donate_argnums=0).lower(after))]
-    else:
-        out.append(("iteration", lambda: Program(exp.trainer.iteration, options, donate_argnums=0).lower(state)))
+    out = [(name, lambda p=program, a=arg: p.lower(a)) for name, (program, arg) in training_programs(exp, state).items()]
     T = experiment.eval_episode_length(cfg)
     letters = evaluation.resolve_tasks(exp.env, "", T)
     variants = {cfg.algo: exp}

@@ -181,12 +181,11 @@ def _open_run(cfg: Config, workdir: str, resume: bool, collect_sim: bool, progre
 
 
 def _compile_training(exp, state, precompile, compile_ahead, progress):
-    """Compile the training programs; returns (step(state) -> (state, host metrics, timing), compile seconds).
-    Collection and meta-training are two programs timed apart where cfg.execution.split_timing asks (offline envs
-    have no collection, the model-free baselines one program per iteration)."""
-    cfg, trainer = exp.cfg, exp.trainer
-    options = experiment.compiler_options(cfg)
-    split = cfg.execution.split_timing and not exp.env.offline and not exp.model_free
+    """Compile the training programs (`training_programs`); returns (step(state) -> (state, host metrics, timing),
+    compile seconds)."""
+    cfg = exp.cfg
+    programs = training_programs(exp, state)
+    split = "collect" in programs
     # compile_ahead: the training programs side by side, then what `precompile` asks for while training runs. By
     # default only off the CPU: there XLA's compiler and the training programs already use every core (ant,
     # small, first run on 2 cores: 112 s with it, 103 s one program after the other; benchmarks/README.md).
@@ -195,13 +194,7 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
             "(the first run on a 2-core CPU takes a minute or more; the compilation cache keeps it for the next)")
     with runtime.phase(what, progress):
         t0 = time.perf_counter()
-        if split:
-            collect = Program(trainer.collect, options, donate_argnums=0)
-            meta_train = Program(trainer.meta_train, options, donate_argnums=0)
-            jobs = [collect.precompile(state), meta_train.precompile(jax.eval_shape(trainer.collect, state)[0])]
-        else:
-            iteration = Program(trainer.iteration, options, donate_argnums=0)
-            jobs = [iteration.precompile(state)]
+        jobs = [program.precompile(arg) for program, arg in programs.values()]
         started = start_all(jobs, workers=None if ahead else 1)
         # What runs after training is lowered here while the training programs compile, and compiled once they
         # have, during training: compiled beside them, MB's two evaluations had the paper MB iteration compile
@@ -211,6 +204,8 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
             f.result()
         start_all(later)
     if not split:
+        iteration = programs["iteration"][0]
+
         def one_program(state):
             t0 = time.perf_counter()
             state, metrics = iteration(state)
@@ -218,6 +213,8 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
             return state, metrics, {"iteration_s": time.perf_counter() - t0}
 
         return one_program, {"compile_s": iteration.compile_s}
+
+    collect, meta_train = programs["collect"][0], programs["meta_train"][0]
 
     def two_programs(state):
         t0 = time.perf_counter()
@@ -231,6 +228,19 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
 
     return two_programs, {"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
                   "compile_wall_s": time.perf_counter() - t0}
+
+
+def training_programs(exp, state) -> dict:
+    """{name: (Program, its argument)} of exp's training iteration, state given as arrays or shapes: collection
+    and meta-training apart where cfg.execution.split_timing asks (offline envs have no collection, the
+    model-free baselines one program per iteration), else the whole iteration."""
+    cfg, trainer = exp.cfg, exp.trainer
+    options = experiment.compiler_options(cfg)
+    if cfg.execution.split_timing and not exp.env.offline and not exp.model_free:
+        return {"collect": (Program(trainer.collect, options, donate_argnums=0), state),
+                "meta_train": (Program(trainer.meta_train, options, donate_argnums=0),
+                               jax.eval_shape(trainer.collect, state)[0])}
+    return {"iteration": (Program(trainer.iteration, options, donate_argnums=0), state)}
 
 
 def _check_finite(metrics: dict, it: int, workdir: str) -> None:
@@ -317,4 +327,4 @@ def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):
     raise GralbError(f"--resume: no checkpoint in {workdir} passes its checks")
 
 
-__all__ = ["train"]
+__all__ = ["train", "training_programs"]

@@ -28,7 +28,7 @@ def sections_help() -> str:
 
 
 # The console's columns: (title, metrics row key, format); a key the algorithm does not log shows "-".
-COLUMNS = (("iteration", "iteration", "{:d}"), ("return", "return", "{:.1f}"), ("loss pre", "train_loss_pre", "{:.4f}"),
+COLUMNS = (("iteration", "iteration", "{:.0f}"), ("return", "return", "{:.1f}"), ("loss pre", "train_loss_pre", "{:.4f}"),
            ("loss post", "train_loss_post", "{:.4f}"), ("psi", "psi_mean", "{:.4f}"), ("seconds", "iteration_s", "{:.1f}"))
 
 
@@ -36,8 +36,7 @@ def _cell(value, fmt: str) -> str:
     if value is None:
         return "-"
     vals = value if isinstance(value, list) else [value]
-    mean = sum(vals) / len(vals)
-    return fmt.format(int(mean) if fmt == "{:d}" else float(mean))
+    return fmt.format(sum(vals) / len(vals))
 
 
 def iteration_table(history: list[dict]) -> str:
