@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from gralb_jax import runtime
+from gralb_jax import distributed, runtime
 from gralb_jax.errors import GralbError, WriteError
 
 CHECKSUM_FILE = "gralb_sha256.json"
@@ -99,6 +99,14 @@ def save(mngr: ocp.CheckpointManager, step: int, state, cfg_dict: dict, extra: d
                          + _advice(str(mngr.directory), step, "the checkpoints before it are whole")) from None
     if after_commit is not None:
         after_commit()
+    # Every process has written its shards once orbax has committed; process 0 alone writes the checksums, and
+    # the others wait for them, so that a checkpoint is whole for every process when `save` returns.
+    if distributed.is_primary():
+        _write_checksums(mngr, step, step_dir)
+    distributed.barrier("checksums")
+
+
+def _write_checksums(mngr, step: int, step_dir: str) -> None:
     digests = _digests(step_dir)
     tmp = os.path.join(step_dir, CHECKSUM_FILE + ".tmp")
     try:
@@ -223,7 +231,7 @@ def _target(leaf):
     restores on any number (train on several GPUs, evaluate on one)."""
     sharding = getattr(leaf, "sharding", None)
     if sharding is None:
-        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
 
 

@@ -16,15 +16,15 @@ import numpy as np
 from tensorboardX import SummaryWriter
 
 from gralb_jax import checkpoint as ckpt
-from gralb_jax import experiment, runtime
+from gralb_jax import distributed, experiment, runtime
 from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
 from gralb_jax.errors import GralbError, WriteError
 from gralb_jax.programs import Program, start_all
 
 
 def _host(metrics) -> dict:
-    """Per-seed metrics [S] as lists of floats."""
-    return {k: [float(x) for x in np.ravel(v)] for k, v in jax.device_get(metrics).items()}
+    """Per-seed metrics [S] as lists of floats (gathered where they span other processes' devices)."""
+    return {k: [float(x) for x in np.ravel(v)] for k, v in distributed.host(metrics).items()}
 
 
 def _mean(v) -> float:
@@ -112,7 +112,12 @@ def train(cfg: Config, workdir: str, resume: bool = False, progress: bool = True
     precompile(exp, state) -> [job]: `Program.precompile` jobs of programs to be run after training (its
       evaluation), compiled during training where compile_ahead is on (None: off the CPU only; see below).
     """
-    with runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}"):
+    # Several processes train one run (`distributed.join`): the same config on each, checked before anything
+    # compiles; process 0 holds the lock and writes the files, every process takes part in each checkpoint.
+    distributed.agree("config", json.dumps(cfg.to_dict(), sort_keys=True))
+    progress = progress and distributed.is_primary()
+    lock = runtime.FolderLock(workdir, f"training {cfg.env}/{cfg.algo}") if distributed.is_primary() else contextlib.nullcontext()
+    with lock:
         return _train(cfg, workdir, resume, progress, log_fn, stop_after, time_budget_s, collect_sim, on_iteration,
                       on_event, precompile, compile_ahead)
 
@@ -123,15 +128,16 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     exp, mngr, state, start, metrics_path = _open_run(cfg, workdir, resume, collect_sim, progress)
     step, compile_s = _compile_training(exp, state, precompile, compile_ahead, progress)
     history = []
-    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    writer = SummaryWriter(os.path.join(workdir, "tb")) if distributed.is_primary() else _NoWriter()
     try:
         end = cfg.trainer.num_iterations if stop_after is None else min(cfg.trainer.num_iterations, start + stop_after)
         bar = runtime.Bar(range(start, end), cfg.trainer.num_iterations, f"{cfg.env}/{cfg.algo}", progress, initial=start)
         loop_start = time.perf_counter()
-        with open(metrics_path, "a") as log:
+        with open(metrics_path if distributed.is_primary() else os.devnull, "a") as log:
             for it in bar:
-                if time_budget_s is not None and history and \
-                        time.perf_counter() - loop_start + history[-1]["iteration_s"] > time_budget_s:
+                # Process 0's clock decides for every process: they must run the same iterations.
+                if time_budget_s is not None and history and distributed.primary_decides(
+                        "time-budget", time.perf_counter() - loop_start + history[-1]["iteration_s"] > time_budget_s):
                     print(f"time budget of {time_budget_s:.0f} s reached after {it} iterations")
                     break
                 state, metrics, timing = step(state)
@@ -166,7 +172,9 @@ def _open_run(cfg: Config, workdir: str, resume: bool, collect_sim: bool, progre
         exp = experiment.build(cfg, collect_sim_data=collect_sim)
     os.makedirs(workdir, exist_ok=True)
     # What a save that failed (a full disk) or was killed left half-written; the checkpoints before it are whole.
-    ckpt.discard_unfinished(os.path.join(workdir, "checkpoints"))
+    if distributed.is_primary():
+        ckpt.discard_unfinished(os.path.join(workdir, "checkpoints"))
+    distributed.barrier("open-run")
     mngr = ckpt.manager(workdir)
     state = exp.trainer.init(experiment.init_keys(cfg))
     start = 0
@@ -175,7 +183,7 @@ def _open_run(cfg: Config, workdir: str, resume: bool, collect_sim: bool, progre
         start, state = _resume(cfg, workdir, mngr, state, metrics_path)
     elif mngr.all_steps():
         raise GralbError(f"{workdir} already holds checkpoints; pass --resume or choose another --workdir")
-    else:
+    elif distributed.is_primary():
         _reconcile_metrics(metrics_path, 0, None)  # rows a run stopped before its first checkpoint left
     return exp, mngr, state, start, metrics_path
 
@@ -241,6 +249,19 @@ def training_programs(exp, state) -> dict:
                 "meta_train": (Program(trainer.meta_train, options, donate_argnums=0),
                                jax.eval_shape(trainer.collect, state)[0])}
     return {"iteration": (Program(trainer.iteration, options, donate_argnums=0), state)}
+
+
+class _NoWriter:
+    """TensorBoard's writer on a process other than 0: its scalars are process 0's to write."""
+
+    def add_scalar(self, *args) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _check_finite(metrics: dict, it: int, workdir: str) -> None:
@@ -322,7 +343,8 @@ def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):
         if i:
             print(f"resuming from the checkpoint of iteration {step} in {workdir}, the newest that passes its checks",
                   file=sys.stderr)
-        _reconcile_metrics(metrics_path, start, meta.get("metrics"))
+        if distributed.is_primary():
+            _reconcile_metrics(metrics_path, start, meta.get("metrics"))
         return start, restored
     raise GralbError(f"--resume: no checkpoint in {workdir} passes its checks")
 

@@ -13,6 +13,7 @@ import time
 import warnings
 from importlib import metadata
 
+from gralb_jax import distributed
 from gralb_jax.errors import GralbError, WriteError
 
 # XLA's command-buffer command types: kernels and library calls, plus loops and conditionals as CUDA graph
@@ -453,10 +454,20 @@ def unmute_stderr() -> None:
 
 
 def run_cli(main_fn) -> None:
-    """Run main_fn(); user errors become one line on stderr and exit status 2."""
+    """Run main_fn(); user errors become one line on stderr and exit status 2. In a run over several processes
+    (`distributed.join`) the other processes are told, and end with a line naming this one."""
     try:
         main_fn()
-    except WriteError as e:
+    except BaseException as e:
+        if distributed.joined() and not (isinstance(e, SystemExit) and e.code in (0, None)):
+            _end_distributed(e)
+        _report(e)
+    distributed.finish()
+
+
+def _report(e: BaseException) -> None:
+    """A single process's end after e: one line for the errors a user can act on; anything else is raised."""
+    if isinstance(e, WriteError):
         sys.stdout.flush()
         # Straight to the real stderr, which stays muted for everything else: a writer thread of the failed save
         # may still print as the process ends.
@@ -465,9 +476,31 @@ def run_cli(main_fn) -> None:
         # Orbax's and tensorboardX's writer threads of the failed write would print their own failures while
         # the interpreter shuts down (a traceback each); nothing they hold is needed: end here.
         os._exit(2)
-    except GralbError as e:
+    if isinstance(e, GralbError):
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
+    if isinstance(e, KeyboardInterrupt):
         print("interrupted; the last completed iteration's checkpoint is kept", file=sys.stderr)
         sys.exit(130)
+    raise e
+
+
+def _end_distributed(e: BaseException) -> None:
+    """This process of a multi-process run failed with e: its error line, its peers told, and the process ended
+    (jax's exit-time shutdown would wait for the peers, then abort with a page of logs). A collective that
+    failed because a peer stopped waits for the watchdog to name that peer first."""
+    fd = _MUTED[0] if _MUTED else 2
+    if isinstance(e, (GralbError, WriteError)):
+        distributed.end(str(e), 2, fd)
+    if isinstance(e, KeyboardInterrupt):
+        distributed.end(f"interrupted; {distributed.RESUME_ADVICE}", 130, fd)
+    if isinstance(e, SystemExit):
+        distributed.end(f"exited with status {e.code}", e.code if isinstance(e.code, int) else 2, fd)
+    text = f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:300]}"
+    if any(w in text.lower() for w in ("gloo", "collective", "connection", "barrier", "deadline")):
+        distributed.wait_for_peers()
+        distributed.end(f"a collective with the other processes failed ({text}); {distributed.RESUME_ADVICE}", 3, fd)
+    import traceback  # noqa: PLC0415
+
+    traceback.print_exception(e)
+    distributed.end(f"failed: {text}", 1, fd)

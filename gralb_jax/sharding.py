@@ -29,7 +29,9 @@ def data_mesh(devices=None) -> Mesh:
 def check_divisible(name: str, n: int, mesh: Mesh) -> None:
     d = mesh.devices.size
     if n % d:
-        raise GralbError(f"{name}={n} must be divisible by the number of devices ({d})")
+        procs = {dev.process_index for dev in mesh.devices.flat}
+        where = f", {len(procs)} processes x {d // len(procs)}" if len(procs) > 1 else ""
+        raise GralbError(f"{name}={n} must be divisible by the number of devices ({d}{where})")
 
 
 def shard_leading(tree, mesh: Mesh):

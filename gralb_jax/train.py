@@ -11,7 +11,7 @@ import os
 
 import jax
 
-from gralb_jax import evaluation, experiment, runtime
+from gralb_jax import distributed, evaluation, experiment, runtime
 from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides, sections_of
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
@@ -50,6 +50,32 @@ def iteration_table(history: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def add_distributed_arguments(p) -> None:
+    """The command line's options of a run over several processes (`distributed.join`)."""
+    p.add_argument("--distributed", action="store_true",
+                   help="one run over several processes (GPUs or hosts): every process runs this same command; "
+                   "the coordinator, the count and the id come from the options below, else from "
+                   f"{distributed.ENV_COORDINATOR} / {distributed.ENV_NUM_PROCESSES} / {distributed.ENV_PROCESS_ID} "
+                   "(set by python -m gralb_jax.launch), else from SLURM")
+    p.add_argument("--coordinator", default=None, help="with --distributed: process 0's HOST:PORT")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed: how many processes")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's id, 0 first")
+    p.add_argument("--join-timeout", type=float, default=120.0,
+                   help="with --distributed: seconds every process has to join (default 120)")
+
+
+def join_from_arguments(args) -> None:
+    """Join the distributed run where --distributed asks (after `runtime.setup`, before any computation)."""
+    given = [o for o, v in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
+                            ("--process-id", args.process_id)) if v is not None]
+    if given and not args.distributed:
+        raise GralbError(f"{given[0]} needs --distributed")
+    if args.distributed:
+        if not (math.isfinite(args.join_timeout) and args.join_timeout > 0):
+            raise GralbError(f"--join-timeout must be a number of seconds > 0, got {args.join_timeout}")
+        distributed.join(args.coordinator, args.num_processes, args.process_id, args.join_timeout)
+
+
 def main(argv=None, on_event=None):
     """The command line; on_event is `driver.train`'s (the fault tests install one)."""
     p = runtime.ArgumentParser(prog="python -m gralb_jax.train", description=runtime.summary(__doc__),
@@ -64,6 +90,7 @@ def main(argv=None, on_event=None):
     p.add_argument("--time-budget", type=float, default=None, help="seconds; stop starting new iterations after it")
     p.add_argument("--collect-sim", action="store_true",
                    help="offline envs: if the dataset folder is empty, collect it from the simulated robot first")
+    add_distributed_arguments(p)
     p.add_argument("overrides", nargs="*", help="config overrides, section.field=value (e.g. learner.M=8, "
                    "trainer.num_iterations=4), or seed=, num_seeds=, budget=")
     args = p.parse_args(argv)
@@ -71,10 +98,14 @@ def main(argv=None, on_event=None):
         raise GralbError(f"--time-budget must be a finite number of seconds > 0, got {args.time_budget}")
     cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
     runtime.setup(cfg.execution.matmul_precision)
+    join_from_arguments(args)
+    say = print if distributed.is_primary() else (lambda *a, **k: None)
     seeds = f"s{cfg.seed}" if cfg.num_seeds == 1 else f"s{cfg.seed}-{cfg.seed + cfg.num_seeds - 1}"
     workdir = runtime.check_output_dir(args.workdir or os.path.join("runs", f"{cfg.env}_{cfg.algo}_{cfg.preset}_{seeds}"),
                                        "--workdir")
-    print(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.devices()[0].device_kind}")
+    procs = f", {distributed.process_count()} processes" if distributed.joined() else ""
+    say(f"training {cfg.algo} on {cfg.env} ({cfg.preset}) in {workdir} on {jax.device_count()} x "
+        f"{jax.devices()[0].device_kind}{procs}")
     T = experiment.eval_episode_length(cfg)
     keys = experiment.init_keys(cfg, offset=1)
     final = {}
@@ -94,18 +125,20 @@ def main(argv=None, on_event=None):
                                 time_budget_s=args.time_budget, collect_sim=args.collect_sim, on_event=on_event,
                                 precompile=None if args.no_eval else precompile)
     if history:
-        print(iteration_table(history))
-        print(f"every metric of each iteration: {os.path.join(workdir, 'metrics.jsonl')} and TensorBoard ({workdir}/tb)")
+        say(iteration_table(history))
+        say(f"every metric of each iteration: {os.path.join(workdir, 'metrics.jsonl')} and TensorBoard ({workdir}/tb)")
     if args.no_eval:
         return
     if exp.env.offline:
-        print(f"evaluate on the simulated robot: python -m gralb_jax.robot evaluate --grbal {workdir} --mb MB_WORKDIR")
+        say(f"evaluate on the simulated robot: python -m gralb_jax.robot evaluate --grbal {workdir} --mb MB_WORKDIR")
         return
     letters, evaluate = evaluator(exp)
     what = (f"evaluating on {len(letters)} test tasks x {cfg.eval.episodes} episodes x {cfg.num_seeds} seed(s) of {T} "
             "steps, one program (compiled first, unless during training)")
     with runtime.phase(what, not args.no_progress):
         res = evaluate(keys, state)
+    if not distributed.is_primary():
+        return
     print(experiment.format_tables(exp, res))
     runtime.write_json(os.path.join(workdir, "eval.json"), {"config": cfg.to_dict(), "seeds": list(exp.seeds),
                                                             "results": res})

@@ -231,8 +231,11 @@ class MJXEnv(Env):
         if not np.allclose(lo, -hi):
             # A masked (disabled) actuator gets ctrl 0, which is zero force only for symmetric ranges.
             raise GralbError(f"{self.name}: actuator control ranges must be symmetric")
-        self.model: mjx.Model = mjx.put_model(self.mj_model)
-        self._data0: mjx.Data = mjx.make_data(self.mj_model)
+        # This process's own device: MJX's default, jax.devices()[0], belongs to process 0 in a multi-process
+        # run, and a program may not close over another process's arrays.
+        device = jax.local_devices()[0]
+        self.model: mjx.Model = mjx.put_model(self.mj_model, device=device)
+        self._data0: mjx.Data = mjx.make_data(self.mj_model, device=device)
         # Joints that receive reset noise (subclasses may exclude e.g. fixed target slides).
         self.reset_noise_mask_q = np.ones(self.mj_model.nq, np.float32)
         self.reset_noise_mask_v = np.ones(self.mj_model.nv, np.float32)
