@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax import envs, experiment, planners, runtime
+from gralb_jax import distributed, envs, experiment, planners, runtime
 from gralb_jax.configs import MODEL_DTYPES, get_config, parse_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.models.dynamics import count_macs
@@ -386,7 +386,7 @@ def timed_iterations(trainer, n: int, key=None):
         t1 = time.perf_counter()
         state, m = train(state)
         jax.block_until_ready(state)
-        times.append((t1 - t, time.perf_counter() - t1, int(np.max(np.asarray(m["train_steps"])))))
+        times.append((t1 - t, time.perf_counter() - t1, int(np.max(distributed.host(m["train_steps"])))))
     return compile_s, times, {"collect": collect, "meta_train": train, "state": state}
 
 

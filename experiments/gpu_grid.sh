@@ -9,8 +9,12 @@
 #   COMPILE_COST="env:algo:S ..."   first, python -m benchmarks.compile_cost --compile per item (the per-program
 #                  compile seconds at $PRESET; these compiles land in the cache the parts then read)
 #   SEED_BATCH=1   first, python -m benchmarks.seed_batch --env hc_disabled --algo grbal --seeds 1,5 --iterations 3
+#   SCALING=1,2,4   first, python -m benchmarks.scaling --processes 1,2,4 (one distributed run per count, a GPU
+#                  per process; SCALING_ENVS, default hc_disabled; GPUS_PER_PROCESS, default 1, 0 = CPU devices)
+#   DIST_TRAIN="env:algo:iterations ..."   first, that training over every GPU of the machine, a process per GPU
+#                  (python -m gralb_jax.launch), its metrics and console kept
 # PRESET (default paper) runs it at tiny size on a CPU to check it.
-# Usage (on the GPU machine, wheels carried in .whl):  [PARTS=...] [COMPILE_COST=...] [SEED_BATCH=1] [PRESET=...] bash experiments/gpu_grid.sh DEADLINE_S
+# Usage (on the GPU machine, wheels carried in .whl):  [PARTS=...] [COMPILE_COST=...] [SEED_BATCH=1] [SCALING=...] [DIST_TRAIN=...] [PRESET=...] bash experiments/gpu_grid.sh DEADLINE_S
 set -uo pipefail
 DEADLINE=$1; PRESET=${PRESET:-paper}
 OUTDIR=${OUT:-runs/gpu_grid}; mkdir -p "$OUTDIR"
@@ -26,6 +30,22 @@ cap() { local l; l=$(( $(left) - 15 )); [ "$l" -lt "$1" ] && echo "$l" || echo "
 quiet() { grep -v -i "warp\|settotalmass\|compile()"; }
 python3 -c "import jax, mujoco; print('devices', jax.devices(), 'jax', jax.__version__, 'mujoco', mujoco.__version__)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
+NGPU=$(nvidia-smi -L 2>/dev/null | wc -l); GPP=${GPUS_PER_PROCESS:-1}
+if [ "$GPP" = 0 ] || [ "$NGPU" = 0 ]; then PLACE=(--cpu-devices 1); NDEV=2; else PLACE=(--gpus "$GPP"); NDEV=$(( NGPU / GPP )); fi
+if [ -n "${SCALING:-}" ]; then
+  echo "== $(( $(date +%s) - START )) s: weak scaling over processes $SCALING (timeout $(cap 540) s)"
+  timeout "$(cap 540)" python3 -m benchmarks.scaling --processes "$SCALING" "${PLACE[@]}" --preset "$PRESET" \
+    --envs "${SCALING_ENVS:-hc_disabled}" --out "$OUTDIR/scaling_processes.json" 2>&1 | quiet | grep -v '^{' | tail -12
+fi
+for SPEC in ${DIST_TRAIN:-}; do
+  IFS=: read -r E A I <<< "$SPEC"
+  echo "== $(( $(date +%s) - START )) s: $E $A over $NDEV processes, $I iterations (timeout $(cap 300) s)"
+  W="$OUTDIR/dist_${E}_${A}_p$NDEV"
+  timeout "$(cap 300)" python3 -m gralb_jax.launch -n "$NDEV" "${PLACE[@]}" -- python3 -m gralb_jax.train --distributed \
+    --env "$E" --algo "$A" --preset "$PRESET" --workdir "$W" --no-progress --no-eval "trainer.num_iterations=$I" 2>&1 \
+    | quiet | tee "$W.log" | tail -12
+  rm -rf "$W/checkpoints"
+done
 for SPEC in ${COMPILE_COST:-}; do
   IFS=: read -r E A S <<< "$SPEC"
   echo "== $(( $(date +%s) - START )) s: compile cost $E $A S=$S (timeout $(cap 200) s)"
@@ -53,5 +73,5 @@ du -sh "$GRALB_JAX_CACHE" 2>/dev/null | sed 's/^/compilation cache: /'
 [ -d "$GRALB_JAX_CACHE" ] && tar czf "$OUTDIR/01_cache.tgz" -C "$GRALB_JAX_CACHE" . 2>/dev/null
 # Results files, their metrics and evaluated episodes; not the checkpoints (hundreds of MB at paper size).
 tar czf "$OUTDIR/00_grid.tgz" $(ls "$RESULTS"/*/*.json "$RESULTS"/*/runs/*/metrics.jsonl "$RESULTS"/*/runs/*/episodes_*.npz \
-  "$OUTDIR"/*.json 2>/dev/null) 2>/dev/null
+  "$OUTDIR"/*.json "$OUTDIR"/*.png "$OUTDIR"/*.log "$OUTDIR"/dist_*/metrics.jsonl 2>/dev/null) 2>/dev/null
 ls -la "$OUTDIR"

@@ -10,6 +10,11 @@ A cell whose results file exists is skipped; a cell whose training stopped resum
 evaluations run from the driver's hook on the state just checkpointed, with `--iteration-episodes`
 episodes per task and seed (0: none, no Fig. 3 curve); their time is counted apart from training. `--jobs N`
 runs N cells at once, each in its own process (XLA uses one CPU core per process here).
+
+Over several processes (hosts, or GPUs of a node: `--distributed`, under SLURM's `srun` or
+`python -m gralb_jax.launch`), the cells are split: process i of n runs the i-th, (i+n)-th, ... cell of the
+grid as asked (done or not, so that processes that start at different times never share a cell), each on its
+own devices, and writes only those cells' files.
 """
 
 from __future__ import annotations
@@ -257,18 +262,46 @@ def run_cell(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: int 
     return cell.id
 
 
+def split(cells: list, part: tuple[int, int]) -> list:
+    """Process i of n's share of `cells`: every n-th from the i-th."""
+    i, n = part
+    return cells[i::n]
+
+
 def run_grid(preset: str, seeds: int, env_names, kinds, out: str, seed: int = 0, eval_episodes: int | None = None,
              iteration_episodes: int = 1, progress: bool = True, log=print, jobs: int = 1,
-             cells: list[Cell] | None = None) -> list[str]:
+             cells: list[Cell] | None = None, part: tuple[int, int] = (0, 1)) -> list[str]:
     """Every missing cell of the kinds on the envs, in order, or of `cells` in their order (`jobs` at once, one
-    process each); returns the cells run."""
+    process each); returns the cells run. part=(i, n): this is process i of n, which runs its `split` only."""
     os.makedirs(out, exist_ok=True)
     if cells is None:
         cells = [c for env_name in env_names for c in cells_of(env_name, kinds)]
-    # The lock covers the workers too (released last, after they have ended): no rerun while one lives.
-    with runtime.FolderLock(out, f"the {preset} grid") as lock:
+    i, n = part
+    cells = split(cells, part)
+    # The lock covers the workers too (released last, after they have ended): no rerun while one lives. Each
+    # process of a split holds its own, and none starts beside a grid split otherwise.
+    others = _other_splits(out, n)
+    if others:
+        raise GralbError(f"{out} is in use by a grid split {others[0]}: run every process with the same process "
+                         f"count (or wait for it to end)")
+    name = runtime.FolderLock.NAME if n == 1 else f"{runtime.FolderLock.NAME}.{i}-of-{n}"
+    with runtime.FolderLock(out, f"the {preset} grid" + (f", process {i} of {n}" if n > 1 else ""), name=name) as lock:
         return _run_grid(preset, seeds, cells, out, seed, eval_episodes, iteration_episodes, progress, log, jobs,
                          lock.cover)
+
+
+def _other_splits(out: str, n: int) -> list[str]:
+    """The live grid locks of `out` that belong to another split than one over n processes (the plain lock is a
+    split over one)."""
+    found = []
+    for entry in sorted(os.listdir(out)):
+        if not entry.startswith(runtime.FolderLock.NAME) or entry.endswith(".tmp"):
+            continue
+        tail = entry[len(runtime.FolderLock.NAME):]
+        count = 1 if tail == "" else int(tail.rsplit("-of-", 1)[1]) if "-of-" in tail else None
+        if count is not None and count != n and runtime.FolderLock(out, "", name=entry).held():
+            found.append("over 1 process" if count == 1 else f"over {count} processes")
+    return found
 
 
 def parse_cells(spec: str) -> list[Cell]:
@@ -330,6 +363,11 @@ def main(argv=None):
                    "(0: no per-iteration evaluation)")
     p.add_argument("--jobs", type=int, default=workers.default_jobs(), help="cells run at once, one process each "
                    "(default: one per core)")
+    p.add_argument("--distributed", action="store_true", help="one of several processes that split the grid's "
+                   "cells: this process's id and the count from --process-id/--num-processes, else from "
+                   "GRALB_JAX_PROCESS_ID/GRALB_JAX_NUM_PROCESSES (python -m gralb_jax.launch), else from SLURM")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's id, 0 first")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed: how many processes")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.preset not in PRESETS:
@@ -341,12 +379,43 @@ def main(argv=None):
     env_names = _names(args.envs, envs.SIMULATED_ENVS, "env")
     algos = _names(args.algos, KINDS, "cell kind")
     cells = parse_cells(args.cells) if args.cells is not None else None
+    part = process_part(args)
     runtime.setup()
     out = runtime.check_output_dir(args.out or os.path.join("results", args.preset), "--out")
     t0 = time.perf_counter()
     ran = run_grid(args.preset, args.seeds, env_names, algos, out, args.seed, args.eval_episodes,
-                   args.iteration_episodes, not args.no_progress, jobs=args.jobs, cells=cells)
-    print(f"ran {len(ran)} cells in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s); results in {out}")
+                   args.iteration_episodes, not args.no_progress, jobs=args.jobs, cells=cells, part=part)
+    who = f" (process {part[0]} of {part[1]})" if part[1] > 1 else ""
+    print(f"ran {len(ran)} cells in {time.perf_counter() - t0:.0f} s with {args.jobs} job(s){who}; results in {out}")
+
+
+def process_part(args) -> tuple[int, int]:
+    """(this process's id, process count) of a split grid: the options, else the launcher's or SLURM's
+    variables; (0, 1) without --distributed."""
+    if not args.distributed:
+        if args.process_id is not None or args.num_processes is not None:
+            raise GralbError("--process-id and --num-processes need --distributed")
+        return 0, 1
+
+    def pick(given, *names):
+        if given is not None:
+            return given
+        for name in names:
+            if os.environ.get(name, "") != "":
+                try:
+                    return int(os.environ[name])
+                except ValueError:
+                    raise GralbError(f"{name}={os.environ[name]!r} is not an integer") from None
+        return None
+
+    i = pick(args.process_id, "GRALB_JAX_PROCESS_ID", "SLURM_PROCID")
+    n = pick(args.num_processes, "GRALB_JAX_NUM_PROCESSES", "SLURM_NTASKS")
+    if i is None or n is None:
+        raise GralbError("--distributed needs this process's id and the process count: --process-id and "
+                         "--num-processes, python -m gralb_jax.launch, or SLURM's srun")
+    if not (n >= 1 and 0 <= i < n):
+        raise GralbError(f"--distributed: process id {i} is not in [0, {n}) (the process count)")
+    return i, n
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ _PREFIX = "gralb_jax"
 
 def _client():
     """jax.distributed's client of this process (None before `join`); jax keeps it in its global state."""
+    if "jax" not in sys.modules:  # a process that never imported jax (the launcher) has not joined
+        return None
     from jax._src import distributed as jd  # noqa: PLC0415 - the client has no public accessor in jax 0.10/0.11
 
     return jd.global_state.client

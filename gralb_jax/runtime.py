@@ -232,9 +232,16 @@ class FolderLock:
 
     NAME = ".lock"
 
-    def __init__(self, folder: str, purpose: str):
-        self.path, self.purpose = os.path.join(folder, self.NAME), purpose
+    def __init__(self, folder: str, purpose: str, name: str | None = None):
+        self.path, self.purpose = os.path.join(folder, name or self.NAME), purpose
         self._me: dict = {}
+
+    def held(self) -> bool:
+        """Whether the lock exists and its holder lives (a lock that cannot be read counts as not held)."""
+        if not os.path.exists(self.path):
+            return False
+        holder, why = self._holder()
+        return holder is not None and not self._stale(holder, why)
 
     def __enter__(self):
         import json  # noqa: PLC0415

@@ -1,6 +1,6 @@
 """One training run over two processes (jax.distributed, gloo collectives on loopback, one CPU device each)
 against one process with two forced devices, from the same seed: the same iterations, one metrics file,
-checkpoints that resume with two processes and with one; a killed peer ends the other within the peer timeout,
+checkpoints that resume with two processes and with one (and a one-process checkpoint that goes on over two); a killed peer ends the other within the peer timeout,
 and bad input (a batch the processes do not divide, configs that differ, an unreachable coordinator, a peer that
 never starts) gets one line before anything compiles."""
 
@@ -28,7 +28,8 @@ RTOL = 1e-4
 
 def _env(**extra):
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", GRALB_JAX_PEER_TIMEOUT=str(PEER_TIMEOUT), **extra)
-    env.pop("GRALB_JAX_CPU_DEVICES", None)
+    for name in ("GRALB_JAX_CPU_DEVICES", "GRALB_JAX_COORDINATOR", "GRALB_JAX_NUM_PROCESSES", "GRALB_JAX_PROCESS_ID"):
+        env.pop(name, None)
     return {**env, **extra}
 
 
@@ -54,7 +55,8 @@ def _params(workdir, step):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """one: 3 iterations in one process on 2 devices. two: 2 iterations over 2 processes, then resumed to 3 by
-    2 processes; two_then_one: the same 2-iteration checkpoint resumed to 3 by one process on one device."""
+    2 processes; two_then_one: the same 2-iteration checkpoint resumed to 3 by one process on one device;
+    one_then_two: one's checkpoint resumed to 4 iterations over 2 processes."""
     tmp = tmp_path_factory.mktemp("distributed")
     one, two, two_then_one = (str(tmp / n) for n in ("one", "two", "two_then_one"))
     r = subprocess.run([*TRAIN, "--workdir", one, *OVERRIDES, "trainer.num_iterations=3"], capture_output=True,
@@ -63,12 +65,24 @@ def runs(tmp_path_factory):
     code, out = _launch(["--workdir", two, *OVERRIDES, "trainer.num_iterations=2"])
     assert code == 0, out[-3000:]
     shutil.copytree(two, two_then_one)
-    code, resumed = _launch(["--workdir", two, "--resume", *OVERRIDES, "trainer.num_iterations=3"])
-    assert code == 0, resumed[-3000:]
+    # the resume as on two hosts: every process told the coordinator, the count and its id on its command line
+    port = launch.free_port()
+    procs = [subprocess.Popen([*TRAIN, "--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                               "--process-id", str(i), "--workdir", two, "--resume", *OVERRIDES,
+                               "trainer.num_iterations=3"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, cwd=ROOT, env=_env()) for i in range(2)]
+    codes, outs = launch.wait(procs, grace_s=120)
+    assert codes == [0, 0], outs
+    resumed = outs[0]
     r = subprocess.run([*TRAIN, "--workdir", two_then_one, "--resume", *OVERRIDES, "trainer.num_iterations=3"],
                        capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    return {"one": one, "two": two, "two_then_one": two_then_one, "out": out, "resumed": resumed}
+    one_then_two = str(tmp / "one_then_two")
+    shutil.copytree(one, one_then_two)
+    code, out2 = _launch(["--workdir", one_then_two, "--resume", *OVERRIDES, "trainer.num_iterations=4"])
+    assert code == 0, out2[-3000:]
+    return {"one": one, "two": two, "two_then_one": two_then_one, "one_then_two": one_then_two, "out": out,
+            "resumed": resumed}
 
 
 def test_two_processes_train_as_one_process_with_two_devices(runs):
@@ -100,6 +114,10 @@ def test_checkpoints_resume_with_two_processes_and_with_one(runs):
     np.testing.assert_allclose(sums["two"], sums["one"], rtol=RTOL)
     np.testing.assert_allclose(sums["two_then_one"], sums["one"], rtol=RTOL)
     assert [r["iteration"] for r in _rows(runs["two_then_one"])] == [0, 1, 2]
+    # and a one-process checkpoint goes on over two processes
+    rows = _rows(runs["one_then_two"])
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3] and ckpt.verify(runs["one_then_two"], 4)
+    assert rows[:3] == _rows(runs["one"]) and np.isfinite(rows[3]["train_loss_post"]).all()
 
 
 def test_a_killed_peer_ends_the_other_within_the_peer_timeout(tmp_path):
@@ -158,3 +176,19 @@ def test_bad_input_gets_one_line_before_anything_compiles(tmp_path, case):
     for w in want:
         assert any(w in e for e in errors), (w, errors)
     assert "iteration" not in out and not glob.glob(os.path.join(wd, "checkpoints", "*"))
+
+
+def test_weak_scaling_speedups_over_processes_closed_form():
+    """benchmarks.scaling's speed-ups over the reference row: 2 devices doing twice the work in 1.25x the time
+    are 1.6x, efficiency 0.8; the launcher names a process jax's runtime aborted."""
+    from benchmarks.scaling import add_speedups, table
+
+    ref = {"env": "hc", "devices": 1, "processes": 1, "iteration_s": 1.0, "env_steps_per_s": 100.0,
+           "windows_per_s": 50.0, "num_envs": 2, "batch_size": 8, "collect_s": 0.6, "meta_train_s": 0.4}
+    row = {**ref, "devices": 2, "processes": 2, "iteration_s": 1.25, "env_steps_per_s": 160.0, "windows_per_s": 90.0}
+    add_speedups(row, ref)
+    assert row["speedup_iteration"] == pytest.approx(1.6) and row["efficiency_iteration"] == pytest.approx(0.8)
+    assert row["speedup_collect"] == pytest.approx(1.6) and row["efficiency_meta_train"] == pytest.approx(0.9)
+    assert "| hc | 2 | 2 |" in table([ref, row])
+    assert launch.summary([0, -6]) == [f"error: process 1 of 2 was aborted by jax's distributed runtime (SIGABRT); "
+                                       f"{launch.distributed.RESUME_ADVICE}"]

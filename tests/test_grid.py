@@ -319,3 +319,38 @@ def test_a_cells_seeds_run_apart_merge_into_the_whole_cells_file(grid, tmp_path)
     with pytest.raises(GralbError, match="does not match its digest"):
         merge.merge(str(tmp_path / "e"), [parts[0], parts[1]], **quiet)
     assert sorted(os.listdir(back)) == before and not os.path.exists(str(tmp_path / "g" / "hc_disabled__random.json"))
+
+
+def test_the_grid_split_over_processes_runs_each_cell_once(tmp_path):
+    """Two processes of `reproduce --distributed` (started by gralb_jax.launch) split two cells: each runs
+    one, no cell twice, every file written once; run again, neither runs anything; a split over another
+    process count meets a live one with one line."""
+    import subprocess
+    import sys
+
+    from gralb_jax import runtime
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = str(tmp_path / "grid")
+    cells = "hc_disabled__random,hc_pier__random"
+    cmd = [sys.executable, "-m", "gralb_jax.launch", "-n", "2", "--", sys.executable, "-m", "experiments.reproduce",
+           "--preset", "tiny", "--seeds", "1", "--cells", cells, "--out", out, "--jobs", "1", "--no-progress",
+           "--distributed"]
+    env = dict(os.environ, PYTHONPATH=root)
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    lines = r.stdout.splitlines()
+    for i, share in ((0, ("hc_disabled__random",)), (1, ("hc_pier__random",))):
+        started = [ln.split("== ")[1].split(" (")[0] for ln in lines if ln.startswith(f"[{i}] == ")]
+        assert started == list(share), lines
+        assert f"[{i}] ran 1 cells" in r.stdout and f"(process {i} of 2)" in r.stdout
+    assert sorted(f for f in os.listdir(out) if f.endswith(".json")) == sorted(c + ".json" for c in cells.split(","))
+    assert reproduce.split(list(range(7)), (1, 3)) == [1, 4]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env, timeout=900)
+    assert r.returncode == 0 and "[0] ran 0 cells" in r.stdout and "[1] ran 0 cells" in r.stdout, r.stdout[-2000:]
+    with runtime.FolderLock(out, "a split over 3", name=".lock.0-of-3"):
+        r = subprocess.run(cmd[6:] + ["--process-id", "1", "--num-processes", "2"], capture_output=True, text=True,
+                           cwd=root, env=env, timeout=300)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"error: {out} is in use by a grid split over 3 processes: run every process with the same process count "
+        "(or wait for it to end)"], r.stderr
