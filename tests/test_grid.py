@@ -354,3 +354,31 @@ def test_the_grid_split_over_processes_runs_each_cell_once(tmp_path):
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"error: {out} is in use by a grid split over 3 processes: run every process with the same process count "
         "(or wait for it to end)"], r.stderr
+
+
+def test_grid_process_part_from_options_launcher_and_slurm(monkeypatch):
+    """`reproduce --distributed` takes its place from the options, else gralb_jax.launch's variables, else
+    SLURM's; a bad one gets one line."""
+    import argparse
+
+    import pytest
+
+    from gralb_jax.errors import GralbError
+
+    def part(**kw):
+        return reproduce.process_part(argparse.Namespace(**{"distributed": True, "process_id": None,
+                                                            "num_processes": None, **kw}))
+
+    for name in ("GRALB_JAX_PROCESS_ID", "GRALB_JAX_NUM_PROCESSES", "SLURM_PROCID", "SLURM_NTASKS"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("SLURM_PROCID", "3")
+    monkeypatch.setenv("SLURM_NTASKS", "8")
+    assert part() == (3, 8)
+    monkeypatch.setenv("GRALB_JAX_PROCESS_ID", "1")
+    monkeypatch.setenv("GRALB_JAX_NUM_PROCESSES", "2")
+    assert part() == (1, 2) and part(process_id=0, num_processes=4) == (0, 4)
+    assert part(distributed=False) == (0, 1)
+    with pytest.raises(GralbError, match=r"process id 4 is not in \[0, 2\)"):
+        part(process_id=4)
+    with pytest.raises(GralbError, match="need --distributed"):
+        part(distributed=False, process_id=1)
