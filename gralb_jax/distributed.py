@@ -29,6 +29,15 @@ ENV_PEER_TIMEOUT = "GRALB_JAX_PEER_TIMEOUT"
 DEFAULT_PEER_TIMEOUT_S = 30.0
 RESUME_ADVICE = "the checkpoints are whole: start every process again with --resume"
 _PREFIX = "gralb_jax"
+# This process's stderr as it was when it joined: a checkpoint's save holds file descriptor 2 in a temporary file
+# (`runtime.stderr_held`), and an error line written while it does must still be seen.
+_STDERR: list[int] = []
+
+
+def _write_error(line: str) -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.write(_STDERR[0] if _STDERR else 2, (line + "\n").encode())
 
 
 def _client():
@@ -104,8 +113,9 @@ def join(coordinator: str | None = None, num_processes: int | None = None, proce
     if xla_bridge.backends_are_initialized():
         raise GralbError("join the distributed run before any JAX computation (a backend has already started)")
     peer = peer_timeout_s()
-    if jax.config.jax_platforms in (None, "", "cpu") and not _has_gpu():
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # CPU devices' collectives between processes (GPUs use NCCL whatever this says); gloo is jax 0.10's and
+    # 0.11's default, named here so that a changed default does not leave CPU runs without collectives.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if None in (coordinator, num_processes, process_id):
         coordinator, num_processes, process_id = _detected(coordinator, num_processes, process_id, timeout_s)
     # jaxlib aborts the process (a page of C++ logs) where the coordinator cannot be reached or a peer does not
@@ -124,6 +134,8 @@ def join(coordinator: str | None = None, num_processes: int | None = None, proce
         raise GralbError(f"{where} could not join the run at coordinator {coordinator or '(from the environment)'} within "
                          f"{timeout_s:.0f} s ({first}): start every process with the same coordinator address and "
                          f"process count, within {timeout_s:.0f} s of each other") from None
+    if not _STDERR:
+        _STDERR.append(os.dup(2))
     _Watchdog.start(peer)
     return jax.process_index(), jax.process_count()
 
@@ -208,10 +220,6 @@ def rendezvous(coordinator: str, num_processes: int, process_id: int, timeout_s:
     raise GralbError(f"process {process_id} of {num_processes} could not reach the coordinator {host}:{port} (its "
                      f"port + 1) within {timeout_s:.0f} s, or not every process joined: check the address, start "
                      f"process 0 and every other process within {timeout_s:.0f} s of each other")
-
-
-def _has_gpu() -> bool:
-    return os.path.exists("/dev/nvidia0") or bool(os.environ.get("CUDA_VISIBLE_DEVICES"))
 
 
 _SEQ: dict[str, int] = {}
@@ -303,13 +311,11 @@ def finish() -> None:
         pass
 
 
-def end(message: str, code: int, fd: int = 2) -> None:
+def end(message: str, code: int) -> None:
     """Leave a run that failed here: the error line (naming this process), the peers told, and the process ended
     now (jax's exit-time shutdown would otherwise wait for the peers, then abort with a page of logs)."""
     report_failure(message)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.write(fd, f"error: process {process_index()} of {process_count()}: {message}\n".encode())
+    _write_error(f"error: process {process_index()} of {process_count()}: {message}")
     os._exit(code)
 
 
@@ -386,8 +392,7 @@ class _Watchdog:
         if self.stopped.is_set():
             return
         self.stopped.set()
-        sys.stdout.flush()
-        os.write(2, f"error: {what}; process {self.me} stops too; {RESUME_ADVICE}\n".encode())
+        _write_error(f"error: {what}; process {self.me} stops too; {RESUME_ADVICE}")
         os._exit(3)
 
 

@@ -127,6 +127,8 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
     event = on_event or (lambda point, iteration, **context: None)
     exp, mngr, state, start, metrics_path = _open_run(cfg, workdir, resume, collect_sim, progress)
     step, compile_s = _compile_training(exp, state, precompile, compile_ahead, progress)
+    # Every process has compiled before the first collective: gloo has timed out on peers ~30 s apart.
+    distributed.barrier("compiled")
     history = []
     writer = SummaryWriter(os.path.join(workdir, "tb")) if distributed.is_primary() else _NoWriter()
     try:

@@ -496,18 +496,17 @@ def _end_distributed(e: BaseException) -> None:
     """This process of a multi-process run failed with e: its error line, its peers told, and the process ended
     (jax's exit-time shutdown would wait for the peers, then abort with a page of logs). A collective that
     failed because a peer stopped waits for the watchdog to name that peer first."""
-    fd = _MUTED[0] if _MUTED else 2
     if isinstance(e, (GralbError, WriteError)):
-        distributed.end(str(e), 2, fd)
+        distributed.end(str(e), 2)
     if isinstance(e, KeyboardInterrupt):
-        distributed.end(f"interrupted; {distributed.RESUME_ADVICE}", 130, fd)
+        distributed.end(f"interrupted; {distributed.RESUME_ADVICE}", 130)
     if isinstance(e, SystemExit):
-        distributed.end(f"exited with status {e.code}", e.code if isinstance(e.code, int) else 2, fd)
+        distributed.end(f"exited with status {e.code}", e.code if isinstance(e.code, int) else 2)
     text = f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:300]}"
     if any(w in text.lower() for w in ("gloo", "collective", "connection", "barrier", "deadline")):
         distributed.wait_for_peers()
-        distributed.end(f"a collective with the other processes failed ({text}); {distributed.RESUME_ADVICE}", 3, fd)
+        distributed.end(f"a collective with the other processes failed ({text}); {distributed.RESUME_ADVICE}", 3)
     import traceback  # noqa: PLC0415
 
     traceback.print_exception(e)
-    distributed.end(f"failed: {text}", 1, fd)
+    distributed.end(f"failed: {text}", 1)
