@@ -1,6 +1,6 @@
 """One training run over two processes (jax.distributed, gloo collectives on loopback, one CPU device each)
 against one process with two forced devices, from the same seed: the same iterations, one metrics file,
-checkpoints that resume with two processes and with one (and a one-process checkpoint that goes on over two); a killed peer ends the other within the peer timeout,
+checkpoints that resume with two processes and with one, either way; a killed peer ends the other within the peer timeout,
 and bad input (a batch the processes do not divide, configs that differ, an unreachable coordinator, a peer that
 never starts) gets one line before anything compiles."""
 
@@ -45,44 +45,45 @@ def _rows(workdir):
         return [json.loads(line) for line in f]
 
 
-def _params(workdir, step):
-    from gralb_jax import checkpoint as ckpt
-
-    _, meta = ckpt.read_meta(workdir, step)
-    return meta["metrics"]
+def _stopped_after_two(src: str, dst: str) -> str:
+    """A copy of a 3-iteration run as if it had been stopped after iteration 2's checkpoint."""
+    shutil.copytree(src, dst)
+    shutil.rmtree(os.path.join(dst, "checkpoints", "3"))
+    return dst
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """one: 3 iterations in one process on 2 devices. two: 2 iterations over 2 processes, then resumed to 3 by
-    2 processes; two_then_one: the same 2-iteration checkpoint resumed to 3 by one process on one device;
-    one_then_two: one's checkpoint resumed to 4 iterations over 2 processes."""
+    """one: 3 iterations in one process on 2 devices; two: the same over 2 processes (gralb_jax.launch). Each
+    stopped after 2 iterations is resumed to 3: two_resumed by 2 processes started as on two hosts, two_then_one
+    by one process on one device, one_then_two (one's) by 2 processes. Every run has the same shapes, so the
+    2-process programs compile once."""
     tmp = tmp_path_factory.mktemp("distributed")
-    one, two, two_then_one = (str(tmp / n) for n in ("one", "two", "two_then_one"))
-    r = subprocess.run([*TRAIN, "--workdir", one, *OVERRIDES, "trainer.num_iterations=3"], capture_output=True,
-                       text=True, cwd=ROOT, env=_env(GRALB_JAX_CPU_DEVICES="2"), timeout=600)
+    one, two = str(tmp / "one"), str(tmp / "two")
+    args = [*OVERRIDES, "trainer.num_iterations=3"]
+    r = subprocess.run([*TRAIN, "--workdir", one, *args], capture_output=True, text=True, cwd=ROOT,
+                       env=_env(GRALB_JAX_CPU_DEVICES="2"), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    code, out = _launch(["--workdir", two, *OVERRIDES, "trainer.num_iterations=2"])
+    code, out = _launch(["--workdir", two, *args])
     assert code == 0, out[-3000:]
-    shutil.copytree(two, two_then_one)
-    # the resume as on two hosts: every process told the coordinator, the count and its id on its command line
+    # as on two hosts: every process told the coordinator, the count and its id on its command line
+    two_resumed = _stopped_after_two(two, str(tmp / "two_resumed"))
     port = launch.free_port()
     procs = [subprocess.Popen([*TRAIN, "--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                               "--process-id", str(i), "--workdir", two, "--resume", *OVERRIDES,
-                               "trainer.num_iterations=3"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True, cwd=ROOT, env=_env()) for i in range(2)]
+                               "--process-id", str(i), "--workdir", two_resumed, "--resume", *args],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=_env())
+             for i in range(2)]
     codes, outs = launch.wait(procs, grace_s=120)
     assert codes == [0, 0], outs
-    resumed = outs[0]
-    r = subprocess.run([*TRAIN, "--workdir", two_then_one, "--resume", *OVERRIDES, "trainer.num_iterations=3"],
-                       capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=600)
+    two_then_one = _stopped_after_two(two, str(tmp / "two_then_one"))
+    r = subprocess.run([*TRAIN, "--workdir", two_then_one, "--resume", *args], capture_output=True, text=True,
+                       cwd=ROOT, env=_env(), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    one_then_two = str(tmp / "one_then_two")
-    shutil.copytree(one, one_then_two)
-    code, out2 = _launch(["--workdir", one_then_two, "--resume", *OVERRIDES, "trainer.num_iterations=4"])
+    one_then_two = _stopped_after_two(one, str(tmp / "one_then_two"))
+    code, out2 = _launch(["--workdir", one_then_two, "--resume", *args])
     assert code == 0, out2[-3000:]
-    return {"one": one, "two": two, "two_then_one": two_then_one, "one_then_two": one_then_two, "out": out,
-            "resumed": resumed}
+    return {"one": one, "two": two, "two_resumed": two_resumed, "two_then_one": two_then_one,
+            "one_then_two": one_then_two, "out": out}
 
 
 def test_two_processes_train_as_one_process_with_two_devices(runs):
@@ -94,30 +95,28 @@ def test_two_processes_train_as_one_process_with_two_devices(runs):
     # process 0 alone writes the console, the metrics and TensorBoard (one event file per training call)
     assert "[0] iteration" in runs["out"] and "[1] iteration" not in runs["out"]
     assert "2 processes" in runs["out"]
-    assert len(glob.glob(os.path.join(runs["two"], "tb", "events.*"))) == 2
+    assert len(glob.glob(os.path.join(runs["two"], "tb", "events.*"))) == 1
+    assert len(glob.glob(os.path.join(runs["two_resumed"], "tb", "events.*"))) == 2
     assert not glob.glob(os.path.join(runs["two"], "*.jsonl.*"))
 
 
 def test_checkpoints_resume_with_two_processes_and_with_one(runs):
-    """The checkpoint after 3 iterations is the same whether the third ran on 2 processes, on 1 process with 2
-    devices from the start, or on 1 process with 1 device from the 2-process checkpoint."""
+    """The checkpoint after 3 iterations is the same whether the run went straight through on 2 processes or
+    on 1 process with 2 devices, or was stopped after 2 and resumed by 2 processes, by 1 process with 1 device
+    (a 2-process checkpoint), or by 2 processes (a 1-process checkpoint)."""
     import jax
 
     from gralb_jax import checkpoint as ckpt
     from gralb_jax import experiment
 
     sums = {}
-    for name in ("one", "two", "two_then_one"):
+    for name in ("one", "two", "two_resumed", "two_then_one", "one_then_two"):
         assert ckpt.verify(runs[name], 3)
+        assert [r["iteration"] for r in _rows(runs[name])] == [0, 1, 2], name
         _, state = experiment.load(runs[name])
         sums[name] = [float(np.asarray(x, np.float64).sum()) for x in jax.tree.leaves((state.params, state.data.obs))]
-    np.testing.assert_allclose(sums["two"], sums["one"], rtol=RTOL)
-    np.testing.assert_allclose(sums["two_then_one"], sums["one"], rtol=RTOL)
-    assert [r["iteration"] for r in _rows(runs["two_then_one"])] == [0, 1, 2]
-    # and a one-process checkpoint goes on over two processes
-    rows = _rows(runs["one_then_two"])
-    assert [r["iteration"] for r in rows] == [0, 1, 2, 3] and ckpt.verify(runs["one_then_two"], 4)
-    assert rows[:3] == _rows(runs["one"]) and np.isfinite(rows[3]["train_loss_post"]).all()
+    for name in ("two", "two_resumed", "two_then_one", "one_then_two"):
+        np.testing.assert_allclose(sums[name], sums["one"], rtol=RTOL, err_msg=name)
 
 
 def test_a_killed_peer_ends_the_other_within_the_peer_timeout(tmp_path):

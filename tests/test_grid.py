@@ -334,7 +334,7 @@ def test_the_grid_split_over_processes_runs_each_cell_once(tmp_path):
     out = str(tmp_path / "grid")
     cells = "hc_disabled__random,hc_pier__random"
     cmd = [sys.executable, "-m", "gralb_jax.launch", "-n", "2", "--", sys.executable, "-m", "experiments.reproduce",
-           "--preset", "tiny", "--seeds", "1", "--cells", cells, "--out", out, "--jobs", "1", "--no-progress",
+           "--preset", "tiny", "--seeds", "2", "--cells", cells, "--out", out, "--jobs", "1", "--no-progress",
            "--distributed"]
     env = dict(os.environ, PYTHONPATH=root)
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env, timeout=900)
