@@ -45,10 +45,11 @@ def ant():
 
 
 # The files with the most work first (seconds of worker time in a full run on the 2-core CPU: model_free
-# 620, train 460, envs 430, seeds 330, faults 310, bench 300, grid 210), so the last file to start is a
-# short one and the workers finish together (`make test` keeps this order: --no-loadscope-reorder).
+# 620, train 460, envs 430, seeds 330, faults 310, bench 300, distributed 230, grid 210, workers 200), so the
+# last file to start is a short one and the workers finish together (`make test` keeps this order:
+# --no-loadscope-reorder).
 HEAVY_FIRST = ("test_model_free.py", "test_train.py", "test_envs.py", "test_seeds.py", "test_faults.py",
-               "test_bench.py", "test_grid.py")
+               "test_bench.py", "test_distributed.py", "test_grid.py", "test_workers.py")
 
 
 def pytest_collection_modifyitems(config, items):
