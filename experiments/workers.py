@@ -71,6 +71,12 @@ def _stop(pool, log) -> None:
 def _call(fn, args, kwargs):
     try:
         return fn(*args, **kwargs)
+    except KeyboardInterrupt:
+        # SIGTERM (a stop, or the parent's death) has unwound the job as Ctrl-C does; the pool's worker loop would
+        # return the interrupt as a result and wait for the next job, outliving its parent: the worker ends here.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     except GralbError:
         raise
     except Exception as e:  # a worker's traceback does not cross the process boundary: keep it as text

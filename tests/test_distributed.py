@@ -170,10 +170,14 @@ def test_bad_input_gets_one_line_before_anything_compiles(tmp_path, case):
         code, out = r.returncode, r.stdout + r.stderr
         want = ["process 1 of 2 could not reach the coordinator" if pid else "process(es) [1] did not join within 4 s"]
     errors = [line for line in out.splitlines() if "error:" in line]
-    assert code == 2, out[-3000:]
+    # Over two processes each prints one line: its own error (status 2), or, where its peer's came first, the
+    # peer's, relayed by its watchdog (status 3).
+    assert code in ((2, 3) if len(want) == 2 else (2,)), out[-3000:]
     assert len(errors) == len(want), out[-3000:]
-    for w in want:
-        assert any(w in e for e in errors), (w, errors)
+    if len(want) == 2:
+        assert {e.split("]", 1)[0] for e in errors} == {"[0", "[1"}, errors
+    for w, e in zip(want, errors, strict=True):
+        assert w in e, (w, errors)
     assert "iteration" not in out and not glob.glob(os.path.join(wd, "checkpoints", "*"))
 
 

@@ -39,6 +39,15 @@ runtime.run_cli(main)
 """
 
 
+def _sleeping(pid) -> bool:
+    """Whether process pid waits in a sleep (Linux's /proc; elsewhere assumed so)."""
+    try:
+        with open(f"/proc/{pid}/wchan") as f:
+            return "sleep" in f.read()
+    except OSError:
+        return not os.path.exists("/proc")
+
+
 def _start_sleepers(folder):
     import json
     import subprocess
@@ -54,7 +63,9 @@ def _start_sleepers(folder):
             covers = json.load(open(lock)).get("covers", [])
         except (OSError, ValueError):
             covers = []
-        if len(covers) == 2:
+        # started, and in their job's sleep: a signal that comes while a spawned worker is still importing
+        # is another case (the pool's start-up), which a loaded machine made this test meet
+        if len(covers) == 2 and all(_sleeping(c["pid"]) for c in covers):
             return p, [c["pid"] for c in covers]
         time.sleep(0.2)
     p.kill()
