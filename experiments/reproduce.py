@@ -32,7 +32,7 @@ import jax
 from experiments import workers
 from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of, content_digest
 from gralb_jax import checkpoint as ckpt
-from gralb_jax import envs, evaluation, experiment, runtime
+from gralb_jax import distributed, envs, evaluation, experiment, runtime
 from gralb_jax.configs import MODEL_FREE, PRESETS, Config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
@@ -397,19 +397,9 @@ def process_part(args) -> tuple[int, int]:
             raise GralbError("--process-id and --num-processes need --distributed")
         return 0, 1
 
-    def pick(given, *names):
-        if given is not None:
-            return given
-        for name in names:
-            if os.environ.get(name, "") != "":
-                try:
-                    return int(os.environ[name])
-                except ValueError:
-                    raise GralbError(f"{name}={os.environ[name]!r} is not an integer") from None
-        return None
-
-    i = pick(args.process_id, "GRALB_JAX_PROCESS_ID", "SLURM_PROCID")
-    n = pick(args.num_processes, "GRALB_JAX_NUM_PROCESSES", "SLURM_NTASKS")
+    i = args.process_id if args.process_id is not None else distributed.env_int(distributed.ENV_PROCESS_ID, "SLURM_PROCID")
+    n = args.num_processes if args.num_processes is not None else distributed.env_int(distributed.ENV_NUM_PROCESSES,
+                                                                                       "SLURM_NTASKS")
     if i is None or n is None:
         raise GralbError("--distributed needs this process's id and the process count: --process-id and "
                          "--num-processes, python -m gralb_jax.launch, or SLURM's srun")

@@ -71,14 +71,21 @@ def is_primary() -> bool:
     return process_index() == 0
 
 
-def _env_int(name: str) -> int | None:
-    value = os.environ.get(name)
-    if value in (None, ""):
-        return None
-    try:
-        return int(value)
-    except ValueError:
-        raise GralbError(f"{name}={value!r} is not an integer") from None
+def env_int(*names: str) -> int | None:
+    """The first of the environment variables `names` that is set, as an integer (None where none is)."""
+    for name in names:
+        value = os.environ.get(name, "")
+        if value != "":
+            try:
+                return int(value)
+            except ValueError:
+                raise GralbError(f"{name}={value!r} is not an integer") from None
+    return None
+
+
+def _process_of(key: str) -> int:
+    """The process id that ends a key-value store key (".../<id>")."""
+    return int(key.rsplit("/", 1)[1])
 
 
 def peer_timeout_s() -> float:
@@ -100,8 +107,8 @@ def join(coordinator: str | None = None, num_processes: int | None = None, proce
     from jax._src import xla_bridge  # noqa: PLC0415
 
     coordinator = coordinator or os.environ.get(ENV_COORDINATOR) or None
-    num_processes = num_processes if num_processes is not None else _env_int(ENV_NUM_PROCESSES)
-    process_id = process_id if process_id is not None else _env_int(ENV_PROCESS_ID)
+    num_processes = num_processes if num_processes is not None else env_int(ENV_NUM_PROCESSES)
+    process_id = process_id if process_id is not None else env_int(ENV_PROCESS_ID)
     if num_processes is not None and num_processes < 1:
         raise GralbError(f"the process count must be >= 1, got {num_processes}")
     if process_id is not None and num_processes is not None and not 0 <= process_id < num_processes:
@@ -246,7 +253,7 @@ def agree(name: str, text: str) -> None:
     client.key_value_set(f"{_PREFIX}/agree/{name}/{jax.process_index()}", text, allow_overwrite=True)
     barrier(f"agree-{name}")
     got = dict(client.key_value_dir_get(f"{_PREFIX}/agree/{name}/"))
-    texts = {int(k.rsplit("/", 1)[1]): v for k, v in got.items()}
+    texts = {_process_of(k): v for k, v in got.items()}
     differ = sorted(p for p, v in texts.items() if v != texts.get(0))
     if differ:
         raise GralbError(f"process {differ[0]}'s {name} differs from process 0's: every process must run the same "
@@ -319,12 +326,12 @@ def end(message: str, code: int) -> None:
     os._exit(code)
 
 
-def wait_for_peers(timeout_s: float | None = None) -> None:
+def wait_for_peers() -> None:
     """After a collective failed here: give the watchdog time to find which peer stopped (it then ends this
-    process with that peer's name); returns where none did within timeout_s."""
+    process with that peer's name); returns where none did within the peer timeout."""
     if _client() is None or _Watchdog.instance is None:
         return
-    time.sleep(timeout_s if timeout_s is not None else peer_timeout_s() + 5)
+    time.sleep(peer_timeout_s() + 5)
 
 
 class _Watchdog:
@@ -363,7 +370,7 @@ class _Watchdog:
                 count += 1
                 client.key_value_set(f"{_PREFIX}/beat/{self.me}", str(count), allow_overwrite=True)
                 failed = dict(client.key_value_dir_get(f"{_PREFIX}/failed/"))
-                done = {int(k.rsplit("/", 1)[1]) for k, _ in client.key_value_dir_get(f"{_PREFIX}/done/")}
+                done = {_process_of(k) for k, _ in client.key_value_dir_get(f"{_PREFIX}/done/")}
                 seen = dict(client.key_value_dir_get(f"{_PREFIX}/beat/"))
                 reached = now
             except Exception:  # noqa: BLE001 - the coordinator (process 0) is gone or unreachable
@@ -374,7 +381,7 @@ class _Watchdog:
             if self.stopped.is_set():
                 return
             for key, message in sorted(failed.items()):
-                peer = int(key.rsplit("/", 1)[1])
+                peer = _process_of(key)
                 if peer != self.me:
                     self._end(f"process {peer} of {self.n} stopped: {message}")
             for peer in range(self.n):
@@ -396,5 +403,5 @@ class _Watchdog:
         os._exit(3)
 
 
-__all__ = ["agree", "barrier", "end", "finish", "host", "is_primary", "join", "joined", "peer_timeout_s",
+__all__ = ["agree", "barrier", "end", "env_int", "finish", "host", "is_primary", "join", "joined", "peer_timeout_s",
            "primary_decides", "process_count", "process_index", "report_failure", "wait_for_peers"]
