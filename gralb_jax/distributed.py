@@ -321,9 +321,32 @@ def finish() -> None:
 def end(message: str, code: int) -> None:
     """Leave a run that failed here: the error line (naming this process), the peers told, and the process ended
     now (jax's exit-time shutdown would otherwise wait for the peers, then abort with a page of logs)."""
-    report_failure(message)
     _write_error(f"error: process {process_index()} of {process_count()}: {message}")
+    report_failure(message)
+    _await_peers()
     os._exit(code)
+
+
+def _await_peers(gone: frozenset = frozenset()) -> None:
+    """On process 0, before it ends: wait until every peer not in `gone` has said it ends too (a failed or done
+    key), at most the peer timeout. Process 0 hosts jax's coordination service, and its end makes jaxlib abort
+    every peer at once, before a peer could print its own line."""
+    client = _client()
+    if client is None:
+        return
+    import jax  # noqa: PLC0415
+
+    if jax.process_index() != 0:
+        return
+    waiting = set(range(1, jax.process_count())) - set(gone)
+    deadline = time.monotonic() + peer_timeout_s()
+    while waiting and time.monotonic() < deadline:
+        try:
+            for kind in ("failed", "done"):
+                waiting -= {_process_of(k) for k, _ in client.key_value_dir_get(f"{_PREFIX}/{kind}/")}
+        except Exception:  # noqa: BLE001
+            return
+        time.sleep(0.1)
 
 
 def wait_for_peers() -> None:
@@ -384,6 +407,7 @@ class _Watchdog:
                 peer = _process_of(key)
                 if peer != self.me:
                     self._end(f"process {peer} of {self.n} stopped: {message}")
+                    return
             for peer in range(self.n):
                 if peer == self.me or peer in done:
                     continue
@@ -393,13 +417,21 @@ class _Watchdog:
                     beats[peer] = (value, now)
                 elif now - last[1] > self.peer_timeout:
                     self._end(f"process {peer} of {self.n} stopped responding {now - last[1]:.0f} s ago "
-                              f"(killed, hung, or its host lost)")
+                              f"(killed, hung, or its host lost)", silent=peer)
+                    return
 
-    def _end(self, what: str) -> None:
+    def _end(self, what: str, silent: int | None = None) -> None:
+        """End this process for a peer's sake: its line, then its done key (process 0 waits for the other
+        peers', all but the `silent` one that stopped beating)."""
         if self.stopped.is_set():
             return
         self.stopped.set()
         _write_error(f"error: {what}; process {self.me} stops too; {RESUME_ADVICE}")
+        try:
+            _client().key_value_set(f"{_PREFIX}/done/{self.me}", "1", allow_overwrite=True)
+        except Exception:  # noqa: BLE001 - the coordinator may be the one that is gone
+            pass
+        _await_peers(frozenset() if silent is None else frozenset({silent}))
         os._exit(3)
 
 

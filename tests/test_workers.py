@@ -27,9 +27,11 @@ def test_a_failed_job_is_reported_and_the_others_finish():
 
 
 SLEEPER = """
-import sys, time
+import faulthandler, signal, sys, time
 from experiments import workers
 from gralb_jax import runtime
+
+faulthandler.register(signal.SIGUSR1, all_threads=True)  # where it waits, should a test time out on it
 
 def main():
     with runtime.FolderLock(sys.argv[1], "sleepers") as lock:
@@ -72,6 +74,26 @@ def _start_sleepers(folder):
     raise AssertionError("the workers never started: " + p.stderr.read())
 
 
+def _exit_status(p, within):
+    """p's exit status, its stderr read meanwhile (a full pipe would block it); where it has not ended within
+    `within` seconds, a failure that shows where each of its threads waits."""
+    import signal
+    import subprocess
+
+    try:
+        _, err = p.communicate(timeout=within)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGUSR1)
+        try:
+            _, err = p.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            _, err = p.communicate()
+        raise AssertionError(f"the parent did not end within {within} s of the signal; its threads:\n{err[-6000:]}") from None
+    assert p.returncode == 130, err[-3000:]
+    return p.returncode
+
+
 def _gone(pids, within=60.0):
     import time
 
@@ -98,7 +120,7 @@ def test_a_stopped_parent_stops_its_workers_and_releases_the_lock_last(tmp_path,
         with runtime.FolderLock(folder, "a rerun"):
             pass
     p.send_signal(getattr(signal, sig))
-    assert p.wait(timeout=90) == 130, p.stderr.read()
+    assert _exit_status(p, within=90) == 130
     assert _gone(pids, within=5.0)  # ended before the parent did
     assert not os.path.exists(os.path.join(folder, ".lock"))
 
