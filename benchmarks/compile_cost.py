@@ -19,7 +19,7 @@ import time
 import jax
 
 from benchmarks.run import write_json
-from gralb_jax import evaluation, experiment, runtime
+from gralb_jax import experiment, runtime, test_tasks
 from gralb_jax.configs import get_config, parse_overrides
 from gralb_jax.driver import training_programs
 from gralb_jax.errors import GralbError
@@ -65,7 +65,7 @@ def cell_programs(cfg) -> list[tuple[str, callable]]:
     state = jax.eval_shape(exp.trainer.init, keys)
     out = [(name, lambda p=program, a=arg: p.lower(a)) for name, (program, arg) in training_programs(exp, state).items()]
     T = experiment.eval_episode_length(cfg)
-    letters = evaluation.resolve_tasks(exp.env, "", T)
+    letters = test_tasks.resolve_tasks(exp.env, "", T)
     variants = {cfg.algo: exp}
     if cfg.algo == "mb":
         variants["mbde"] = experiment.for_test_time(exp, "mbde")

@@ -18,9 +18,9 @@ import json
 
 from benchmarks.run import planner_program, timed, write_json
 from gralb_jax import envs, planners, runtime
+from gralb_jax.algorithms.model_based.update_rules import make_grbal
 from gralb_jax.configs import MODEL_DTYPES
 from gralb_jax.models.normalizer import Normalizer
-from gralb_jax.update_rules import make_grbal
 
 DEFAULT_CONFIGS = "32x64x4x1,32x64x4x2,64x64x8x2,16x64x4x1,32x128x4x2,64x128x8x3,32x64x8x1"
 

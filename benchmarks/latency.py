@@ -26,10 +26,10 @@ import numpy as np
 
 from benchmarks.run import timed, write_json
 from gralb_jax import envs, planners, runtime
+from gralb_jax.algorithms.model_based.update_rules import make_grbal
 from gralb_jax.configs import MODEL_DTYPES
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.runtime import LOOP_COMMAND_BUFFER
-from gralb_jax.update_rules import make_grbal
 
 # Flag sets tried by --sweep; a set the installed XLA does not know fails in its own process only.
 FLAG_SETS = {

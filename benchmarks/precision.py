@@ -31,7 +31,7 @@ import numpy as np
 from benchmarks.run import write_json
 from gralb_jax import dataset as ds_lib
 from gralb_jax import experiment, runtime
-from gralb_jax.evaluation import resolve_tasks
+from gralb_jax.test_tasks import resolve_tasks
 
 VARIANTS = {"highest": ("highest", "float32"), "tf32": ("tensorfloat32", "float32"),
             "default": ("default", "float32"), "bf16pass": ("bfloat16", "float32"), "bf16": ("default", "bfloat16"),

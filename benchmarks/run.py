@@ -24,12 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from gralb_jax import distributed, envs, experiment, planners, runtime
+from gralb_jax.algorithms.model_based.update_rules import make_grbal
 from gralb_jax.configs import MODEL_DTYPES, get_config, parse_overrides
 from gralb_jax.errors import GralbError
 from gralb_jax.models.dynamics import count_macs
 from gralb_jax.models.normalizer import Normalizer
 from gralb_jax.transitions import Transitions
-from gralb_jax.update_rules import make_grbal
 
 
 def median_run_s(compiled, *args, repeats=5):

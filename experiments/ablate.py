@@ -29,7 +29,7 @@ import numpy as np
 
 from experiments import workers
 from experiments.figures import folder_notes, mean_ci, welch_ci
-from gralb_jax import evaluation, experiment, runtime
+from gralb_jax import experiment, runtime, test_tasks
 from gralb_jax.configs import Config, apply_overrides, get_config, parse_overrides
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
@@ -119,7 +119,7 @@ def run_ablation(name: str, env: str, preset: str, seeds: int, base: dict, out: 
     if kind == "eval":
         exp = experiment.for_test_time(exp, algo if algo != exp.cfg.algo else None,
                                        {k: str(v) for k, v in _resolve(over, exp.cfg).items()})
-    table = evaluation.validation_tasks(exp.env, validation)
+    table = test_tasks.validation_tasks(exp.env, validation)
     with runtime.phase(f"{name}: evaluating on {validation} validation tasks x {episodes} episodes x {seeds} seeds",
                        progress):
         res = experiment.evaluate(exp, state, table, episodes, experiment.init_keys(exp.cfg, offset=7), None)

@@ -26,9 +26,9 @@ from scipy import stats
 
 from experiments.cells import COLORS, ENV_ORDER, FIG7_RANGES, GRID_ENVS, LABELS, Cell, cells_of, content_digest
 from gralb_jax import runtime
+from gralb_jax.algorithms.model_based.evaluation import HIST_EDGES
 from gralb_jax.configs import Config
 from gralb_jax.errors import GralbError
-from gralb_jax.evaluation import HIST_EDGES
 
 ALGOS = ("grbal", "rebal", "mb", "mbde")
 # Fig. 4's bars: the model-based algorithms and TRPO with their data (the low-data regime).

@@ -4,7 +4,7 @@
         [--split test,validation] [--episodes 4] [--validation 8] [--out FILE] [--readme FILE]
 
 Transitions: per test task (its switching schedule included) and per validation task (training-distribution
-draws, `evaluation.validation_tasks`, never a test task), `--episodes` episodes recorded once by a behaviour
+draws, `test_tasks.validation_tasks`, never a test task), `--episodes` episodes recorded once by a behaviour
 that is no algorithm under test: MPPI planning through the env's own physics (`benchmarks.oracle_planner`'s
 planner with a perfect model) with Gaussian action noise. They are regenerated bit-identically from
 `--seed` on this CPU (their SHA-256 is in the output; a cached file that does not match is refused) and
@@ -49,11 +49,11 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from gralb_jax import envs, evaluation, experiment, planners, runtime
+from gralb_jax import envs, experiment, planners, runtime, test_tasks
+from gralb_jax.algorithms.model_based.update_rules import adapt_or_keep
 from gralb_jax.errors import GralbError
 from gralb_jax.numerics import over_seeds
 from gralb_jax.transitions import Transitions
-from gralb_jax.update_rules import adapt_or_keep
 
 # The behaviour: MPPI through the true physics, with this much Gaussian noise on every action.
 BEHAVIOUR = dict(num_samples=32, horizon=6, noise_std=0.5, temperature=0.1, action_noise=0.3)
@@ -66,7 +66,7 @@ def task_set(env: envs.Env, episode_length: int, validation: int, splits) -> dic
         for letter, (_, task) in sorted(env.test_tasks(episode_length).items()):
             out[letter] = ("test", task)
     if "validation" in splits:
-        for name, (_, task) in evaluation.validation_tasks(env, validation).items():
+        for name, (_, task) in test_tasks.validation_tasks(env, validation).items():
             out[name] = ("validation", task)
     return out
 

@@ -15,9 +15,9 @@ import jax
 import numpy as np
 
 from gralb_jax import experiment, runtime
+from gralb_jax.algorithms.model_based.evaluation import rollouts
 from gralb_jax.envs.ant import LEG_GEOMS
 from gralb_jax.errors import GralbError
-from gralb_jax.evaluation import rollouts
 
 
 def parts(env):

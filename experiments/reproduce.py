@@ -32,7 +32,8 @@ import jax
 from experiments import workers
 from experiments.cells import GRID_ENVS, KINDS, Cell, cells_of, content_digest
 from gralb_jax import checkpoint as ckpt
-from gralb_jax import distributed, envs, evaluation, experiment, runtime
+from gralb_jax import distributed, envs, experiment, runtime, test_tasks
+from gralb_jax.algorithms.model_based import evaluation as model_evaluation
 from gralb_jax.configs import MODEL_FREE, PRESETS, Config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
@@ -125,7 +126,7 @@ def save_episodes(path: str, letters, episodes: int, results) -> None:
     [S, len(letters) * episodes, T, ...] in (task, episode) order, with the task of each episode."""
     import numpy as np  # noqa: PLC0415
 
-    arrays = {k: np.stack([r["_episodes"][k] for r in results]) for k in evaluation.EPISODE_FIELDS}
+    arrays = {k: np.stack([r["_episodes"][k] for r in results]) for k in model_evaluation.EPISODE_FIELDS}
     tasks = np.asarray([k for k in letters for _ in range(episodes)])
     tmp = f"{path}.tmp{os.getpid()}.npz"
     np.savez_compressed(tmp, tasks=tasks, **arrays)
@@ -175,7 +176,7 @@ def run_random(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: in
     exp = experiment.build(cfg)
     state = exp.trainer.init(experiment.init_keys(cfg))
     T = experiment.eval_episode_length(cfg)
-    letters = evaluation.resolve_tasks(exp.env, "", T)
+    letters = test_tasks.resolve_tasks(exp.env, "", T)
     t0 = time.perf_counter()
     res = experiment.evaluate(exp, state, letters, cfg.eval.episodes, experiment.init_keys(cfg, offset=1), T,
                               detail=True, explore=True)
@@ -199,7 +200,7 @@ def run_trained(cell: Cell, preset: str, seeds: int, seed: int, eval_episodes: i
     base = experiment.build(cfg)
     T = experiment.eval_episode_length(cfg)
     oracle = cfg.data.train_task if cfg.data else ""
-    letters = [oracle] if oracle else evaluation.resolve_tasks(base.env, "", T)
+    letters = [oracle] if oracle else test_tasks.resolve_tasks(base.env, "", T)
     variants = {c: experiment.for_test_time(base, "mbde") if c.kind == "mbde" else base for c in cell.outputs}
     curve_key = {c: "test_return" + ("_mbde" if c.kind == "mbde" else "") for c in variants}
     per_iter = {c: experiment.make_evaluator(e, letters, iteration_episodes, T) for c, e in variants.items()} \

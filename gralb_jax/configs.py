@@ -5,18 +5,17 @@
     cfg.learner.M, cfg.trainer.num_iterations, cfg.planner.horizon    # sections are the library's configs
     cfg.replace(**{"trainer.num_iterations": 3})                       # a new, checked Config
 
-A section is the typed config the library takes (`LearnerConfig`, `TrainerConfig`, the training and test
+A section is the typed config the library takes (`LearnerConfig`, `MetaTrainerConfig`, the training and test
 `PlannerConfig`s, `PolicyConfig`, `PPOConfig`, ...); which sections a run has is its algorithm's
 (`algorithms.ALGORITHMS`), plus `eval` and `execution` (and `data` where the algorithm takes data). Each
 section checks its own fields when built; `Config` checks what spans sections. Command lines set a field
 as `section.field=value`.
 
-`paper` holds the appendix values (Tables 3-5 of the paper): LR, inner LR, epochs, K, M, batch size, tasks
-and time steps per iteration, T, n_A and H for training and testing. The paper does not give the number of
-iterations; `trainer.num_iterations` is set so that the data totals the "1.5-3 hours of real-world
-experience" of section 4.1 (HC: 10 x 64000 steps x 0.01 s = 1.8 h; ant: 12 x 24000 x 0.02 s = 1.6 h for
-GrBAL). MPPI's temperature and noise are not given by the paper either. What differs between envs sits
-beside each env (`envs.base.EnvDefaults`), what differs between algorithms in each algorithm's module.
+A preset is laid in layers (`preset_layers`): what every algorithm shares (`COMMON_PRESETS`), the env's facts
+(`envs.base.EnvFacts`: T, an offline env's dataset), then the algorithm family's table, a row per robot,
+beside the family's code (`algorithms.model_based.presets`; `algorithms.trpo` for TRPO and MAML-RL;
+`algorithms.ppo`). `paper` holds the appendix values (Tables 3-5). `resolve` also says where each value comes
+from; `python -m gralb_jax.train ... --show-config` prints it.
 """
 
 from __future__ import annotations
@@ -27,12 +26,12 @@ from typing import Any
 
 from gralb_jax import algorithms
 from gralb_jax.algorithms.base import merge
-from gralb_jax.envs.registry import ENV_NAMES
+from gralb_jax.algorithms.model_based.update_rules import MODEL_DTYPES
+from gralb_jax.envs.registry import ENV_NAMES, REGISTRY
 from gralb_jax.envs.registry import OFFLINE_ENVS as REGISTERED_OFFLINE_ENVS
-from gralb_jax.envs.registry import defaults as env_defaults
+from gralb_jax.envs.registry import facts as env_facts
 from gralb_jax.errors import GralbError, did_you_mean
 from gralb_jax.fields import Checked, FieldError, check_value, parse, setting, to_plain
-from gralb_jax.update_rules import MODEL_DTYPES
 
 # The env names are the registry's; OFFLINE_ENVS train from recorded data instead of collecting in MJX.
 ENVS, OFFLINE_ENVS = ENV_NAMES, REGISTERED_OFFLINE_ENVS
@@ -308,14 +307,52 @@ def budget_steps(env: str, preset: str, budget: str) -> int:
     if budget != "converged":
         raise GralbError(f"unknown budget {budget!r}; choose from {list(BUDGETS)}")
     if preset == "paper":
-        return int(round(CONVERGED_HOURS * 3600 / env_defaults(env).dt))
+        return int(round(CONVERGED_HOURS * 3600 / env_facts(env).dt))
     return SMALL_CONVERGED_FACTOR * low
 
 
-def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Config:
-    """Default config of (env, algo) under `preset`: the algorithm's preset, the env's settings over it, then
-    `overrides` (dotted names, e.g. **{"learner.M": 8}; values or command-line strings). A model-free run's
-    trainer.num_iterations follows its budget unless overridden."""
+# What every algorithm's presets share: the evaluation's episodes, and the tests' run at `tiny`.
+COMMON_PRESETS = {"small": {"eval": {"episodes": 2}}, "paper": {"eval": {"episodes": 4}},
+                  "tiny": {"trainer": {"num_iterations": 2, "episode_length": 24}}}
+
+
+def _env_layer(env: str, preset: str) -> dict:
+    """The env's facts as config fields: T at `small` and `paper`, an offline env's dataset."""
+    facts = env_facts(env)
+    layer: dict = {}
+    if preset in facts.episode_length:
+        layer["trainer"] = {"episode_length": facts.episode_length[preset]}
+    if preset in facts.data:
+        layer["data"] = dict(facts.data[preset])
+    return layer
+
+
+def preset_layers(env: str, algo: str, preset: str) -> list[tuple[str, dict]]:
+    """[(source, {section: {field: value}})] that make the preset of (env, algo), in the order they are laid:
+    what every algorithm shares, the env's facts, then the algorithm family's table. Only the sections and
+    fields the algorithm's config has are kept."""
+    a = algorithms.get(algo)
+    have = sections_of(algo)
+    owner = next(c for c in REGISTRY[env][0].__mro__ if "facts" in vars(c))
+    env_source = f"env fact ({owner.__module__}.{owner.__name__}.facts)"
+    shared = [("configs.COMMON_PRESETS", COMMON_PRESETS[preset]), (env_source, _env_layer(env, preset))]
+    family = a.presets(env_facts(env), preset)
+    if isinstance(family, dict):
+        family = [(f"{algo}'s presets", family)]
+    out = []
+    for source, layer in shared:  # of these, only what the algorithm's sections have
+        out.append((source, {section: kept for section, values in layer.items() if section in have
+                             and (kept := {k: v for k, v in values.items()
+                                           if k in {f.name for f in dataclasses.fields(have[section])}})}))
+    # the family's own table: a field its sections lack is an error (`_build_sections`)
+    out += [(source, {section: values for section, values in layer.items() if section in have})
+            for source, layer in family]
+    return out
+
+
+def resolve(env: str, algo: str, preset: str = "small", overrides: dict | None = None) -> tuple["Config", dict]:
+    """(`get_config`'s Config, {dotted field: where its value comes from}): a preset layer's name (the family
+    table, an env fact, the shared one), "command line", the model-free "budget", or "default (ClassName)"."""
     if env not in ENVS:
         raise GralbError(f"unknown env {env!r}{did_you_mean(env, ENVS)}; choose from {list(ENVS)}")
     a = algorithms.get(algo)
@@ -323,14 +360,41 @@ def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Confi
         raise GralbError(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
     if not a.model_based and env in OFFLINE_ENVS:
         raise GralbError(f"{algo} learns a policy by acting in a simulated env; {env} has only recorded data")
-    have = sections_of(algo)
-    layers = {k: v for k, v in merge(a.defaults(env_defaults(env), preset)).items() if k in have}
-    cfg = Config(env=env, algo=algo, preset=preset, **_build_sections(algo, layers))
+    overrides = dict(overrides or {})
+    layers = preset_layers(env, algo, preset)
+    cfg = Config(env=env, algo=algo, preset=preset, **_build_sections(algo, merge(*(layer for _, layer in layers))))
+    sources = {name: f"default ({type(getattr(cfg, name.split('.')[0])).__name__})" if "." in name else "default (Config)"
+               for name in cfg.flat()}
+    sources.update({"env": "--env", "algo": "--algo", "preset": "--preset"})
+    for source, layer in layers:
+        sources.update({f"{section}.{field}": source for section, values in layer.items() for field in values})
     cfg = apply_overrides(cfg, overrides)
+    sources.update({name: "command line" for name in overrides})
     if not a.model_based and preset != "tiny" and "trainer.num_iterations" not in overrides:
         steps = budget_steps(env, preset, cfg.budget)
         cfg = cfg.replace(**{"trainer.num_iterations": max(1, round(steps / cfg.steps_per_iteration))})
-    return cfg
+        sources["trainer.num_iterations"] = f"budget {cfg.budget} (configs.budget_steps: {steps} env steps)"
+    return cfg, sources
+
+
+def get_config(env: str, algo: str, preset: str = "small", **overrides) -> Config:
+    """Default config of (env, algo) under `preset` (`preset_layers`: the shared settings, the env's facts, the
+    algorithm family's table), then `overrides` (dotted names, e.g. **{"learner.M": 8}; values or command-line
+    strings). A model-free run's trainer.num_iterations follows its budget unless overridden."""
+    return resolve(env, algo, preset, overrides)[0]
+
+
+def show(cfg: "Config", sources: dict) -> str:
+    """The resolved config as text, a field per line with where its value comes from."""
+    flat = cfg.flat()
+    width = max(len(f"{k} = {_text(v)}") for k, v in flat.items())
+    lines = [f"# {cfg.env} / {cfg.algo} / {cfg.preset}: every field, and where its value comes from"]
+    lines += [f"{f'{k} = {_text(v)}':<{width}}  # {sources.get(k, 'default')}" for k, v in flat.items()]
+    return "\n".join(lines)
+
+
+def _text(v) -> str:
+    return ",".join(str(x) for x in v) if isinstance(v, tuple) else str(v)
 
 
 # ---- overrides ---------------------------------------------------------------------------------------
@@ -456,4 +520,5 @@ def _migrate_flat(d: dict) -> dict:
 
 __all__ = ["ALGOS", "BUDGETS", "Config", "DataConfig", "ENVS", "EVAL_FIELDS", "EvalConfig", "ExecutionConfig",
            "LEGACY", "MODEL_BASED", "MODEL_DTYPES", "MODEL_FREE", "OFFLINE_ENVS", "PRESETS", "RESUME_FIELDS",
-           "apply_overrides", "budget_steps", "get_config", "matches", "parse_overrides", "sections_of"]
+           "apply_overrides", "budget_steps", "get_config", "matches", "parse_overrides", "preset_layers", "resolve",
+           "sections_of", "show"]

@@ -20,6 +20,7 @@ from gralb_jax import distributed, experiment, runtime
 from gralb_jax.configs import OFFLINE_ENVS, RESUME_FIELDS, Config, matches
 from gralb_jax.errors import GralbError, WriteError
 from gralb_jax.programs import Program, start_all
+from gralb_jax.robot.collect import collect_sim as collect_sim_data
 
 
 def _host(metrics) -> dict:
@@ -171,7 +172,7 @@ def _train(cfg: Config, workdir: str, resume, progress, log_fn, stop_after, time
 def _open_run(cfg: Config, workdir: str, resume: bool, collect_sim: bool, progress: bool):
     """(Experiment, checkpoint manager, state, first iteration, metrics path) of a new or resumed run in workdir."""
     with runtime.phase(f"building {cfg.env}/{cfg.algo}'s trainer", progress):
-        exp = experiment.build(cfg, collect_sim_data=collect_sim)
+        exp = experiment.build(cfg, fill_dataset=collect_sim_data if collect_sim else None)
     os.makedirs(workdir, exist_ok=True)
     # What a save that failed (a full disk) or was killed left half-written; the checkpoints before it are whole.
     if distributed.is_primary():

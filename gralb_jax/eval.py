@@ -10,7 +10,7 @@ import os
 
 import jax
 
-from gralb_jax import evaluation, experiment, runtime
+from gralb_jax import experiment, runtime, test_tasks
 from gralb_jax.configs import EVAL_FIELDS, apply_overrides, matches, parse_overrides
 from gralb_jax.errors import GralbError
 
@@ -59,8 +59,8 @@ def main(argv=None):
         raise GralbError(f"--episode-length must exceed learner.M + learner.K = {cfg.learner.M + cfg.learner.K}")
     if args.validation < 0 or (args.validation and args.tasks):
         raise GralbError("--validation takes a count >= 1 and replaces --tasks: choose one")
-    letters = evaluation.validation_tasks(exp.env, args.validation) if args.validation else \
-        evaluation.resolve_tasks(exp.env, args.tasks, T)
+    letters = test_tasks.validation_tasks(exp.env, args.validation) if args.validation else \
+        test_tasks.resolve_tasks(exp.env, args.tasks, T)
     episodes = args.episodes or cfg.eval.episodes
     experiment.check_memory(cfg.replace(**{"eval.episode_length": T, "eval.episodes": episodes}), exp.env)
     keys = jax.numpy.stack([jax.random.PRNGKey(args.seed + i) for i in range(cfg.num_seeds)])

@@ -20,13 +20,13 @@ from typing import Any
 
 import jax
 
-from gralb_jax import algorithms, envs, evaluation, runtime, update_rules
+from gralb_jax import algorithms, envs, runtime, test_tasks
 from gralb_jax import checkpoint as ckpt
+from gralb_jax.algorithms.base import SeedBatch
+from gralb_jax.algorithms.model_based import update_rules
+from gralb_jax.algorithms.model_based.meta_train import TrainState
 from gralb_jax.configs import Config, apply_overrides
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import SeedBatch, TrainState
-from gralb_jax.robot.collect import collect_sim
-from gralb_jax.robot.controller import ModelPolicy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,15 +94,15 @@ def _sample_task(cfg: Config, env: envs.EnvSpec):
     return None
 
 
-def _offline_data(cfg: Config, env, collect_sim_data: bool):
-    """(obs, act, next_obs) [N, T, ...] of an offline env's dataset folder (data.dataset); collect_sim_data
-    first fills an empty folder from the simulated robot."""
+def _offline_data(cfg: Config, env, fill_dataset=None):
+    """(obs, act, next_obs) [N, T, ...] of an offline env's dataset folder (data.dataset); fill_dataset(folder,
+    minutes per condition) first fills an empty folder (the simulated robot's `robot.collect.collect_sim`)."""
     data = cfg.data
     if not data.dataset:
         raise GralbError(f"{cfg.env} trains from data: set data.dataset=FOLDER")
-    if collect_sim_data and not os.path.exists(os.path.join(data.dataset, "schema.json")):
+    if fill_dataset is not None and not os.path.exists(os.path.join(data.dataset, "schema.json")):
         print(f"no dataset in {data.dataset}: collecting {data.dataset_minutes:g} min per terrain from the simulated robot")
-        collect_sim(data.dataset, data.dataset_minutes)
+        fill_dataset(data.dataset, data.dataset_minutes)
     obs, act, nxt, info = env.read_dataset(data.dataset, cfg.trainer.episode_length)
     print(f"dataset {data.dataset}: {info['minutes']:.1f} min, {info['chunks']} chunks of {cfg.trainer.episode_length}, "
           f"{info['per_condition']}")
@@ -165,17 +165,17 @@ def check_memory(cfg: Config, env: envs.EnvSpec) -> None:
                      f"{what} alone take {biggest / 2**30:.1f} GiB; make those smaller")
 
 
-def build(cfg: Config, num_paths: int | None = None, collect_sim_data: bool = False, mesh=None) -> Experiment:
+def build(cfg: Config, num_paths: int | None = None, fill_dataset=None, mesh=None) -> Experiment:
     """The experiment of cfg: its algorithm's (`algorithms.ALGORITHMS`) agent and trainer for cfg.env.
     Offline envs (the millirobot) read data.dataset, or take only its size `num_paths` (to restore a
-    checkpoint); collect_sim_data first fills an empty dataset folder from the simulated robot. A run whose
+    checkpoint); fill_dataset(folder, minutes) first fills an empty dataset folder (`_offline_data`). A run whose
     arrays cannot fit the devices is refused here (`check_memory`)."""
     env = envs.make(cfg.env)
     check_memory(cfg, env)
     algo = algorithms.get(cfg.algo)
     arrays = None
     if env.offline and num_paths is None:
-        arrays = _offline_data(cfg, env, collect_sim_data)
+        arrays = _offline_data(cfg, env, fill_dataset)
     agent, trainer = algo.build(env, cfg.sections(), mesh=mesh, sample_task=_sample_task(cfg, env), arrays=arrays,
                                 num_paths=num_paths)
     role = "learner" if algo.model_based else "policy"
@@ -260,11 +260,12 @@ def table_title(cfg: Config) -> str:
 def format_tables(exp: Experiment, results) -> str:
     """The evaluation tables of `evaluate`'s results, one per seed."""
     title = table_title(exp.cfg)
-    return "\n".join(evaluation.format_table(f"{title} seed={seed}", r) for seed, r in zip(exp.seeds, results, strict=True))
+    return "\n".join(test_tasks.format_table(f"{title} seed={seed}", r) for seed, r in zip(exp.seeds, results, strict=True))
 
 
-def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0) -> ModelPolicy:
-    """The robot controller of a millirobot checkpoint (GrBAL, MB, or MB as MB+DE with algo='mbde')."""
+def load_for_robot(checkpoint: str, algo: str | None = None) -> tuple[Experiment, Any, Any]:
+    """(exp for test time, params, norm) of a millirobot checkpoint's one seed: what a robot controller
+    (`robot.controller.ModelPolicy`) runs; algo='mbde' evaluates an MB checkpoint as MB+DE."""
     exp, state = load(checkpoint)
     if not exp.env.offline or exp.env.name != "millirobot":
         raise GralbError(f"{checkpoint} was trained on {exp.cfg.env}; the bridge runs millirobot checkpoints")
@@ -272,8 +273,19 @@ def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None 
         raise GralbError(f"{checkpoint} holds {exp.cfg.num_seeds} seeds; a robot runs one: train it with num_seeds=1")
     exp = for_test_time(exp, algo)
     params, norm = jax.tree.map(lambda x: x[0], (state.params, state.norm))
-    return ModelPolicy(exp.learner, params, norm, exp.cfg.planner, exp.cfg.learner.M, trajectory, seed)
+    return exp, params, norm
+
+
+def __getattr__(name: str):
+    if name == "load_policy":  # the old path of the robot's controller from a checkpoint
+        import importlib  # noqa: PLC0415
+        import warnings  # noqa: PLC0415
+
+        warnings.warn("experiment.load_policy moved to gralb_jax.robot.__main__.load_policy (the builder does not "
+                      "import the robot path); import it from there", DeprecationWarning, stacklevel=2)
+        return importlib.import_module("gralb_jax.robot.__main__").load_policy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = ["available_memory", "check_memory", "memory_estimate", "Experiment", "build", "compiler_options", "eval_episode_length", "evaluate", "for_test_time", "init_keys",
-           "load", "load_policy", "make_evaluator", "make_learner", "saved_config", "seeds_of", "workdir_of"]
+           "load", "load_for_robot", "make_evaluator", "make_learner", "saved_config", "seeds_of", "workdir_of"]

@@ -20,8 +20,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gralb_jax import envs, experiment, runtime  # noqa: E402
+from gralb_jax.algorithms.model_based.online import make_rollout  # noqa: E402
 from gralb_jax.errors import GralbError  # noqa: E402
-from gralb_jax.online import make_rollout  # noqa: E402
 from gralb_jax.policy_gradient import make_policy_rollout  # noqa: E402
 
 RED = np.array([0.9, 0.1, 0.1, 1.0], np.float32)

@@ -11,8 +11,8 @@ import os
 
 import jax
 
-from gralb_jax import distributed, evaluation, experiment, runtime
-from gralb_jax.configs import ALGOS, ENVS, PRESETS, get_config, parse_overrides, sections_of
+from gralb_jax import distributed, experiment, runtime, test_tasks
+from gralb_jax.configs import ALGOS, ENVS, PRESETS, parse_overrides, resolve, sections_of, show
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 
@@ -90,13 +90,19 @@ def main(argv=None, on_event=None):
     p.add_argument("--time-budget", type=float, default=None, help="seconds; stop starting new iterations after it")
     p.add_argument("--collect-sim", action="store_true",
                    help="offline envs: if the dataset folder is empty, collect it from the simulated robot first")
+    p.add_argument("--show-config", action="store_true",
+                   help="print the resolved config, each field with where its value comes from (the family's "
+                   "preset table, an env fact, the command line), and exit")
     add_distributed_arguments(p)
     p.add_argument("overrides", nargs="*", help="config overrides, section.field=value (e.g. learner.M=8, "
                    "trainer.num_iterations=4), or seed=, num_seeds=, budget=")
     args = p.parse_args(argv)
     if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
         raise GralbError(f"--time-budget must be a finite number of seconds > 0, got {args.time_budget}")
-    cfg = get_config(args.env, args.algo, args.preset, **parse_overrides(args.overrides))
+    cfg, sources = resolve(args.env, args.algo, args.preset, parse_overrides(args.overrides))
+    if args.show_config:
+        print(show(cfg, sources))
+        return
     runtime.setup(cfg.execution.matmul_precision)
     join_from_arguments(args)
     say = print if distributed.is_primary() else (lambda *a, **k: None)
@@ -112,7 +118,7 @@ def main(argv=None, on_event=None):
 
     def evaluator(exp):
         if not final:
-            final["letters"] = evaluation.resolve_tasks(exp.env, cfg.eval.tasks, T)
+            final["letters"] = test_tasks.resolve_tasks(exp.env, cfg.eval.tasks, T)
             final["evaluate"] = experiment.make_evaluator(exp, final["letters"], cfg.eval.episodes, T)
         return final["letters"], final["evaluate"]
 

@@ -9,9 +9,9 @@ import numpy as np
 import optax
 
 from gralb_jax import experiment
-from gralb_jax import update_rules as ur
+from gralb_jax.algorithms.model_based import update_rules as ur
+from gralb_jax.algorithms.model_based.meta_train import make_optimizer
 from gralb_jax.configs import get_config
-from gralb_jax.meta_train import make_optimizer
 from gralb_jax.models.normalizer import fit_normalizer
 from gralb_jax.transitions import Transitions
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from flax import struct
 
-from gralb_jax import algorithms, configs, envs, evaluation, experiment, fields, sharding
+from gralb_jax import algorithms, configs, envs, experiment, fields, policy_evaluation, sharding
+from gralb_jax.algorithms.model_based.update_rules import LearnerConfig, make_learner
 from gralb_jax.errors import GralbError
 from gralb_jax.models import policy as pol
-from gralb_jax.update_rules import LearnerConfig, make_learner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -57,10 +57,9 @@ def test_importing_every_module_changes_nothing_and_prints_nothing():
 
 def test_one_list_of_env_and_algorithm_names():
     assert configs.ENVS == envs.ENV_NAMES == tuple(envs.REGISTRY)
-    for name in envs.ENV_NAMES:  # every registered env carries its presets' settings
-        d = envs.registry.defaults(name)
-        assert {"grbal", "rebal", "mb"} <= set(d.paper_tables) and "episode_length" in d.small["trainer"]
-        assert {"M", "K"} <= set(d.small["learner"])
+    for name in envs.ENV_NAMES:  # every registered env gives the facts the presets read
+        facts = envs.registry.facts(name)
+        assert facts.dt > 0 and {"small", "paper"} <= set(facts.episode_length) and facts.robot
     assert configs.OFFLINE_ENVS == ("millirobot",)
     assert configs.ALGOS == configs.MODEL_BASED + configs.MODEL_FREE
     for algo in configs.MODEL_BASED:
@@ -144,7 +143,7 @@ class StillTrainer:
 
 
 def _still_evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
-    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    fn = policy_evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
     return lambda keys, state, explore=False: fn(keys, state.params, state.obs_norm)
 
 

@@ -164,12 +164,12 @@ def test_one_setting_one_place():
     """A section is the library's typed config itself (no copy), and steps per iteration is the trainer
     section's."""
     from gralb_jax import algorithms
-    from gralb_jax.meta_train import TrainerConfig
+    from gralb_jax.algorithms.model_based.meta_train import MetaTrainerConfig
+    from gralb_jax.algorithms.model_based.update_rules import LearnerConfig
     from gralb_jax.planners import PlannerConfig
-    from gralb_jax.update_rules import LearnerConfig
 
     cfg = configs.get_config("hc_disabled", "grbal", "small")
-    assert type(cfg.learner) is LearnerConfig and type(cfg.trainer) is TrainerConfig
+    assert type(cfg.learner) is LearnerConfig and type(cfg.trainer) is MetaTrainerConfig
     assert type(cfg.planner) is type(cfg.train_planner) is PlannerConfig
     for algo, a in algorithms.ALGORITHMS.items():
         c = configs.get_config("hc_disabled", algo, "tiny")

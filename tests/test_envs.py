@@ -419,7 +419,8 @@ def test_diverged_physics_is_flagged_and_restarts_at_rest_as_in_the_c_engine():
     """The arm under a force 1500x its strongest training one: MJX flags the step whose qvel passes the
     bound no later than C MuJoCo warns of a bad qacc and resets, restarts from qpos0 at rest with a 0
     reward, and stays finite; a training force is never flagged. Evaluation counts the episode."""
-    from gralb_jax import evaluation, online
+    from gralb_jax.algorithms.model_based import evaluation as model_evaluation
+    from gralb_jax.algorithms.model_based import online
     from gralb_jax.envs.arm import _down
 
     env = envs.make("arm_force")
@@ -462,7 +463,7 @@ def test_diverged_physics_is_flagged_and_restarts_at_rest_as_in_the_c_engine():
                           err_pre=zeros, err_post=zeros, err_valid=zeros, pred_return=zeros + np.nan,
                           diverged=np.stack([calm, flag]))
     tasks = {"k": ("calm", None), "x": ("diverging", None)}
-    out = evaluation.summarise(env, roll, tasks, episodes=1, episode_length=T)
+    out = model_evaluation.summarise(env, roll, tasks, episodes=1, episode_length=T)
     assert out["k"]["diverged_episodes"] == 0 and out["x"]["diverged_episodes"] == 1
 
 

@@ -15,11 +15,13 @@ import pytest
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import dataset as ds_lib
-from gralb_jax import experiment, meta_train
+from gralb_jax import experiment
+from gralb_jax.algorithms.model_based import meta_train
 from gralb_jax.configs import Config, get_config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
 from gralb_jax.numerics import all_finite
+from gralb_jax.robot.__main__ import load_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--env", "hc_disabled", "--algo", "mb", "--preset", "tiny", "--no-eval", "--no-progress", "trainer.num_iterations=3"]
@@ -134,14 +136,14 @@ def test_non_finite_parameters_end_training_before_their_checkpoint(straight, tm
     shutil.copytree(straight, wd)
     _, meta = ckpt.read_meta(wd)
     cfg = Config.from_dict(meta["config"]).replace(**{"trainer.num_iterations": 4})
-    iteration = meta_train.Trainer.iteration
+    iteration = meta_train.MetaTrainer.iteration
 
     def diverging(self, state):
         state, metrics = iteration(self, state)
         state = state.replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
         return state, {**metrics, "params_finite": all_finite(state.params).astype(jnp.float32)}
 
-    monkeypatch.setattr(meta_train.Trainer, "iteration", diverging)
+    monkeypatch.setattr(meta_train.MetaTrainer, "iteration", diverging)
     with pytest.raises(GralbError, match="iteration 3 produced non-finite parameters: not checkpointed"):
         train(cfg, wd, resume=True, progress=False)
     assert ckpt.all_steps(wd)[-1] == 3
@@ -159,7 +161,7 @@ def test_a_diverged_path_stays_out_of_the_dataset():
 
 def test_a_bridge_refuses_a_checkpoint_of_another_env(straight):
     with pytest.raises(GralbError, match="trained on hc_disabled; the bridge runs millirobot checkpoints"):
-        experiment.load_policy(straight)
+        load_policy(straight)
     # The command line: one error line, and no traceback of a checkpoint reader left open at exit.
     r = subprocess.run([sys.executable, "-m", "gralb_jax.robot", "bridge", "--robot", "udp://127.0.0.1:9",
                         "--checkpoint", straight], capture_output=True, text=True, cwd=ROOT, timeout=300,

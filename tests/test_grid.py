@@ -142,8 +142,8 @@ def test_model_check_scores_the_grids_models_on_one_recorded_set(grid, tmp_path)
 
     from experiments import model_check as mc
     from gralb_jax import experiment
+    from gralb_jax.algorithms.model_based.update_rules import adapt_or_keep
     from gralb_jax.errors import GralbError
-    from gralb_jax.update_rules import adapt_or_keep
 
     out, _ = grid
     small = dict(num_samples=8, horizon=3, noise_std=0.5, temperature=0.1, action_noise=0.3)

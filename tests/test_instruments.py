@@ -5,7 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax import evaluation, experiment
+from gralb_jax import experiment, test_tasks
+from gralb_jax.algorithms.model_based import evaluation as model_evaluation
 from gralb_jax.configs import get_config
 
 
@@ -38,7 +39,7 @@ def test_evaluation_reports_partial_windows_plan_gap_and_failures(hc, ant):
     # The obtained return over the planner's horizon, by hand.
     pred = np.array([[1.0, 2.0, np.nan, 4.0]])
     reward = np.array([[1.0, 2.0, 3.0, 4.0]])
-    p, o = evaluation._plan_returns(pred, reward, 2)  # t = 0, 1, 2; t = 2's prediction is NaN
+    p, o = model_evaluation._plan_returns(pred, reward, 2)  # t = 0, 1, 2; t = 2's prediction is NaN
     np.testing.assert_array_equal(p, [1.0, 2.0])
     np.testing.assert_array_equal(o, [3.0, 5.0])
     assert cfg.learner.M + cfg.learner.K < 24
@@ -52,10 +53,10 @@ def test_evaluation_reports_partial_windows_plan_gap_and_failures(hc, ant):
 
 
 def test_validation_tasks_come_from_the_training_distribution(hc):
-    table = evaluation.validation_tasks(hc, 4)
+    table = test_tasks.validation_tasks(hc, 4)
     assert list(table) == ["v0", "v1", "v2", "v3"]
     masks = np.stack([np.asarray(t.params.action_mask[0]) for _, t in table.values()])
     disabled = [int(np.flatnonzero(m == 0)[0]) for m in masks]
     assert all(j in (1, 2, 3, 4, 5) for j in disabled)  # training joints, never joint 0 (task b)
-    again = evaluation.validation_tasks(hc, 4)  # the same draws for every run
+    again = test_tasks.validation_tasks(hc, 4)  # the same draws for every run
     np.testing.assert_array_equal(masks, np.stack([np.asarray(t.params.action_mask[0]) for _, t in again.values()]))

@@ -121,7 +121,7 @@ def test_a_step_that_hurts_drives_a_free_psi_negative_and_a_bounded_one_to_zero(
     one stays in (0, psi_max)."""
     import optax
 
-    from gralb_jax import update_rules as ur
+    from gralb_jax.algorithms.model_based import update_rules as ur
 
     O, A, M, K = 2, 1, 8, 8
     learner = ur.make_grbal(O, A, (8,), M, K, 0.05, psi_param=psi_param, psi_max=1.0)

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gralb_jax import online, planners
+from gralb_jax import planners
+from gralb_jax.algorithms.model_based import online
 from gralb_jax.configs import get_config
 from gralb_jax.experiment import make_learner
 from gralb_jax.models.normalizer import Normalizer

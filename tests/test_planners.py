@@ -195,8 +195,8 @@ def test_default_mppi_with_the_true_physics_runs_forward():
 
 
 def _random_mlp_and_normalizer(hidden, dtype=None, O=5, A=3):
+    from gralb_jax.algorithms.model_based.update_rules import make_grbal
     from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.update_rules import make_grbal
 
     learner = make_grbal(O, A, hidden, 4, 4, 0.01, dtype=dtype)
     theta = learner.init(jax.random.PRNGKey(0))["theta"]

@@ -158,11 +158,11 @@ def test_a_lock_names_its_holder_by_pid_and_start_time(tmp_path, capsys):
 
 
 def test_a_task_named_twice_is_refused():
-    from gralb_jax import envs, evaluation
+    from gralb_jax import envs, test_tasks
 
     with pytest.raises(GralbError, match=r"names \(a\) more than once"):
-        evaluation.resolve_tasks(envs.make("hc_disabled"), "a,b,a", 100)
-    assert evaluation.resolve_tasks(envs.make("hc_disabled"), "b,a", 100) == ["b", "a"]
+        test_tasks.resolve_tasks(envs.make("hc_disabled"), "a,b,a", 100)
+    assert test_tasks.resolve_tasks(envs.make("hc_disabled"), "b,a", 100) == ["b", "a"]
 
 
 def _npz(path, **arrays):

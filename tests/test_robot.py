@@ -374,7 +374,7 @@ def test_train_from_data_and_control_the_robot(tmp_path):
     drives the simulated robot through the bridge at 10 Hz."""
     from gralb_jax.configs import get_config
     from gralb_jax.driver import train
-    from gralb_jax.experiment import load_policy
+    from gralb_jax.robot.__main__ import load_policy
     from gralb_jax.robot.collect import collect_sim
 
     folder = str(tmp_path / "data")
@@ -423,11 +423,11 @@ def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
     import jax.numpy as jnp
 
     from gralb_jax import planners
+    from gralb_jax.algorithms.model_based.online import make_control_step
+    from gralb_jax.algorithms.model_based.update_rules import make_grbal
     from gralb_jax.models.normalizer import Normalizer
-    from gralb_jax.online import make_control_step
     from gralb_jax.robot.paths import path_reward
     from gralb_jax.transitions import Transitions
-    from gralb_jax.update_rules import make_grbal
 
     learner = make_grbal(mr.OBS_SIZE, mr.ACTION_SIZE, (32, 32), 4, 4, 0.01)
     params = learner.init(jax.random.PRNGKey(0))

@@ -12,10 +12,11 @@ import pytest
 
 from gralb_jax import checkpoint as ckpt
 from gralb_jax import experiment
+from gralb_jax.algorithms.base import SeedBatch
+from gralb_jax.algorithms.model_based.meta_train import MetaTrainer
 from gralb_jax.configs import get_config
 from gralb_jax.driver import train
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import SeedBatch, Trainer
 
 SEEDS = 2
 
@@ -99,7 +100,7 @@ def test_evaluation_of_every_seed_in_one_program(runs):
 
 def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():
     exp = experiment.build(_cfg())
-    assert isinstance(exp.trainer, SeedBatch) and isinstance(exp.trainer.trainer, Trainer)
+    assert isinstance(exp.trainer, SeedBatch) and isinstance(exp.trainer.trainer, MetaTrainer)
     keys = experiment.init_keys(exp.cfg)
     assert keys.shape == (1, 2)
     state = exp.trainer.init(keys)

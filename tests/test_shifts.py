@@ -15,10 +15,10 @@ from test_envs import _c_engine_rollout, float64  # the C reference of the env t
 from experiments import model_check, reproduce
 from experiments.cells import Cell
 from gralb_jax import envs
-from gralb_jax import update_rules as ur
+from gralb_jax.algorithms.model_based import update_rules as ur
+from gralb_jax.algorithms.model_based.meta_train import make_optimizer
 from gralb_jax.configs import get_config
 from gralb_jax.errors import GralbError
-from gralb_jax.meta_train import make_optimizer
 from gralb_jax.models.normalizer import fit_normalizer
 from gralb_jax.transitions import Transitions
 

@@ -296,7 +296,7 @@ def test_per_part_returns_on_a_checkpoint(trained):
 
 def test_masked_error_stats_against_numpy():
     """Collection / evaluation error statistics skip masked entries; one outlier moves the mean, not the median."""
-    from gralb_jax.online import masked_mean_median
+    from gralb_jax.algorithms.model_based.online import masked_mean_median
 
     e = np.array([[1.0, 2.0, 1e9, 7.0], [3.0, 4.0, 5.0, -1.0]], np.float32)
     w = np.array([[1, 1, 1, 0], [0, 1, 1, 0]], np.float32)

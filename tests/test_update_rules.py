@@ -9,9 +9,9 @@ import numpy as np
 import optax
 import pytest
 
-from gralb_jax import update_rules as ur
+from gralb_jax.algorithms.model_based import update_rules as ur
+from gralb_jax.algorithms.model_based.meta_train import make_optimizer
 from gralb_jax.configs import get_config
-from gralb_jax.meta_train import make_optimizer
 from gralb_jax.models.normalizer import Normalizer, fit_normalizer
 from gralb_jax.transitions import Transitions
 

@@ -3,7 +3,7 @@ builder of its trainer, and an evaluator of its trained state on test tasks.
 
 A trainer (`Trainer`) is pure functions over one seed's state: `init(key) -> state`, `iteration(state) ->
 (state, metrics)`; its config section's `steps_per_iteration` counts the env steps of one iteration.
-`meta_train.SeedBatch` maps it over the run's seed axis, and the driver checkpoints, resumes and logs
+`SeedBatch` maps it over the run's seed axis, and the driver checkpoints, resumes and logs
 every algorithm the same way.
 """
 
@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 from typing import Any, Callable, Mapping, Protocol
+
+from gralb_jax import sharding as shd
+from gralb_jax.errors import GralbError
+from gralb_jax.numerics import over_seeds
 
 
 class Trainer(Protocol):
@@ -31,8 +35,9 @@ class Algorithm:
 
     sections: the config sections the algorithm reads, name -> typed config class (every algorithm has a
       `trainer` section, whose config has `num_iterations` and `steps_per_iteration`).
-    defaults(env_defaults, preset) -> {section: {field: value}}: the algorithm's settings of a preset with the
-      env's (`envs.base.EnvDefaults`) laid over them.
+    presets(facts, preset) -> [(source, {section: {field: value}})]: the algorithm's settings of a preset for an
+      env of `facts` (`envs.base.EnvFacts`: its robot, dt, T), in the order they are laid, each layer named by
+      where it is written (`--show-config` prints it); a plain {section: {field: value}} is one layer.
     build(env, sections, mesh=, sample_task=, arrays=, num_paths=) -> (agent, trainer): the learner (model-based)
       or policy (model-free) and a `Trainer`; sample_task(key) -> Task the training tasks (None: the env's
       distribution), arrays / num_paths an offline env's data or its size.
@@ -46,12 +51,29 @@ class Algorithm:
 
     name: str
     sections: Mapping[str, type]
-    defaults: Callable[[Any, str], dict]
+    presets: Callable[[Any, str], list | dict]
     build: Callable
     evaluator: Callable
     model_based: bool
     takes_data: bool = True
     doc: str = ""
+
+
+def nested(flat: dict) -> dict:
+    """{"section.field": value} -> {section: {field: value}}."""
+    out: dict = {}
+    for name, value in flat.items():
+        section, field = name.split(".")
+        out.setdefault(section, {})[field] = value
+    return out
+
+
+def row_of(rows: dict, robot: str, family: str) -> dict:
+    """rows[robot], or a one-line error naming the rows a family's preset table has."""
+    if robot not in rows:
+        raise GralbError(f"the {family} presets have no row for the robot {robot!r} (rows: {', '.join(rows)}): add "
+                         "one to its table, or give the env the robot of its closest")
+    return rows[robot]
 
 
 def merge(*layers: dict) -> dict:
@@ -63,4 +85,31 @@ def merge(*layers: dict) -> dict:
     return out
 
 
-__all__ = ["Algorithm", "Trainer", "merge"]
+class SeedBatch:
+    """S seeds of one Trainer as one compiled program: every leaf of the train state (parameters, psi,
+    optimiser state, dataset, normaliser, key) carries a leading [S] axis, and init and iteration (and a
+    model-based trainer's collect and meta_train) are the single-seed functions mapped over it (`numerics.over_seeds`: vmapped, or for
+    one seed the single-seed program itself). Seed i samples its own tasks and data
+    from its own key, so it computes what a single-seed run from key i computes."""
+
+    def __init__(self, trainer: Trainer, num_seeds: int):
+        self.trainer, self.num_seeds = trainer, num_seeds
+        self.cfg, self.env, self.mesh = trainer.cfg, trainer.env, trainer.mesh
+        self.checkpoint_extra = trainer.checkpoint_extra
+
+    def init(self, keys) -> Any:
+        """keys [S] -> the S seeds' initial states."""
+        state = over_seeds(self.trainer.init)(keys)
+        return shd.place(state, keys, self.mesh)
+
+    def collect(self, state: Any):
+        return over_seeds(self.trainer.collect)(state)
+
+    def meta_train(self, state: Any):
+        return over_seeds(self.trainer.meta_train)(state)
+
+    def iteration(self, state: Any):
+        return over_seeds(self.trainer.iteration)(state)
+
+
+__all__ = ["Algorithm", "SeedBatch", "Trainer", "merge", "nested", "row_of"]

@@ -19,10 +19,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from gralb_jax import evaluation
+from gralb_jax import policy_evaluation
 from gralb_jax import policy_gradient as pg
 from gralb_jax.algorithms.base import Algorithm
-from gralb_jax.algorithms.trpo import PolicyTrainerConfig, TRPOTrainer, policy_search_defaults
+from gralb_jax.algorithms.trpo import PolicyTrainerConfig, TRPOTrainer, policy_search_presets
 from gralb_jax.fields import FieldError
 
 
@@ -109,12 +109,12 @@ def _build(env, sections, mesh=None, sample_task=None, **_):
 def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
     rollout = pg.make_policy_rollout(env, policy, episode_length)
     prepare = adapt_before_episode(policy, rollout, sections["trainer"].rollouts_per_task)
-    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail,
+    fn = policy_evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail,
                                           prepare)
-    return evaluation.policy_evaluate(fn)
+    return policy_evaluation.policy_evaluate(fn)
 
 
-ALGORITHM = Algorithm("maml", {"trainer": MAMLConfig, "policy": pg.PolicyConfig}, policy_search_defaults, _build,
+ALGORITHM = Algorithm("maml", {"trainer": MAMLConfig, "policy": pg.PolicyConfig}, policy_search_presets, _build,
                       _evaluator, model_based=False, doc="MAML-RL with TRPO's outer step (the meta-RL baseline)")
 
 __all__ = ["ALGORITHM", "MAMLConfig", "MAMLTrainer", "adapt_before_episode"]

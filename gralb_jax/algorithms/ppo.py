@@ -26,9 +26,9 @@ from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
 from flax import struct
 
-from gralb_jax import evaluation
+from gralb_jax import policy_evaluation
 from gralb_jax import sharding as shd
-from gralb_jax.algorithms.base import Algorithm
+from gralb_jax.algorithms.base import Algorithm, nested, row_of
 from gralb_jax.brax_adapter import BraxAdapter, wrap_for_training
 from gralb_jax.fields import Checked, FieldError, setting
 from gralb_jax.numerics import all_finite
@@ -179,22 +179,37 @@ class PPOTrainer:
 
 
 
-def _defaults(env_defaults, preset: str) -> dict:
-    """The settings of brax's training notebook for its halfcheetah, ant and pusher (the 7-DoF arm closest to
-    ours) at `paper`, with brax's default networks and our envs' T; `small` a CPU-sized batch with the env's
-    discount, entropy cost and reward scaling."""
+# brax's training notebook's settings for its halfcheetah, ant and pusher (the 7-DoF arm closest to ours) at
+# `paper`, with brax's default networks and our envs' T; `small` a CPU-sized batch with the robot's discount,
+# entropy cost and reward scaling.
+PAPER_ROWS = {
+    "half_cheetah": {"trainer.num_envs": 2048, "trainer.batch_size": 512, "trainer.unroll_length": 20,
+                     "trainer.num_minibatches": 32, "trainer.num_updates_per_batch": 8, "trainer.discounting": 0.95,
+                     "trainer.entropy_cost": 1e-3, "trainer.reward_scaling": 1.0},
+    "ant": {"trainer.num_envs": 4096, "trainer.batch_size": 2048, "trainer.unroll_length": 5,
+            "trainer.num_minibatches": 32, "trainer.num_updates_per_batch": 4, "trainer.discounting": 0.97,
+            "trainer.entropy_cost": 1e-2, "trainer.reward_scaling": 10.0},
+    "arm": {"trainer.num_envs": 2048, "trainer.batch_size": 512, "trainer.unroll_length": 30,
+            "trainer.num_minibatches": 16, "trainer.num_updates_per_batch": 8, "trainer.discounting": 0.95,
+            "trainer.entropy_cost": 1e-2, "trainer.reward_scaling": 5.0},
+}
+SMALL = {"trainer.num_envs": 64, "trainer.batch_size": 32, "trainer.unroll_length": 10, "trainer.num_minibatches": 8,
+         "trainer.num_updates_per_batch": 4, "trainer.gae_lambda": 0.95}
+SMALL_FROM_PAPER = ("trainer.discounting", "trainer.entropy_cost", "trainer.reward_scaling")
+TINY = {"trainer.num_envs": 4, "trainer.batch_size": 4, "trainer.unroll_length": 5, "trainer.num_minibatches": 2,
+        "trainer.num_updates_per_batch": 1, "trainer.gae_lambda": 0.95, "trainer.discounting": 0.99,
+        "trainer.policy_hidden_sizes": (16,), "trainer.value_hidden_sizes": (16,)}
+
+
+def _presets(facts, preset: str) -> list:
+    """[(source, {section: {field: value}})] of PPO's `preset` for an env of `facts`."""
+    if preset == "tiny":
+        return [(f"{__name__}.TINY", nested(TINY))]
+    paper = row_of(PAPER_ROWS, facts.robot, "PPO")
+    row = f"{__name__}.PAPER_ROWS[{facts.robot}]"
     if preset == "paper":
-        return env_defaults.paper_ppo
-    if preset == "small":
-        paper = env_defaults.paper_ppo["trainer"]
-        return {"trainer": {"episode_length": env_defaults.small["trainer"]["episode_length"], "num_envs": 64,
-                            "batch_size": 32, "unroll_length": 10, "num_minibatches": 8, "num_updates_per_batch": 4,
-                            "gae_lambda": 0.95, "discounting": paper["discounting"],
-                            "entropy_cost": paper["entropy_cost"], "reward_scaling": paper["reward_scaling"]},
-                "eval": {"episodes": 2}}
-    return {"trainer": {"num_iterations": 2, "episode_length": 24, "num_envs": 4, "batch_size": 4, "unroll_length": 5,
-                        "num_minibatches": 2, "num_updates_per_batch": 1, "gae_lambda": 0.95, "discounting": 0.99,
-                        "policy_hidden_sizes": (16,), "value_hidden_sizes": (16,)}}
+        return [(row, nested(paper))]
+    return [(f"{__name__}.SMALL", nested(SMALL)), (row, nested({k: paper[k] for k in SMALL_FROM_PAPER}))]
 
 
 def _build(env, sections, mesh=None, **_):
@@ -203,13 +218,13 @@ def _build(env, sections, mesh=None, **_):
 
 
 def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
-    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
-    return evaluation.policy_evaluate(fn)
+    fn = policy_evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    return policy_evaluation.policy_evaluate(fn)
 
 
 # A PPO run trains on the env's training distribution, a task drawn at each episode's reset: it takes no
 # `data` section (no train_task, no force range).
-ALGORITHM = Algorithm("ppo", {"trainer": PPOConfig}, _defaults, _build, _evaluator, model_based=False,
+ALGORITHM = Algorithm("ppo", {"trainer": PPOConfig}, _presets, _build, _evaluator, model_based=False,
                       takes_data=False, doc="brax's PPO (a model-free baseline)")
 
 __all__ = ["ALGORITHM", "PPOConfig", "PPOPolicy", "PPOState", "PPOTrainer"]

@@ -12,10 +12,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from gralb_jax import evaluation
+from gralb_jax import policy_evaluation
 from gralb_jax import policy_gradient as pg
 from gralb_jax import sharding as shd
-from gralb_jax.algorithms.base import Algorithm
+from gralb_jax.algorithms.base import Algorithm, nested, row_of
 from gralb_jax.fields import Checked, setting
 
 
@@ -65,17 +65,20 @@ class TRPOTrainer:
         return pg.finish_iteration(state, params, paths.obs, key, cfg.steps_per_iteration, metrics, baseline)
 
 
-def policy_search_defaults(env_defaults, preset: str) -> dict:
-    """TRPO's and MAML-RL's presets: Tables 3-5's TRPO rows at `paper` (KL bound 0.05, 50000 steps and 50
-    tasks per iteration at the robot's T); `small` the model-based runs' T with more rollouts per iteration."""
+# TRPO's and MAML-RL's presets. `paper`: Tables 3-5's TRPO rows (KL bound 0.05, 50000 steps and 50 tasks per
+# iteration at the robot's T); `small`: the model-based runs' T with more rollouts per iteration.
+SMALL = {"trainer.num_envs": 32, "trainer.num_tasks": 16}
+PAPER_ROWS = {"half_cheetah": {"trainer.num_envs": 50, "trainer.num_tasks": 50},
+              "ant": {"trainer.num_envs": 100, "trainer.num_tasks": 50},
+              "arm": {"trainer.num_envs": 100, "trainer.num_tasks": 50}}
+TINY = {"trainer.num_envs": 4, "trainer.num_tasks": 2, "policy.hidden_sizes": (16,), "policy.cg_iters": 4}
+
+
+def policy_search_presets(facts, preset: str) -> list:
+    """[(source, {section: {field: value}})] of TRPO's and MAML-RL's `preset` for an env of `facts`."""
     if preset == "paper":
-        return env_defaults.paper_model_free
-    if preset == "small":
-        return {"trainer": {"num_envs": 32, "num_tasks": 16,
-                            "episode_length": env_defaults.small["trainer"]["episode_length"]},
-                "eval": {"episodes": 2}}
-    return {"trainer": {"num_iterations": 2, "episode_length": 24, "num_envs": 4, "num_tasks": 2},
-            "policy": {"hidden_sizes": (16,), "cg_iters": 4}}
+        return [(f"{__name__}.PAPER_ROWS[{facts.robot}]", nested(row_of(PAPER_ROWS, facts.robot, "TRPO and MAML-RL")))]
+    return [(f"{__name__}.{preset.upper()}", nested(SMALL if preset == "small" else TINY))]
 
 
 def _build(env, sections, mesh=None, sample_task=None, **_):
@@ -84,11 +87,11 @@ def _build(env, sections, mesh=None, sample_task=None, **_):
 
 
 def _evaluator(env, policy, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
-    fn = evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
-    return evaluation.policy_evaluate(fn)
+    fn = policy_evaluation.make_policy_evaluator(env, policy, letters, episodes, episode_length, compiler_options, detail)
+    return policy_evaluation.policy_evaluate(fn)
 
 
-ALGORITHM = Algorithm("trpo", {"trainer": PolicyTrainerConfig, "policy": pg.PolicyConfig}, policy_search_defaults,
+ALGORITHM = Algorithm("trpo", {"trainer": PolicyTrainerConfig, "policy": pg.PolicyConfig}, policy_search_presets,
                       _build, _evaluator, model_based=False, doc="TRPO (the model-free baseline)")
 
-__all__ = ["ALGORITHM", "PolicyTrainerConfig", "TRPOTrainer", "policy_search_defaults"]
+__all__ = ["ALGORITHM", "PolicyTrainerConfig", "TRPOTrainer", "policy_search_presets"]

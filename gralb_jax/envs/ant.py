@@ -75,32 +75,9 @@ class AntEnv(base.MJXEnv):
         return spec.compile()
 
     @classmethod
-    def default_config(cls) -> base.EnvDefaults:
-        """Table 4."""
-        return base.EnvDefaults(
-            dt=DT,
-            small=dict(trainer=dict(episode_length=150), learner=dict(M=16, K=10, inner_lr=1e-3)),
-            paper=dict(
-                trainer=dict(num_iterations=12),
-                train_planner=dict(num_samples=1000, horizon=15),
-                planner=dict(num_samples=1000, horizon=15)),
-            paper_tables={
-                "grbal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=48, episode_length=500),
-                    learner=dict(inner_lr=1e-3, K=10, M=16)),
-                "rebal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=64, episode_length=500),
-                    learner=dict(K=32, M=16)),
-                "mb": dict(
-                    trainer=dict(lr=1e-3, epochs=70, batch_size=500, num_tasks=10, num_envs=20, episode_length=500),
-                    learner=dict(K=10, M=16)),
-            },
-            paper_model_free=dict(trainer=dict(num_envs=100, num_tasks=50, episode_length=500), eval=dict(episodes=4)),
-            paper_ppo=dict(
-                trainer=dict(num_envs=4096, batch_size=2048, unroll_length=5, num_minibatches=32, num_updates_per_batch=4,
-                             discounting=0.97, entropy_cost=1e-2, reward_scaling=10.0, episode_length=500),
-                eval=dict(episodes=4)),
-        )
+    def facts(cls) -> base.EnvFacts:
+        """Every ant env reads Table 4's rows."""
+        return base.EnvFacts(dt=DT, robot="ant", episode_length={"small": 150, "paper": 500})
 
     def default_params(self):
         return self.crippled_leg(None)

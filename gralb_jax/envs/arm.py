@@ -78,32 +78,9 @@ class ArmEnv(base.MJXEnv):
         return m
 
     @classmethod
-    def default_config(cls) -> base.EnvDefaults:
-        """Table 5; brax PPO with its notebook's pusher settings (the 7-DoF arm closest to this one)."""
-        return base.EnvDefaults(
-            dt=DT,
-            small=dict(trainer=dict(episode_length=150), learner=dict(M=16, K=16, inner_lr=1e-3)),
-            paper=dict(
-                trainer=dict(num_iterations=12),
-                train_planner=dict(num_samples=1000, horizon=15),
-                planner=dict(num_samples=1000, horizon=15)),
-            paper_tables={
-                "grbal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
-                    learner=dict(inner_lr=1e-3, K=32, M=16)),
-                "rebal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=1500, num_tasks=32, num_envs=48, episode_length=500),
-                    learner=dict(K=32, M=16)),
-                "mb": dict(
-                    trainer=dict(lr=1e-3, epochs=70, batch_size=10000, num_tasks=10, num_envs=20, episode_length=500),
-                    learner=dict(K=32, M=16)),
-            },
-            paper_model_free=dict(trainer=dict(num_envs=100, num_tasks=50, episode_length=500), eval=dict(episodes=4)),
-            paper_ppo=dict(
-                trainer=dict(num_envs=2048, batch_size=512, unroll_length=30, num_minibatches=16, num_updates_per_batch=8,
-                             discounting=0.95, entropy_cost=1e-2, reward_scaling=5.0, episode_length=500),
-                eval=dict(episodes=4)),
-        )
+    def facts(cls) -> base.EnvFacts:
+        """Table 5's rows."""
+        return base.EnvFacts(dt=DT, robot="arm", episode_length={"small": 150, "paper": 500})
 
     def default_params(self):
         return _down(0.0)

@@ -105,32 +105,32 @@ class EnvState:
 
 
 @dataclasses.dataclass(frozen=True)
-class EnvDefaults:
-    """An env's settings of the presets, as config sections {section: {field: value}} (`configs.get_config`
-    lays them over the algorithm's, skipping a section the algorithm does not have), so that adding an env
-    touches its own file and the registry.
+class EnvFacts:
+    """What the presets read of an env: facts of the env, not settings of an algorithm (those sit in each
+    algorithm family's preset tables, `gralb_jax.algorithms.*.presets`).
 
     dt: seconds of one env step (the model-free budget's two days of experience are counted in it).
-    small: the `small` preset (the CPU size): T, M, K, the inner step size, and any other setting.
-    paper: the `paper` preset's settings of every model-based algorithm (iterations, the planners' n_A and H).
-    paper_tables: `paper`, per algorithm (grbal, rebal, mb): the appendix table's row (Tables 3-5).
-    paper_model_free: `paper` TRPO and MAML-RL (the tables' TRPO rows); paper_ppo: brax PPO's settings.
-    tiny: the `tiny` preset (the tests' size) beyond the shared one.
+    robot: whose rows of the families' preset tables the env reads: the paper's tables are per robot (the five
+      half-cheetah envs read Table 3's), so an env of a known robot needs no row of its own.
+    episode_length: T per preset, {"small": T, "paper": T} (`tiny` is the tests' own).
+    data: an offline env's dataset per preset, {preset: {field of the data section: value}}.
     """
 
     dt: float
-    small: dict
-    paper: dict
-    paper_tables: dict
-    paper_model_free: dict = dataclasses.field(default_factory=dict)
-    paper_ppo: dict = dataclasses.field(default_factory=dict)
-    tiny: dict = dataclasses.field(default_factory=dict)
+    robot: str
+    episode_length: dict
+    data: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        missing = {"small", "paper"} - set(self.episode_length)
+        if missing:
+            raise GralbError(f"EnvFacts.episode_length needs T for the presets {sorted(missing)}")
 
 
 class EnvSpec(abc.ABC):
     """What the learning code asks of any robot: its name, sizes, control period and the reward of a
     transition computed from observations alone (the planner scores predicted observations with it),
-    and its presets' settings (`default_config`). An env trained from recorded data (`offline = True`,
+    and what the presets read of it (`facts`). An env trained from recorded data (`offline = True`,
     the millirobot) provides no more than this and `read_dataset`."""
 
     name: str = "base"
@@ -158,9 +158,13 @@ class EnvSpec(abc.ABC):
         """Scalar reward of (obs [O], action [A], next_obs [O])."""
 
     @classmethod
-    def default_config(cls) -> EnvDefaults:
-        """The env's settings of the presets (read without building the env); a registered env has them."""
-        raise GralbError(f"{cls.__name__} has no preset settings: define default_config() to register it")
+    def facts(cls) -> EnvFacts:
+        """What the presets read of the env (read without building it); a registered env has them."""
+        if "default_config" in {n for c in cls.__mro__ for n in vars(c)}:
+            raise GralbError(f"{cls.__name__} defines default_config(), per-env presets that gralb_jax no longer reads: "
+                             "give facts() -> envs.base.EnvFacts (dt, robot, T per preset); the algorithms' settings "
+                             "sit in each family's preset table (gralb_jax.algorithms.*.presets)")
+        raise GralbError(f"{cls.__name__} has no facts() (dt, robot, T per preset): define it to register the env")
 
 
 class Env(EnvSpec):

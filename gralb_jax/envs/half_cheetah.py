@@ -45,32 +45,9 @@ class HalfCheetahEnv(base.MJXEnv):
         return spec.compile()
 
     @classmethod
-    def default_config(cls) -> base.EnvDefaults:
-        """Table 3 (every half-cheetah task: disabled joint, slope, pier)."""
-        return base.EnvDefaults(
-            dt=DT,
-            small=dict(trainer=dict(episode_length=150), learner=dict(M=16, K=16, inner_lr=0.01)),
-            paper=dict(
-                trainer=dict(num_iterations=10),
-                train_planner=dict(num_samples=1000, horizon=10),
-                planner=dict(num_samples=2500, horizon=15)),
-            paper_tables={
-                "grbal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
-                    learner=dict(inner_lr=0.01, K=32, M=32)),
-                "rebal": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=32, num_envs=64, episode_length=1000),
-                    learner=dict(K=32, M=32)),
-                "mb": dict(
-                    trainer=dict(lr=1e-3, epochs=50, batch_size=500, num_tasks=64, num_envs=64, episode_length=1000),
-                    learner=dict(K=32, M=32)),
-            },
-            paper_model_free=dict(trainer=dict(num_envs=50, num_tasks=50, episode_length=1000), eval=dict(episodes=4)),
-            paper_ppo=dict(
-                trainer=dict(num_envs=2048, batch_size=512, unroll_length=20, num_minibatches=32, num_updates_per_batch=8,
-                             discounting=0.95, entropy_cost=1e-3, reward_scaling=1.0, episode_length=1000),
-                eval=dict(episodes=4)),
-        )
+    def facts(cls) -> base.EnvFacts:
+        """Every half-cheetah env reads Table 3's rows."""
+        return base.EnvFacts(dt=DT, robot="half_cheetah", episode_length={"small": 150, "paper": 1000})
 
     def default_params(self):
         return DisabledJointParams(action_mask=jnp.ones((6,), jnp.float32))

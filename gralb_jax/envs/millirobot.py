@@ -17,7 +17,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from gralb_jax.envs.base import EnvDefaults, EnvSpec
+from gralb_jax.envs.base import EnvFacts, EnvSpec
 from gralb_jax.errors import GralbError
 
 # The robot's 24-dimensional state (paper, Appendix C), in this order.
@@ -154,26 +154,13 @@ class MillirobotSpec(EnvSpec):
         return read_dataset(folder, chunk)
 
     @classmethod
-    def default_config(cls) -> EnvDefaults:
-        """Appendix C: random-policy data only, 30 minutes per terrain, random shooting as on the real robot.
-        The paper gives no table; these follow Table 3's GrBAL column at the robot's 10 Hz."""
-        return EnvDefaults(
-            dt=CONTROL_DT,
-            small=dict(trainer=dict(episode_length=50, num_iterations=4, epochs=10),
-                       learner=dict(M=16, K=16, inner_lr=0.01), train_planner=dict(kind="rs"),
-                       planner=dict(kind="rs", num_samples=500, horizon=8),
-                       data=dict(dataset="data/millirobot_small", dataset_minutes=8.0)),
-            paper=dict(trainer=dict(num_iterations=4), train_planner=dict(kind="rs"),
-                       planner=dict(kind="rs", num_samples=1000, horizon=10),
-                       data=dict(dataset="data/millirobot_paper", dataset_minutes=30.0)),
-            paper_tables={
-                algo: dict(trainer=dict(lr=1e-3, epochs=50, batch_size=500, episode_length=50),
-                           learner=dict(K=16, M=16, **({"inner_lr": 0.01} if algo == "grbal" else {})))
-                for algo in ("grbal", "rebal", "mb")
-            },
-            tiny=dict(data=dict(dataset="data/millirobot_tiny", dataset_minutes=1.0), train_planner=dict(kind="rs"),
-                      planner=dict(kind="rs")),
-        )
+    def facts(cls) -> EnvFacts:
+        """Appendix C: 30 minutes of random-policy data per terrain at `paper` (the dataset folder is filled from
+        the simulated robot where empty), 5 s paths at the robot's 10 Hz."""
+        return EnvFacts(dt=CONTROL_DT, robot="millirobot", episode_length={"small": 50, "paper": 50},
+                        data={"small": {"dataset": "data/millirobot_small", "dataset_minutes": 8.0},
+                              "paper": {"dataset": "data/millirobot_paper", "dataset_minutes": 30.0},
+                              "tiny": {"dataset": "data/millirobot_tiny", "dataset_minutes": 1.0}})
 
 
 __all__ = ["ACTION_SIZE", "CONTROL_DT", "MillirobotSpec", "OBS_SIZE", "SCHEMA", "SETPOINT_LIMITS", "STATE_FIELDS",

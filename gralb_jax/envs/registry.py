@@ -8,7 +8,7 @@ from typing import Callable
 
 from gralb_jax.envs.ant import AntEnv
 from gralb_jax.envs.arm import ArmEnv
-from gralb_jax.envs.base import Env, EnvDefaults, EnvSpec
+from gralb_jax.envs.base import Env, EnvFacts, EnvSpec
 from gralb_jax.envs.half_cheetah import HalfCheetahEnv
 from gralb_jax.envs.half_cheetah_pier import HalfCheetahPierEnv
 from gralb_jax.envs.half_cheetah_slope import HalfCheetahSlopeEnv
@@ -34,11 +34,11 @@ SIMULATED_ENVS = tuple(name for name in ENV_NAMES if name not in OFFLINE_ENVS)
 _CACHE: dict = {}
 
 
-def defaults(name: str) -> EnvDefaults:
-    """The presets' settings of the env registered as `name` (without building it)."""
+def facts(name: str) -> EnvFacts:
+    """What the presets read of the env registered as `name` (without building it)."""
     if name not in REGISTRY:
         raise GralbError(f"unknown env {name!r}{did_you_mean(name, REGISTRY)}; choose from {list(REGISTRY)}")
-    return REGISTRY[name][0].default_config()
+    return REGISTRY[name][0].facts()
 
 
 def make(name: str) -> EnvSpec:

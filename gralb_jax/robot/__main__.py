@@ -22,8 +22,14 @@ from gralb_jax.robot import bridge as bridge_lib
 from gralb_jax.robot import collect as collect_lib
 from gralb_jax.robot import evaluate as eval_lib
 from gralb_jax.robot import paths, sim
-from gralb_jax.robot.controller import RandomSafePolicy
+from gralb_jax.robot.controller import ModelPolicy, RandomSafePolicy
 from gralb_jax.robot.transport import open_transport
+
+
+def load_policy(checkpoint: str, trajectory: str = "straight", algo: str | None = None, seed: int = 0) -> ModelPolicy:
+    """The robot controller of a millirobot checkpoint (GrBAL, MB, or MB as MB+DE with algo='mbde')."""
+    exp, params, norm = experiment.load_for_robot(checkpoint, algo)
+    return ModelPolicy(exp.learner, params, norm, exp.cfg.planner, exp.cfg.learner.M, trajectory, seed)
 
 
 def _doc(module) -> str:
@@ -122,7 +128,7 @@ def run_bridge(args):
                 print(f"warning: {flag} applies to a checkpoint's policy; the random+safety policy ignores it",
                       file=sys.stderr)
     if args.checkpoint:
-        policy = experiment.load_policy(args.checkpoint, args.trajectory or "straight", args.algo, args.seed)
+        policy = load_policy(args.checkpoint, args.trajectory or "straight", args.algo, args.seed)
         print(f"compiled the control step in {policy.compile_s:.1f} s")
     else:
         policy = RandomSafePolicy(args.seed)
@@ -156,13 +162,13 @@ def run_evaluate(args):
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
     with runtime.phase("loading GrBAL's and MB's checkpoints and compiling their control steps"):
-        pol = {"grbal": experiment.load_policy(args.grbal, seed=args.seed),
-               "mb": experiment.load_policy(args.mb, seed=args.seed)}
+        pol = {"grbal": load_policy(args.grbal, seed=args.seed),
+               "mb": load_policy(args.mb, seed=args.seed)}
     n = len(trajs) * args.episodes
     with runtime.phase(f"Table 1: {n} episodes per terrain and policy on {len(sim.TRAIN_TERRAINS)} terrains"):
         table1 = eval_lib.evaluate(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
     with runtime.phase("loading MB as MB+DE"):
-        pol["mbde"] = experiment.load_policy(args.mb, algo="mbde", seed=args.seed)
+        pol["mbde"] = load_policy(args.mb, algo="mbde", seed=args.seed)
     with runtime.phase(f"Figs. 5-6: {n} episodes per condition and policy on {len(eval_lib.TEST_CONDITIONS)} "
                        "unseen conditions"):
         fig5 = eval_lib.evaluate(pol, eval_lib.TEST_CONDITIONS, trajs, args.episodes, args.seed)

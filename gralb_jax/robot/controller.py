@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gralb_jax import planners
+from gralb_jax.algorithms.model_based.online import make_control_step
 from gralb_jax.envs import millirobot as mr
-from gralb_jax.online import make_control_step
 from gralb_jax.robot import paths
 from gralb_jax.transitions import Transitions
 
@@ -29,7 +29,8 @@ class ModelPolicy:
 
     The control step is lowered, compiled and run once when the policy is built (the first call of an
     executable also loads it and allocates its buffers, and the first transfers and path lookups warm up),
-    so the first tick is as fast as the others. `experiment.load_policy` builds one from a checkpoint.
+    so the first tick is as fast as the others. `python -m gralb_jax.robot`'s `load_policy` builds one from a
+    checkpoint.
     """
 
     def __init__(self, learner, params, norm, planner_cfg: planners.PlannerConfig, M: int,

@@ -19,11 +19,12 @@ import optax
 from flax import struct
 
 from gralb_jax import dataset as ds_lib
-from gralb_jax import online, planners
+from gralb_jax import planners
 from gralb_jax import sharding as shd
+from gralb_jax.algorithms.model_based import online
 from gralb_jax.fields import Checked, setting
 from gralb_jax.models.normalizer import Normalizer
-from gralb_jax.numerics import all_finite, over_seeds
+from gralb_jax.numerics import all_finite
 
 # Windows of the data drawn after each meta-training phase to measure the adaptation step (metrics).
 DIAGNOSTIC_WINDOWS = 256
@@ -40,7 +41,7 @@ class TrainState:
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainerConfig(Checked):
+class MetaTrainerConfig(Checked):
     """What Algorithm 1 needs besides the env, the learner (its M and K) and the training planner.
 
     num_iterations x num_envs paths of episode_length steps is the dataset's capacity.
@@ -98,8 +99,8 @@ def make_optimizer(params, lr: float, psi_lr: float, max_grad_norm: float,
     return optax.apply_if_finite(inner, max_consecutive_errors=1_000_000)
 
 
-class Trainer:
-    """The pure functions of Algorithm 1 for one env, learner (its M and K) and TrainerConfig: init, collect,
+class MetaTrainer:
+    """The pure functions of Algorithm 1 for one env, learner (its M and K) and MetaTrainerConfig: init, collect,
     meta_train, iteration; `planner` is the training planner (n_A, H of the tables' training columns).
 
     mesh: devices to spread the env batch and the window batch over (default: all visible).
@@ -109,7 +110,7 @@ class Trainer:
 
     checkpoint_extra: dict = {}
 
-    def __init__(self, env, learner, cfg: TrainerConfig, planner: planners.PlannerConfig | None = None,
+    def __init__(self, env, learner, cfg: MetaTrainerConfig, planner: planners.PlannerConfig | None = None,
                  mesh=None, sample_task=None):
         planner = planner if planner is not None else planners.PlannerConfig()
         self.cfg, self.env, self.learner, self.planner = cfg, env, learner, planner
@@ -244,7 +245,7 @@ class Trainer:
         return state, {**m1, **m2}
 
 
-class OfflineTrainer(Trainer):
+class OfflineMetaTrainer(MetaTrainer):
     """Algorithm 1 on a fixed dataset (robot data, e.g. the millirobot's random-policy runs of
     Appendix C): no collection; each iteration is `epochs` passes of meta-training.
 
@@ -252,7 +253,7 @@ class OfflineTrainer(Trainer):
     to build the state's structure only (restoring a checkpoint).
     """
 
-    def __init__(self, env, learner, cfg: TrainerConfig, arrays=None, num_paths: int | None = None, mesh=None):
+    def __init__(self, env, learner, cfg: MetaTrainerConfig, arrays=None, num_paths: int | None = None, mesh=None):
         self.cfg, self.env, self.learner = cfg, env, learner
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         shd.check_divisible("batch_size", cfg.batch_size, self.mesh)
@@ -280,29 +281,4 @@ class OfflineTrainer(Trainer):
         return self.meta_train(state)
 
 
-class SeedBatch:
-    """S seeds of one Trainer as one compiled program: every leaf of the train state (parameters, psi,
-    optimiser state, dataset, normaliser, key) carries a leading [S] axis, and init, collect, meta_train
-    and iteration are the single-seed functions mapped over it (`numerics.over_seeds`: vmapped, or for
-    one seed the single-seed program itself). Seed i samples its own tasks and data
-    from its own key, so it computes what a single-seed run from key i computes."""
-
-    def __init__(self, trainer: Trainer, num_seeds: int):
-        self.trainer, self.num_seeds = trainer, num_seeds
-        self.cfg, self.env, self.mesh = trainer.cfg, trainer.env, trainer.mesh
-        self.checkpoint_extra = trainer.checkpoint_extra
-
-    def init(self, keys) -> TrainState:
-        """keys [S] -> the S seeds' initial states."""
-        state = over_seeds(self.trainer.init)(keys)
-        return shd.place(state, keys, self.mesh)
-
-    def collect(self, state: TrainState):
-        return over_seeds(self.trainer.collect)(state)
-
-    def meta_train(self, state: TrainState):
-        return over_seeds(self.trainer.meta_train)(state)
-
-    def iteration(self, state: TrainState):
-        return over_seeds(self.trainer.iteration)(state)
-
+__all__ = ["DIAGNOSTIC_WINDOWS", "MetaTrainer", "MetaTrainerConfig", "OfflineMetaTrainer", "TrainState", "make_optimizer"]

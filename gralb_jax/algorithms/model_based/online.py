@@ -13,9 +13,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from gralb_jax import planners
+from gralb_jax.algorithms.model_based.update_rules import adapt_or_keep
 from gralb_jax.errors import GralbError
 from gralb_jax.transitions import Transitions
-from gralb_jax.update_rules import adapt_or_keep
 
 
 @struct.dataclass
@@ -162,4 +162,5 @@ def make_batched_rollout(env, learner, planner_cfg, M: int, K: int, episode_leng
     return jax.vmap(one, in_axes=(0, None, None, 0, None))
 
 
-__all__ = ["History", "Rollout", "make_batched_rollout", "make_control_step", "make_rollout", "masked_mean_median"]
+__all__ = ["History", "Rollout", "make_batched_rollout", "make_control_step", "make_rollout", "masked_mean_median",
+           "planner_rollout_fn"]

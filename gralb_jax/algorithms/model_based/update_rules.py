@@ -333,3 +333,7 @@ def make_learner(cfg: LearnerConfig, obs_size: int, action_size: int, unbounded_
         return make_mb(obs_size, action_size, cfg.hidden_sizes, dtype=dtype, drop_inputs=drop)._replace(M=cfg.M, K=cfg.K)
     return make_mb(obs_size, action_size, cfg.hidden_sizes, dynamic_eval=True, M=cfg.M, inner_lr=cfg.inner_lr,
                    dtype=dtype, drop_inputs=drop)._replace(**online)
+
+
+__all__ = ["Adapted", "Learner", "LearnerConfig", "MODEL_BASED", "MODEL_DTYPES", "PSI_PARAMS", "PSI_SHAPES", "adapt_or_keep",
+           "gradient_step", "input_keep", "make_grbal", "make_learner", "make_mb", "make_rebal", "masked_mean"]
