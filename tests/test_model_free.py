@@ -364,10 +364,10 @@ def test_model_free_configs_follow_the_tables():
 
 
 def test_each_envs_default_dt_is_its_step():
-    """The dt of an env's defaults (the converged budget counts in it, read without building the env) is the
+    """The dt of an env's facts (the converged budget counts in it, read without building the env) is the
     built env's step."""
     for name in envs.ENV_NAMES:
-        assert envs.registry.defaults(name).dt == pytest.approx(envs.make(name).dt), name
+        assert envs.registry.facts(name).dt == pytest.approx(envs.make(name).dt), name
 
 
 @pytest.mark.parametrize("field,value,message", [

@@ -450,7 +450,7 @@ def test_control_step_with_the_fused_rollout_acts_as_the_scan_one():
 def test_millirobot_figures_state_the_table_s_costs(tmp_path):
     """The x-y figures' legends give an algorithm's cost as results.md does (the mean over episodes, with its
     95% t interval) and its progress; both figures draw."""
-    from gralb_jax.robot import evaluate as ev
+    from gralb_jax.robot import path_following as ev
 
     path = [[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]
     runs = [{"cost_cm": c, "progress": p, "xy": [[0.0, 0.0], [0.4, 0.01], [0.8, 0.02]], "path": path}

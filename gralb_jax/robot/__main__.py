@@ -20,8 +20,7 @@ from gralb_jax.envs import millirobot as mr
 from gralb_jax.errors import GralbError
 from gralb_jax.robot import bridge as bridge_lib
 from gralb_jax.robot import collect as collect_lib
-from gralb_jax.robot import evaluate as eval_lib
-from gralb_jax.robot import paths, sim
+from gralb_jax.robot import path_following, paths, sim
 from gralb_jax.robot.controller import ModelPolicy, RandomSafePolicy
 from gralb_jax.robot.transport import open_transport
 
@@ -145,7 +144,7 @@ def run_bridge(args):
 
 
 def _evaluate_parser(sub):
-    p = sub.add_parser("evaluate", help=_doc(eval_lib), description=_doc(eval_lib))
+    p = sub.add_parser("evaluate", help=_doc(path_following), description=_doc(path_following))
     p.add_argument("--grbal", required=True, help="GrBAL training workdir")
     p.add_argument("--mb", required=True, help="MB training workdir (also run as MB+DE)")
     p.add_argument("--out", default="results/millirobot")
@@ -166,22 +165,22 @@ def run_evaluate(args):
                "mb": load_policy(args.mb, seed=args.seed)}
     n = len(trajs) * args.episodes
     with runtime.phase(f"Table 1: {n} episodes per terrain and policy on {len(sim.TRAIN_TERRAINS)} terrains"):
-        table1 = eval_lib.evaluate(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
+        table1 = path_following.run_conditions(pol, sim.TRAIN_TERRAINS, trajs, args.episodes, args.seed)
     with runtime.phase("loading MB as MB+DE"):
         pol["mbde"] = load_policy(args.mb, algo="mbde", seed=args.seed)
-    with runtime.phase(f"Figs. 5-6: {n} episodes per condition and policy on {len(eval_lib.TEST_CONDITIONS)} "
+    with runtime.phase(f"Figs. 5-6: {n} episodes per condition and policy on {len(path_following.TEST_CONDITIONS)} "
                        "unseen conditions"):
-        fig5 = eval_lib.evaluate(pol, eval_lib.TEST_CONDITIONS, trajs, args.episodes, args.seed)
-    md = "\n\n".join([eval_lib.markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
-                      eval_lib.markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
+        fig5 = path_following.run_conditions(pol, path_following.TEST_CONDITIONS, trajs, args.episodes, args.seed)
+    md = "\n\n".join([path_following.markdown(table1, "Table 1: training terrains (GrBAL vs MB)"),
+                      path_following.markdown(fig5, "Figs. 5-6: unseen conditions (GrBAL vs MB vs MB+DE)")])
     runtime.write_text(os.path.join(args.out, "results.md"), md + "\n")
     runtime.write_json(os.path.join(args.out, "results.json"),
                        {"table1": table1, "fig5": fig5, "episodes": args.episodes,
                         "checkpoints": {"grbal": args.grbal, "mb": args.mb}, "seconds": time.perf_counter() - t0},
                        indent=None)
-    eval_lib.plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
-    eval_lib.plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
-    eval_lib.plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
+    path_following.plot_xy(table1, os.path.join(args.out, "table1_xy.png"), "training terrains")
+    path_following.plot_xy(fig5, os.path.join(args.out, "fig6_xy.png"), "unseen conditions")
+    path_following.plot_costs(fig5, os.path.join(args.out, "fig5_costs.png"))
     print(md)
     print(f"wrote {args.out}/results.md, results.json, table1_xy.png, fig5_costs.png, fig6_xy.png "
           f"in {time.perf_counter() - t0:.0f} s")
