@@ -55,3 +55,24 @@ HEAVY_FIRST = ("test_model_free.py", "test_train.py", "test_envs.py", "test_seed
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items[:] = sorted(items, key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))
+
+
+# GRALB_JAX_COMPILE_LOG=FILE: one JSON line per XLA compilation in the test processes (its test, its seconds), to
+# find the programs the suite compiles most.
+if os.environ.get("GRALB_JAX_COMPILE_LOG"):
+    import json as _json
+    import time as _time
+
+    _CURRENT = {"test": "(collection)"}
+
+    def _on_duration(event, duration, **kwargs):
+        if event.endswith(("backend_compile_duration", "jaxpr_trace_duration")) and duration > 0.05:
+            with open(os.environ["GRALB_JAX_COMPILE_LOG"], "a") as f:
+                f.write(_json.dumps({"test": _CURRENT["test"], "event": event.rsplit("/", 1)[1], "s": round(duration, 3),
+                                     "fun": str(kwargs.get("fun_name", "")), "t": round(_time.time(), 1)}) + "\n")
+
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+    @pytest.hookimpl(tryfirst=True)
+    def pytest_runtest_setup(item):
+        _CURRENT["test"] = item.nodeid
