@@ -148,7 +148,7 @@ def _still_evaluator(env, policy, sections, letters, episodes, episode_length, c
 
 
 STILL = algorithms.Algorithm(
-    "still", {"trainer": StillConfig}, lambda env_defaults, preset: {"trainer": {"episode_length": 8}},
+    "still", {"trainer": StillConfig}, lambda facts, preset: {"trainer": {"episode_length": 8}},
     lambda env, sections, mesh=None, **_: (StillPolicy(), StillTrainer(env, sections["trainer"], mesh)),
     _still_evaluator, model_based=False, takes_data=False)
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import dataclasses
+import functools
 import io
 import sys
 from typing import Any
@@ -321,8 +322,7 @@ class MJXEnv(Env):
         dtype = self._data0.qpos.dtype  # float64 under jax_enable_x64 (used by the C-engine parity test)
         data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
         data = self._apply_task_data(data, task.at(jnp.int32(0)))
-        with jax.default_matmul_precision(self.physics_precision):
-            data = self._kinematics(model, data)
+        data = self._kinematics_program(model, data)
         obs = self.observation(data)
         return EnvState(data=data, obs=obs, reward=jnp.float32(0.0), step=jnp.int32(0), task=task,
                         diverged=jnp.bool_(False))
@@ -338,6 +338,14 @@ class MJXEnv(Env):
         model = self._apply_task(self.model, params)
         ctrl = self.action_to_ctrl(action.astype(self._ctrl_lo.dtype), params)
         data = self._apply_task_data(state.data.replace(ctrl=ctrl), params)
+        data, diverged = self._physics_program(model, data)
+        obs = self.observation(data)
+        reward = jnp.where(diverged, 0.0, self.reward(state.obs, action, obs)).astype(jnp.float32)
+        return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1, diverged=diverged)
+
+    def _physics(self, model: mjx.Model, data: mjx.Data) -> tuple[mjx.Data, jax.Array]:
+        """`frame_skip` physics steps under `model`, the reset of a diverged state, and the post-step kinematics:
+        (data, diverged)."""
         with jax.default_matmul_precision(self.physics_precision):
             if self.frame_skip == 1:
                 data = mjx.step(model, data)
@@ -353,9 +361,22 @@ class MJXEnv(Env):
             data = jax.tree.map(lambda r, d: jnp.where(diverged, r, d), self._data0, data)
             # mj_step leaves kinematics at the pre-step positions; observe the post-step state.
             data = self._kinematics(model, data)
-        obs = self.observation(data)
-        reward = jnp.where(diverged, 0.0, self.reward(state.obs, action, obs)).astype(jnp.float32)
-        return state.replace(data=data, obs=obs, reward=reward, step=state.step + 1, diverged=diverged)
+        return data, diverged
+
+    # `_physics` and the reset's kinematics as jitted functions of this env: a program that steps or resets the env
+    # (training, evaluation, rendering) reuses their traces, where it would trace MJX again (1.3-2.2 s for a step on
+    # a 2-core CPU). XLA inlines the calls: the compiled programs compute what the physics traced in place does.
+    @functools.cached_property
+    def _physics_program(self):
+        return jax.jit(self._physics)
+
+    @functools.cached_property
+    def _kinematics_program(self):
+        def kinematics(model, data):
+            with jax.default_matmul_precision(self.physics_precision):
+                return self._kinematics(model, data)
+
+        return jax.jit(kinematics)
 
     def diverged(self, data: mjx.Data) -> jax.Array:
         """True where the physics state has diverged: a non-finite qpos, qvel or qacc, or |qvel| > max_qvel."""

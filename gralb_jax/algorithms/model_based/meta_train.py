@@ -124,14 +124,18 @@ class MetaTrainer:
         return make_optimizer(params, self.cfg.lr, self.cfg.psi_lr, self.cfg.max_grad_norm, self.cfg.clip_apart)
 
     def init(self, key) -> TrainState:
-        cfg, env = self.cfg, self.env
         key_params, key = jax.random.split(key)
         params = self.learner.init(key_params)
         opt_state = self._optimizer(params).init(params)
-        data = ds_lib.Dataset.create(cfg.capacity, cfg.episode_length, env.observation_size, env.action_size)
-        norm = Normalizer.identity(env.observation_size, env.action_size)
+        data, norm = self._initial_data()
         state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
         return shd.place(state, key, self.mesh)
+
+    def _initial_data(self) -> tuple[ds_lib.Dataset, Normalizer]:
+        """(dataset, normaliser) of iteration 0: room for every path the run collects, and no statistics yet."""
+        cfg, env = self.cfg, self.env
+        data = ds_lib.Dataset.create(cfg.capacity, cfg.episode_length, env.observation_size, env.action_size)
+        return data, Normalizer.identity(env.observation_size, env.action_size)
 
     def collect(self, state: TrainState):
         """Algorithm 2 on num_envs training tasks; returns (state with data added, metrics)."""
@@ -261,18 +265,14 @@ class OfflineMetaTrainer(MetaTrainer):
         self.num_paths = int(arrays[0].shape[0]) if arrays is not None else int(num_paths)
         self.checkpoint_extra = {"dataset_paths": self.num_paths}
 
-    def init(self, key) -> TrainState:
+    def _initial_data(self) -> tuple[ds_lib.Dataset, Normalizer]:
+        """(dataset, normaliser) of the recorded paths, or of their size alone (restoring a checkpoint)."""
         cfg, env = self.cfg, self.env
-        key_params, key = jax.random.split(key)
-        params = self.learner.init(key_params)
-        opt_state = self._optimizer(params).init(params)
         data = ds_lib.Dataset.create(self.num_paths, cfg.episode_length, env.observation_size, env.action_size)
-        norm = Normalizer.identity(env.observation_size, env.action_size)
-        if self.arrays is not None:
-            data = ds_lib.add_paths(data, *(jnp.asarray(a, jnp.float32) for a in self.arrays))
-            norm = ds_lib.fit(data)
-        state = TrainState(params, opt_state, norm, data, jnp.int32(0), key)
-        return shd.place(state, key, self.mesh)
+        if self.arrays is None:
+            return data, Normalizer.identity(env.observation_size, env.action_size)
+        data = ds_lib.add_paths(data, *(jnp.asarray(a, jnp.float32) for a in self.arrays))
+        return data, ds_lib.fit(data)
 
     def collect(self, state: TrainState):
         return state, {}
