@@ -318,9 +318,16 @@ def finish() -> None:
         pass
 
 
+# Held by the first thread that ends the process (the main thread's error or the watchdog's), so that the
+# process prints one error line: the other thread leaves the ending to it.
+_ENDING = threading.Lock()
+
+
 def end(message: str, code: int) -> None:
     """Leave a run that failed here: the error line (naming this process), the peers told, and the process ended
     now (jax's exit-time shutdown would otherwise wait for the peers, then abort with a page of logs)."""
+    if not _ENDING.acquire(blocking=False):
+        threading.Event().wait()  # the watchdog is ending the process for a peer's sake
     _write_error(f"error: process {process_index()} of {process_count()}: {message}")
     report_failure(message)
     _await_peers()
@@ -423,8 +430,8 @@ class _Watchdog:
     def _end(self, what: str, silent: int | None = None) -> None:
         """End this process for a peer's sake: its line, then its done key (process 0 waits for the other
         peers', all but the `silent` one that stopped beating)."""
-        if self.stopped.is_set():
-            return
+        if self.stopped.is_set() or not _ENDING.acquire(blocking=False):
+            return  # stopped, or the main thread is ending the process with its own error
         self.stopped.set()
         _write_error(f"error: {what}; process {self.me} stops too; {RESUME_ADVICE}")
         try:
