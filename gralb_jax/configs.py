@@ -339,11 +339,11 @@ def preset_layers(env: str, algo: str, preset: str) -> list[tuple[str, dict]]:
     family = a.presets(env_facts(env), preset)
     if isinstance(family, dict):
         family = [(f"{algo}'s presets", family)]
+    fields = {name: {f.name for f in dataclasses.fields(cls)} for name, cls in have.items()}
     out = []
     for source, layer in shared:  # of these, only what the algorithm's sections have
         out.append((source, {section: kept for section, values in layer.items() if section in have
-                             and (kept := {k: v for k, v in values.items()
-                                           if k in {f.name for f in dataclasses.fields(have[section])}})}))
+                             and (kept := {k: v for k, v in values.items() if k in fields[section]})}))
     # the family's own table: a field its sections lack is an error (`_build_sections`)
     out += [(source, {section: values for section, values in layer.items() if section in have})
             for source, layer in family]

@@ -13,7 +13,7 @@ reexport(__name__, globals(), {
     "make_model_evaluator": "gralb_jax.algorithms.model_based.evaluation",
     "make_policy_evaluator": "gralb_jax.policy_evaluation",
     "make_rollouts": "gralb_jax.algorithms.model_based.evaluation",
-    "per_seed": "gralb_jax.algorithms.model_based.evaluation",
+    "per_seed": "gralb_jax.numerics",
     "policy_evaluate": "gralb_jax.policy_evaluation",
     "resolve_tasks": "gralb_jax.test_tasks",
     "rollouts": "gralb_jax.algorithms.model_based.evaluation",

@@ -31,4 +31,9 @@ def over_seeds(fn, in_axes=0):
     return mapped
 
 
-__all__ = ["all_finite", "over_seeds"]
+def per_seed(tree, s: int):
+    """Seed s's slice of every leaf of a pytree with a leading [S] axis."""
+    return jax.tree.map(lambda x: x[s], tree)
+
+
+__all__ = ["all_finite", "over_seeds", "per_seed"]

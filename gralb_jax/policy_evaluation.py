@@ -12,7 +12,7 @@ import numpy as np
 from gralb_jax import dataset as ds_lib
 from gralb_jax import envs
 from gralb_jax import policy_gradient as pg
-from gralb_jax.numerics import over_seeds
+from gralb_jax.numerics import over_seeds, per_seed
 from gralb_jax.programs import Program
 from gralb_jax.test_tasks import task_table
 
@@ -49,7 +49,7 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
         t0 = time.perf_counter()
         paths, ret_pre = jax.device_get(compiled(keys, params, obs_norm))
         seconds = time.perf_counter() - t0
-        return [{**summarise_paths(env, _per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
+        return [{**summarise_paths(env, per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
                  "_seconds": seconds} for s in range(paths.reward.shape[0])]
 
     evaluate_fn.precompile = compiled.precompile
@@ -87,10 +87,6 @@ def summarise_paths(env: envs.Env, paths, ret_pre, tasks: dict, episodes: int, e
         if detail:
             out[letter]["returns"] = [float(r) for r in ret]
     return out
-
-
-def _per_seed(tree, s: int):
-    return jax.tree.map(lambda x: x[s], tree)
 
 
 __all__ = ["make_policy_evaluator", "policy_evaluate", "summarise_paths"]

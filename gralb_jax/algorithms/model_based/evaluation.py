@@ -14,7 +14,7 @@ from gralb_jax import dataset as ds_lib
 from gralb_jax import planners
 from gralb_jax.algorithms.model_based import online
 from gralb_jax.envs import Env
-from gralb_jax.numerics import over_seeds
+from gralb_jax.numerics import over_seeds, per_seed
 from gralb_jax.programs import Program
 from gralb_jax.test_tasks import task_table
 
@@ -175,10 +175,5 @@ def evaluate_model(env: Env, learner, planner_cfg: planners.PlannerConfig, M: in
                           detail)(keys, params, norm, explore)
 
 
-def per_seed(tree, s: int):
-    """Seed s's slice of every leaf of a host pytree with a leading [S] axis."""
-    return jax.tree.map(lambda x: x[s], tree)
-
-
-__all__ = ["EPISODE_FIELDS", "HIST_EDGES", "evaluate_model", "make_model_evaluator", "make_rollouts", "per_seed",
-           "rollouts", "summarise"]
+__all__ = ["EPISODE_FIELDS", "HIST_EDGES", "evaluate_model", "make_model_evaluator", "make_rollouts", "rollouts",
+           "summarise"]

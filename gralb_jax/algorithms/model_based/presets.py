@@ -13,6 +13,7 @@ windows of K targets (`windows_per_batch`).
 
 from __future__ import annotations
 
+from gralb_jax.algorithms.base import merge, nested
 from gralb_jax.algorithms.model_based.update_rules import LearnerConfig
 from gralb_jax.errors import GralbError
 
@@ -103,15 +104,9 @@ def windows_per_batch(targets: int, K: int) -> int:
 
 def _column(row: dict, algo: str) -> dict:
     """{section: {field: value}} of `algo`'s column of a row."""
-    out: dict = {}
-    for name, value in row.items():
-        if isinstance(value, dict):
-            if COLUMNS[algo] not in value:
-                continue
-            value = value[COLUMNS[algo]]
-        section, field = name.split(".")
-        out.setdefault(section, {})[field] = value
-    return out
+    col = COLUMNS[algo]
+    return nested({name: value[col] if isinstance(value, dict) else value for name, value in row.items()
+                   if not isinstance(value, dict) or col in value})
 
 
 def presets_of(algo: str):
@@ -127,10 +122,7 @@ def presets_of(algo: str):
         layers = [(here, _column(common, algo)),
                   (f"{here}_ROWS[{facts.robot}]", _column(rows.get(facts.robot, {}), algo))]
         if preset != "tiny" and algo in ("grbal", "rebal"):
-            merged: dict = {}
-            for _, layer in layers:
-                for section, values in layer.items():
-                    merged.setdefault(section, {}).update(values)
+            merged = merge(*(layer for _, layer in layers))
             K, targets = merged.get("learner", {}).get("K", LearnerConfig.K), merged["trainer"]["batch_size"]
             layers.append((f"{__name__}.windows_per_batch({targets} targets, K={K})",
                            {"trainer": {"batch_size": windows_per_batch(targets, K)}}))
