@@ -100,7 +100,9 @@ def run_jobs(jobs: list[tuple[str, callable, tuple, dict]], workers: int, log=pr
         return results
     ctx = multiprocessing.get_context("spawn")
     main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGTERM, _interrupt) if main else None
+    # SIGINT too: a process started in the background by a shell without job control inherits SIGINT ignored,
+    # and Ctrl-C or `kill -INT` would then leave it waiting on its workers.
+    old = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
     pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
                                   initargs=(os.getpid(),))
     try:
@@ -120,8 +122,8 @@ def run_jobs(jobs: list[tuple[str, callable, tuple, dict]], workers: int, log=pr
     else:
         pool.shutdown(wait=True)
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     if failed:
         name, e = failed[0]
         raise e if isinstance(e, GralbError) else GralbError(f"{len(failed)} job(s) failed, first {name}: "

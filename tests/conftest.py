@@ -73,6 +73,24 @@ if os.environ.get("GRALB_JAX_COMPILE_LOG"):
 
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
+    import logging as _logging
+
+    class _CacheLookups(_logging.Handler):
+        """The persistent cache's hit or miss of each compile, with its key: a key missed twice in a run is a
+        program compiled twice."""
+
+        def emit(self, record):
+            text = record.getMessage()
+            if "ompilation cache hit" in text or "COMPILATION CACHE MISS" in text:
+                with open(os.environ["GRALB_JAX_COMPILE_LOG"], "a") as f:
+                    f.write(_json.dumps({"test": _CURRENT["test"], "event": "hit" if "hit" in text else "miss",
+                                         "key": record.args[1], "fun": record.args[0], "t": round(_time.time(), 1)})
+                            + "\n")
+
+    _compiler_log = _logging.getLogger("jax._src.compiler")
+    _compiler_log.addHandler(_CacheLookups(_logging.DEBUG))
+    _compiler_log.setLevel(_logging.DEBUG)
+
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtest_setup(item):
         _CURRENT["test"] = item.nodeid

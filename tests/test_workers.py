@@ -52,12 +52,15 @@ def _sleeping(pid) -> bool:
 
 def _start_sleepers(folder):
     import json
+    import signal
     import subprocess
     import sys
     import time
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.Popen([sys.executable, "-c", SLEEPER, folder], cwd=root, stderr=subprocess.PIPE, text=True)
+    # SIGINT ignored, as a shell's `cmd &` passes it on: the parent must stop on it all the same.
+    p = subprocess.Popen([sys.executable, "-c", SLEEPER, folder], cwd=root, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     lock = os.path.join(folder, ".lock")
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
