@@ -265,6 +265,18 @@ def test_every_env_algo_preset_has_a_valid_config():
     assert (arm.trainer.batch_size, arm.trainer.epochs) == (10000, 70)  # Table 5
 
 
+def test_no_algorithm_starts_from_a_weakly_typed_leaf():
+    """A checkpoint restores every leaf as a typed array, so a fresh state with a weakly typed leaf (a Python
+    scalar) lowers to another program than its restored copy, and a resumed run would compile again."""
+    from gralb_jax.configs import ALGOS
+
+    for algo in ALGOS:
+        cfg = get_config("hc_disabled", algo, "tiny")
+        shapes = jax.eval_shape(experiment.build(cfg).trainer.init, experiment.init_keys(cfg))
+        weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(shapes) if x.weak_type]
+        assert not weak, (algo, weak)
+
+
 def test_precision_study_on_a_checkpoint(trained):
     """benchmarks.precision on a trained checkpoint: the reference deviates from itself by 0, the
     bf16 model by a small non-zero amount, and its losses stay close to float32's; the fp16 model

@@ -117,6 +117,9 @@ class PPOTrainer:
         params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
                                              value=self.network.value_network.init(key_value))
         obs_norm = running_statistics.init_state(jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))
+        # brax keeps std_eps as a Python float (a weakly typed leaf) that a restored checkpoint holds as a float32
+        # array: a resumed run would compile its iteration again
+        obs_norm = obs_norm.replace(std_eps=jnp.float32(obs_norm.std_eps))
         env_state = self.brax_env.reset(jax.random.split(key_envs, self.cfg.num_envs))
         # brax's wrappers can leave one buffer in two leaves of the reset state, which a donated train state
         # must not hold

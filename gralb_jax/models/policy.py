@@ -32,7 +32,7 @@ class GaussianMLP(nn.Module):
         for h in self.hidden_sizes:
             x = jnp.tanh(nn.Dense(h, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
         mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(0.01))(x)
-        log_std = self.param("log_std", lambda _, n: jnp.full((n,), jnp.log(self.init_std)), self.action_size)
+        log_std = self.param("log_std", lambda _, n: jnp.full((n,), jnp.log(self.init_std), jnp.float32), self.action_size)
         return mean, log_std
 
 
