@@ -78,6 +78,51 @@ def setup(matmul_precision: str = "default") -> None:
     if matmul_precision != "default":
         jax.config.update("jax_default_matmul_precision", matmul_precision)
     quiet()
+    if os.environ.get("GRALB_JAX_COMPILE_LOG"):
+        log_compiles(os.environ["GRALB_JAX_COMPILE_LOG"])
+
+
+_COMPILE_LOGS: set[str] = set()
+
+
+def log_compiles(path: str, label=lambda: os.environ.get("GRALB_JAX_COMPILE_LABEL", "")) -> None:
+    """Append to the file `path` one JSON line per XLA compilation (`backend_compile_duration`) and per trace
+    of a jitted function (`jaxpr_trace_duration`) over 0.05 s, with its seconds, and per persistent-cache
+    lookup of a compiled program (`hit` or `miss`, with its key): {"event", "fun", "s" or "key", "label",
+    "pid", "t"}. label() names the work in progress (default: $GRALB_JAX_COMPILE_LABEL, which the processes
+    this one starts inherit). A key missed twice in one log is a program compiled twice. Entry points do this
+    where GRALB_JAX_COMPILE_LOG is set; once per path and process."""
+    import json  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    if path in _COMPILE_LOGS:
+        return
+    _COMPILE_LOGS.add(path)
+
+    def write(row: dict) -> None:
+        row.update(label=label(), pid=os.getpid(), t=round(time.time(), 1))
+        with open(path, "a") as f:  # one short append per line: lines of several processes do not interleave
+            f.write(json.dumps(row) + "\n")
+
+    def on_duration(event, duration, **kwargs):
+        if event.endswith(("backend_compile_duration", "jaxpr_trace_duration")) and duration > 0.05:
+            write({"event": event.rsplit("/", 1)[1], "fun": str(kwargs.get("fun_name", "")), "s": round(duration, 3)})
+
+    compiler = logging.getLogger("jax._src.compiler")  # where jax logs each lookup, at DEBUG
+
+    class CacheLookups(logging.Handler):
+        def emit(self, record):
+            text = record.getMessage()
+            if ("compilation cache hit" in text or "COMPILATION CACHE MISS" in text) and len(record.args) == 2:
+                write({"event": "hit" if "hit" in text else "miss", "fun": str(record.args[0]), "key": str(record.args[1])})
+            if record.levelno >= logging.WARNING and compiler.parent is not None:
+                compiler.parent.handle(record)  # what jax would have shown; its DEBUG lines stay off stderr
+
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+    compiler.addHandler(CacheLookups(logging.DEBUG))
+    compiler.setLevel(logging.DEBUG)
+    compiler.propagate = False
 
 
 def gpu_autotune_level() -> int | None:

@@ -57,40 +57,12 @@ def pytest_collection_modifyitems(config, items):
     items[:] = sorted(items, key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))
 
 
-# GRALB_JAX_COMPILE_LOG=FILE: one JSON line per XLA compilation in the test processes (its test, its seconds), to
-# find the programs the suite compiles most.
+# GRALB_JAX_COMPILE_LOG=FILE: one JSON line per XLA compilation, trace and persistent-cache lookup in the test
+# processes and the processes they start (`runtime.log_compiles`), labelled with the test, to find the programs
+# the suite compiles most.
 if os.environ.get("GRALB_JAX_COMPILE_LOG"):
-    import json as _json
-    import time as _time
-
-    _CURRENT = {"test": "(collection)"}
-
-    def _on_duration(event, duration, **kwargs):
-        if event.endswith(("backend_compile_duration", "jaxpr_trace_duration")) and duration > 0.05:
-            with open(os.environ["GRALB_JAX_COMPILE_LOG"], "a") as f:
-                f.write(_json.dumps({"test": _CURRENT["test"], "event": event.rsplit("/", 1)[1], "s": round(duration, 3),
-                                     "fun": str(kwargs.get("fun_name", "")), "t": round(_time.time(), 1)}) + "\n")
-
-    jax.monitoring.register_event_duration_secs_listener(_on_duration)
-
-    import logging as _logging
-
-    class _CacheLookups(_logging.Handler):
-        """The persistent cache's hit or miss of each compile, with its key: a key missed twice in a run is a
-        program compiled twice."""
-
-        def emit(self, record):
-            text = record.getMessage()
-            if "ompilation cache hit" in text or "COMPILATION CACHE MISS" in text:
-                with open(os.environ["GRALB_JAX_COMPILE_LOG"], "a") as f:
-                    f.write(_json.dumps({"test": _CURRENT["test"], "event": "hit" if "hit" in text else "miss",
-                                         "key": record.args[1], "fun": record.args[0], "t": round(_time.time(), 1)})
-                            + "\n")
-
-    _compiler_log = _logging.getLogger("jax._src.compiler")
-    _compiler_log.addHandler(_CacheLookups(_logging.DEBUG))
-    _compiler_log.setLevel(_logging.DEBUG)
+    runtime.log_compiles(os.environ["GRALB_JAX_COMPILE_LOG"])
 
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtest_setup(item):
-        _CURRENT["test"] = item.nodeid
+        os.environ["GRALB_JAX_COMPILE_LABEL"] = item.nodeid  # inherited by the processes the test starts

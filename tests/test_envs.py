@@ -178,9 +178,10 @@ def test_frame_skip_matches_c_engine_substeps():
     """frame_skip=2: each env step is two C mj_steps at half the timestep under the held action;
     the env step keeps its duration. (float32: an x64 program here shares MJX's inner jit caches with
     the float32 programs this process compiled first, which jax 0.10 fails to lower.)"""
-    env = envs.AntEnv(frame_skip=2)
-    assert env.dt == pytest.approx(0.02) and env.mj_model.opt.timestep == pytest.approx(0.01)
-    params = env.crippled_leg(2)
+    base = envs.make("hc_disabled")
+    env = envs.HalfCheetahEnv(frame_skip=2)
+    assert env.dt == pytest.approx(base.dt) and env.mj_model.opt.timestep == pytest.approx(base.dt / 2)
+    params = env.disabled_joint(2)
     actions = _actions(env.action_size, STEPS // 2)
     s0, traj = _mjx_rollout(env, env.constant_task(params), jax.random.PRNGKey(3), actions)
     ref = _c_engine_rollout(env, params, np.asarray(s0.data.qpos), np.asarray(s0.data.qvel),
@@ -188,7 +189,7 @@ def test_frame_skip_matches_c_engine_substeps():
     assert np.abs(ref[-1] - ref[0]).max() > 0.1
     nq = env.mj_model.nq
     err = np.abs(traj - ref)
-    assert err[:, :nq].max() < TOL32["ant_crippled"][0] and err[:, nq:].max() < TOL32["ant_crippled"][1], err.max()
+    assert err[:, :nq].max() < TOL32["hc_disabled"][0] and err[:, nq:].max() < TOL32["hc_disabled"][1], err.max()
     for bad in (0, 1.5, True):
         with pytest.raises(GralbError, match="frame_skip must be an integer >= 1"):
             envs.HalfCheetahEnv(frame_skip=bad)

@@ -417,7 +417,7 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     exp, state = experiment.load(str(wd))
     state = jax.tree.map(lambda x: x[0], state)
     step, dist = jax.jit(env.step), jax.jit(exp.policy.dist)
-    s = env.reset(jax.random.split(jax.random.PRNGKey(4))[0], task)
+    s = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(4))[0], task)  # committed, as step returns it
     for t in range(6):
         s = step(s, jnp.clip(dist(state.params, state.obs_norm, s.obs)[0], -1.0, 1.0))
         np.testing.assert_allclose(qpos[t + 1], np.asarray(s.data.qpos), rtol=1e-4, atol=1e-5)
