@@ -113,9 +113,11 @@ def log_compiles(path: str, label=lambda: os.environ.get("GRALB_JAX_COMPILE_LABE
 
     class CacheLookups(logging.Handler):
         def emit(self, record):
-            text = record.getMessage()
-            if ("compilation cache hit" in text or "COMPILATION CACHE MISS" in text) and len(record.args) == 2:
-                write({"event": "hit" if "hit" in text else "miss", "fun": str(record.args[0]), "key": str(record.args[1])})
+            # the template, not the message: no DEBUG record of jax's compiler is formatted for nothing
+            template = str(record.msg)
+            if ("compilation cache hit" in template or "COMPILATION CACHE MISS" in template) and len(record.args) == 2:
+                write({"event": "hit" if "hit" in template else "miss", "fun": str(record.args[0]),
+                       "key": str(record.args[1])})
             if record.levelno >= logging.WARNING and compiler.parent is not None:
                 compiler.parent.handle(record)  # what jax would have shown; its DEBUG lines stay off stderr
 
