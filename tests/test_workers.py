@@ -58,9 +58,13 @@ def _start_sleepers(folder):
     import time
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    # SIGINT ignored, as a shell's `cmd &` passes it on: the parent must stop on it all the same.
-    p = subprocess.Popen([sys.executable, "-c", SLEEPER, folder], cwd=root, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    # SIGINT ignored, as a shell's `cmd &` passes it on (an ignored signal is inherited across exec): the parent
+    # must stop on it all the same.
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        p = subprocess.Popen([sys.executable, "-c", SLEEPER, folder], cwd=root, stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, old)
     lock = os.path.join(folder, ".lock")
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
