@@ -60,7 +60,7 @@ def measure(name: str, lower, compile_too: bool, options: dict, log=print) -> di
 
 def cell_programs(cfg) -> list[tuple[str, callable]]:
     """(name, lower) of every program a cell of cfg compiles, in the driver's order, with the state as shapes."""
-    exp = experiment.build(cfg)
+    exp = experiment.build(cfg, reuse=False)  # its programs traced afresh: their lowering is what is timed
     keys = experiment.init_keys(cfg)
     state = jax.eval_shape(exp.trainer.init, keys)
     out = [(name, lambda p=program, a=arg: p.lower(a)) for name, (program, arg) in training_programs(exp, state).items()]

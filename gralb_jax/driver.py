@@ -197,6 +197,11 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
     cfg = exp.cfg
     programs = training_programs(exp, state)
     split = "collect" in programs
+    # A program an earlier run of this trainer compiled (`SeedBatch.shared`) costs this run nothing.
+    reused = {name for name, (program, _) in programs.items() if program.compile_s is not None}
+
+    def spent(name):
+        return 0.0 if name in reused else programs[name][0].compile_s
     # compile_ahead: the training programs side by side, then what `precompile` asks for while training runs. By
     # default only off the CPU: there XLA's compiler and the training programs already use every core (ant,
     # small, first run on 2 cores: 112 s with it, 103 s one program after the other; benchmarks/README.md).
@@ -223,7 +228,7 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
             metrics = _host(metrics)
             return state, metrics, {"iteration_s": time.perf_counter() - t0}
 
-        return one_program, {"compile_s": iteration.compile_s}
+        return one_program, {"compile_s": spent("iteration")}
 
     collect, meta_train = programs["collect"][0], programs["meta_train"][0]
 
@@ -237,7 +242,7 @@ def _compile_training(exp, state, precompile, compile_ahead, progress):
         t2 = time.perf_counter()
         return state, metrics, {"collect_s": t1 - t0, "train_s": t2 - t1, "iteration_s": t2 - t0}
 
-    return two_programs, {"compile_collect_s": collect.compile_s, "compile_train_s": meta_train.compile_s,
+    return two_programs, {"compile_collect_s": spent("collect"), "compile_train_s": spent("meta_train"),
                   "compile_wall_s": time.perf_counter() - t0}
 
 
@@ -247,11 +252,26 @@ def training_programs(exp, state) -> dict:
     model-free baselines one program per iteration), else the whole iteration."""
     cfg, trainer = exp.cfg, exp.trainer
     options = experiment.compiler_options(cfg)
-    if cfg.execution.split_timing and not exp.env.offline and not exp.model_free:
-        return {"collect": (Program(trainer.collect, options, donate_argnums=0), state),
-                "meta_train": (Program(trainer.meta_train, options, donate_argnums=0),
-                               jax.eval_shape(trainer.collect, state)[0])}
-    return {"iteration": (Program(trainer.iteration, options, donate_argnums=0), state)}
+    split = bool(cfg.execution.split_timing and not exp.env.offline and not exp.model_free)
+
+    def make():
+        if split:
+            return {"collect": (Program(trainer.collect, options, donate_argnums=0), state),
+                    "meta_train": (Program(trainer.meta_train, options, donate_argnums=0),
+                                   jax.eval_shape(trainer.collect, state)[0])}
+        return {"iteration": (Program(trainer.iteration, options, donate_argnums=0), state)}
+
+    # Every run of this trainer in the process (a resume, the next seed, a test) reuses these programs.
+    key = ("training", split, tuple(sorted(options.items())), signature(state))
+    programs = trainer.shared(key, make)
+    return {name: (program, state if name != "meta_train" else arg) for name, (program, arg) in programs.items()}
+
+
+def signature(tree) -> tuple:
+    """What a compiled program's arguments must match: the tree's structure, each leaf's shape, type and placement."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)),
+                           getattr(x, "sharding", None)) for x in leaves)
 
 
 class _NoWriter:
@@ -352,4 +372,4 @@ def _resume(cfg: Config, workdir: str, mngr, state, metrics_path: str):
     raise GralbError(f"--resume: no checkpoint in {workdir} passes its checks")
 
 
-__all__ = ["train", "training_programs"]
+__all__ = ["signature", "train", "training_programs"]

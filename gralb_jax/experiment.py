@@ -165,21 +165,48 @@ def check_memory(cfg: Config, env: envs.EnvSpec) -> None:
                      f"{what} alone take {biggest / 2**30:.1f} GiB; make those smaller")
 
 
-def build(cfg: Config, num_paths: int | None = None, fill_dataset=None, mesh=None) -> Experiment:
+# The agents and trainers of this process's latest builds, newest last: {key: (agent, SeedBatch, the trainer's
+# methods)}. A trainer is pure functions, so a build of the same config shares one, and with it the programs it has
+# traced and compiled (`SeedBatch.programs`): a second run of a config in a process neither traces nor compiles.
+_BUILT: dict = {}
+_BUILT_MAX = 8
+
+
+def _methods(trainer) -> tuple:
+    """The functions a trainer's programs trace, as its class holds them now (a patched one is another build)."""
+    return tuple(getattr(type(trainer), n, None) for n in ("init", "iteration", "collect", "meta_train"))
+
+
+def build(cfg: Config, num_paths: int | None = None, fill_dataset=None, mesh=None, reuse: bool = True) -> Experiment:
     """The experiment of cfg: its algorithm's (`algorithms.ALGORITHMS`) agent and trainer for cfg.env.
     Offline envs (the millirobot) read data.dataset, or take only its size `num_paths` (to restore a
     checkpoint); fill_dataset(folder, minutes) first fills an empty dataset folder (`_offline_data`). A run whose
-    arrays cannot fit the devices is refused here (`check_memory`)."""
+    arrays cannot fit the devices is refused here (`check_memory`).
+
+    reuse: an earlier build in this process of the same config but for its seed (one of the last 8) gives its
+    agent and trainer, with the programs that trainer has compiled (`SeedBatch.programs`); False builds anew (to
+    time tracing). A build that reads a dataset is never reused: the folder may have changed."""
     env = envs.make(cfg.env)
     check_memory(cfg, env)
     algo = algorithms.get(cfg.algo)
+    role = "learner" if algo.model_based else "policy"
     arrays = None
     if env.offline and num_paths is None:
         arrays = _offline_data(cfg, env, fill_dataset)
+    key = (cfg.replace(seed=0), num_paths, mesh, algo.build) if reuse and arrays is None else None
+    hit = _BUILT.get(key) if key is not None else None
+    if hit is not None and hit[2] == _methods(hit[1].trainer):
+        _BUILT[key] = _BUILT.pop(key)  # newest last
+        return Experiment(cfg, env, hit[1], **{role: hit[0]})
     agent, trainer = algo.build(env, cfg.sections(), mesh=mesh, sample_task=_sample_task(cfg, env), arrays=arrays,
                                 num_paths=num_paths)
-    role = "learner" if algo.model_based else "policy"
-    return Experiment(cfg, env, SeedBatch(trainer, cfg.num_seeds), **{role: agent})
+    batch = SeedBatch(trainer, cfg.num_seeds)
+    if key is not None:
+        _BUILT.pop(key, None)
+        _BUILT[key] = (agent, batch, _methods(trainer))
+        while len(_BUILT) > _BUILT_MAX:
+            _BUILT.pop(next(iter(_BUILT)))
+    return Experiment(cfg, env, batch, **{role: agent})
 
 
 def workdir_of(checkpoint: str) -> tuple[str, int | None]:
@@ -225,7 +252,7 @@ def for_test_time(exp: Experiment, algo: str | None = None, overrides: dict | No
         cfg = cfg.replace(algo=algo)
     if exp.model_free or cfg.learner == exp.cfg.learner:
         return dataclasses.replace(exp, cfg=cfg)
-    learner = make_learner(cfg, exp.env)
+    learner = exp.trainer.shared(("learner", cfg.learner), lambda: make_learner(cfg, exp.env))
     return dataclasses.replace(exp, cfg=cfg, learner=learner)
 
 
@@ -249,8 +276,15 @@ def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_l
     if not isinstance(exp.env, envs.Env):
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
     cfg = exp.cfg
-    return exp.algorithm.evaluator(exp.env, exp.agent, cfg.sections(), letters, episodes,
-                                   episode_length or eval_episode_length(cfg), compiler_options(cfg), detail)
+    T = episode_length or eval_episode_length(cfg)
+    make = lambda: exp.algorithm.evaluator(exp.env, exp.agent, cfg.sections(), letters, episodes, T,  # noqa: E731
+                                           compiler_options(cfg), detail)
+    if isinstance(letters, dict):  # a task table of the caller's own
+        return make()
+    # One evaluator per (test-time config, tasks, sizes) on the trainer, which a build of the same config shares:
+    # its program is compiled once in a process.
+    key = ("evaluator", cfg.replace(seed=0), id(exp.agent), tuple(letters), episodes, T, detail)
+    return exp.trainer.shared(key, make)
 
 
 def table_title(cfg: Config) -> str:

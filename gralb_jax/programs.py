@@ -35,7 +35,14 @@ class Program:
 
     def precompile(self, *args):
         """Lower for args (arrays or ShapeDtypeStructs) and return a zero-argument job that compiles (and
-        returns this Program); the job's `lowered` is what it compiles."""
+        returns this Program); the job's `lowered` is what it compiles (None where it has compiled already: a
+        compiled program is not traced again)."""
+        if self._compiled is not None:
+            def done():
+                return self
+
+            done.lowered = None
+            return done
         lowered = self.lower(*args)
 
         def job():

@@ -15,7 +15,7 @@ from gralb_jax import experiment
 from gralb_jax.algorithms.base import SeedBatch
 from gralb_jax.algorithms.model_based.meta_train import MetaTrainer
 from gralb_jax.configs import get_config
-from gralb_jax.driver import train
+from gralb_jax.driver import signature, train, training_programs
 from gralb_jax.errors import GralbError
 
 SEEDS = 2
@@ -35,30 +35,30 @@ def runs():
     """Two iterations (random actions, then planning) of a 3-seed program and of each seed alone."""
     batch = experiment.build(_cfg(num_seeds=SEEDS))
     assert isinstance(batch.trainer, SeedBatch) and batch.seeds == (0, 1)
-    traces = []
-
-    def counted(state):
-        traces.append(1)
-        return batch.trainer.iteration(state)
-
-    it = jax.jit(counted)
     state = batch.trainer.init(experiment.init_keys(batch.cfg))
-    collected, _ = jax.jit(batch.trainer.collect)(state)
-    history = []
+    collected, _ = _collect(batch)(state)
+    it = training_programs(batch, state)["iteration"][0]  # the driver's program, compiled once
+    history, signatures = [], [signature(state)]
     for _ in range(2):
         state, m = it(state)
         history.append(jax.device_get(m))
+        signatures.append(signature(state))
     singles = []
     for s in batch.seeds:
-        one = experiment.build(_cfg(seed=s))
+        one = experiment.build(_cfg(seed=s))  # seed 1 shares seed 0's trainer and programs
         st = one.trainer.init(experiment.init_keys(one.cfg))
-        col, _ = jax.jit(one.trainer.collect)(st)
+        col, _ = _collect(one)(st)
         ms = []
         for _ in range(2):
-            st, m = jax.jit(one.trainer.iteration)(st)
+            st, m = training_programs(one, st)["iteration"][0](st)
             ms.append(jax.device_get(m))
         singles.append((one, col, st, ms))
-    return batch, collected, state, history, singles, traces
+    return batch, collected, state, history, singles, signatures
+
+
+def _collect(exp):
+    """One jitted collection per trainer (a build of the same config shares it)."""
+    return exp.trainer.shared("test_seeds.collect", lambda: jax.jit(exp.trainer.collect))
 
 
 def test_seed_i_of_a_batch_equals_the_single_seed_run(runs):
@@ -81,8 +81,9 @@ def test_seed_i_of_a_batch_equals_the_single_seed_run(runs):
 
 
 def test_second_iteration_compiles_nothing(runs):
-    *_, traces = runs
-    assert len(traces) == 1
+    """Each iteration returns a state of the types it took, so its one compiled program runs every iteration."""
+    *_, signatures = runs
+    assert signatures[0] == signatures[1] == signatures[2]
 
 
 def test_evaluation_of_every_seed_in_one_program(runs):
@@ -107,7 +108,7 @@ def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():
     assert state.data.obs.shape[:2] == (1, exp.cfg.trainer.num_iterations * exp.cfg.trainer.num_envs) and state.iteration.shape == (1,)
     plain = exp.trainer.trainer.init(keys[0])
     _close(jax.tree.map(lambda x: x[0], state), plain, rtol=0, atol=0, what="init")
-    batched, m = jax.jit(exp.trainer.collect)(state)
+    batched, m = _collect(exp)(state)
     single, m1 = jax.jit(exp.trainer.trainer.collect)(plain)
     _close(jax.tree.map(lambda x: x[0], batched.data), single.data, what="collection")
     assert {k: np.shape(v) for k, v in m.items()} == {k: (1, *np.shape(v)) for k, v in m1.items()}

@@ -7,13 +7,15 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from gralb_jax import experiment, planners, runtime
 from gralb_jax.configs import get_config
-from gralb_jax.driver import train
+from gralb_jax.driver import signature, train, training_programs
 from gralb_jax.errors import GralbError
+from gralb_jax.programs import Program
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,29 +34,30 @@ def trained(tmp_path_factory):
 
 
 def test_iteration_compiles_once(hc):
+    """The driver's iteration program, compiled once, takes the state it returns: each iteration's state has the
+    types of the one before (a compiled program refuses other types), and a second run of the config in the
+    process reuses the program (`SeedBatch.shared`)."""
     cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 3})
-    trainer = experiment.build(cfg).trainer
-    traces = []
-
-    def counted(state):
-        traces.append(1)
-        return trainer.iteration(state)
-
-    f = jax.jit(counted)
-    state = trainer.init(jax.random.PRNGKey(0)[None])
+    exp = experiment.build(cfg)
+    state = exp.trainer.init(experiment.init_keys(cfg))
+    program = training_programs(exp, state)["iteration"][0]
     sizes = []
     for _ in range(3):
-        state, m = f(state)
+        before = state
+        state, m = program(state)
+        assert signature(state) == signature(before)  # what the compiled program takes
         sizes.append(int(m["data_size"][0]))
-    assert len(traces) == 1
     assert sizes == [cfg.trainer.num_envs * cfg.trainer.episode_length * (i + 1) for i in range(3)]
     assert state.iteration.tolist() == [3]
+    again = experiment.build(cfg.replace(seed=5))
+    assert training_programs(again, again.trainer.init(experiment.init_keys(again.cfg)))["iteration"][0] is program
+    assert training_programs(experiment.build(cfg, reuse=False), state)["iteration"][0] is not program
 
 
 def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
     """The GPU compile options (`cuda_graph_loops`, an autotune level) are compile options only: XLA accepts them
     here and an iteration gives the same state as without them; the CPU's programs get none."""
-    cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 2})
+    cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 3})  # test_iteration_compiles_once's
     on = cfg.replace(**{"execution.cuda_graph_loops": True})
     assert experiment.compiler_options(on) == {} == runtime.compiler_options(True, backend="cpu")
     monkeypatch.delenv("GRALB_JAX_GPU_AUTOTUNE", raising=False)
@@ -72,10 +75,13 @@ def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
     monkeypatch.delenv("GRALB_JAX_GPU_AUTOTUNE")
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_gpu_autotune_level=3")
     assert runtime.compiler_options(False, backend="gpu") == {}  # the user's flag is left to rule
-    trainer = experiment.build(cfg).trainer
-    state = trainer.init(jax.random.PRNGKey(0)[None])
-    outs = [jax.jit(trainer.iteration).lower(state).compile(compiler_options=o)(state) for o in ({}, gpu)]
-    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), *outs)
+    exp = experiment.build(cfg)
+    state = exp.trainer.init(experiment.init_keys(cfg))
+    # the driver's program (shared with test_iteration_compiles_once), and the same one compiled with gpu's options;
+    # each donates its argument
+    with_gpu = Program(exp.trainer.iteration, gpu, donate_argnums=0)(jax.tree.map(jnp.copy, state))
+    plain = training_programs(exp, state)["iteration"][0](state)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), plain, with_gpu)
 
 
 def test_train_chunk_runs_the_same_steps(hc):

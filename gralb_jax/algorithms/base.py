@@ -96,6 +96,15 @@ class SeedBatch:
         self.trainer, self.num_seeds = trainer, num_seeds
         self.cfg, self.env, self.mesh = trainer.cfg, trainer.env, trainer.mesh
         self.checkpoint_extra = trainer.checkpoint_extra
+        self.programs: dict = {}  # what `shared` made: the compiled programs of this trainer's runs
+
+    def shared(self, key, make: Callable[[], Any]) -> Any:
+        """make(), once per hashable key for this trainer: the programs (training iterations, evaluators) that
+        every run of it in this process reuses, traced and compiled once (`experiment.build` shares a trainer
+        between builds of one config)."""
+        if key not in self.programs:
+            self.programs[key] = make()
+        return self.programs[key]
 
     def init(self, keys) -> Any:
         """keys [S] -> the S seeds' initial states."""
