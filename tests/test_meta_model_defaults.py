@@ -131,11 +131,14 @@ def test_a_step_that_hurts_drives_a_free_psi_negative_and_a_bounded_one_to_zero(
     window = Transitions(x, jnp.zeros((M + K, A)), x + 0.5 * sign * x, jnp.ones((M + K,)))
     norm = fit_normalizer(x, window.act, window.next_obs, window.mask)
     opt = optax.adam(0.05)
-    psi, state = params["psi"], opt.init(params["psi"])
-    for _ in range(200):
+
+    def step(carry, _):
+        psi, state = carry
         g = jax.grad(lambda p: learner.train_loss({**params, "psi": p}, norm, window)[0])(psi)
         upd, state = opt.update(g, state)
-        psi = optax.apply_updates(psi, upd)
+        return (optax.apply_updates(psi, upd), state), None
+
+    (psi, _), _ = jax.jit(lambda c: jax.lax.scan(step, c, None, length=200))((params["psi"], opt.init(params["psi"])))
     sizes = np.asarray(jax.tree.leaves(learner.step_sizes({**params, "psi": psi})))
     if psi_param == "free":
         assert sizes.min() < 0

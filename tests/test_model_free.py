@@ -389,8 +389,8 @@ def test_maml_needs_whole_rollouts_per_task_and_a_simulator():
 
 def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     """`train` with a checkpoint per iteration, `--resume` to more iterations and the evaluation on the test
-    tasks; MAML-RL's (two seeds) reports the adaptation rollouts' return as well; PPO's checkpoint holds env
-    states. The first run is a real process (what a user runs); the others call the same main in this one,
+    tasks; MAML-RL's reports the adaptation rollouts' return as well; PPO's checkpoint holds env states. (A
+    policy's seed axis: the grid's TRPO cell, two seeds, in tests/test_grid.py.) The first run is a real process (what a user runs); the others call the same main in this one,
     which shares its imports and built envs."""
     def run(*args, process=False):
         if process:
@@ -423,9 +423,9 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
         np.testing.assert_allclose(qpos[t + 1], np.asarray(s.data.qpos), rtol=1e-4, atol=1e-5)
     wm = tmp_path / "maml"
     out = run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir",
-              str(wm), "--no-progress", "num_seeds=2")
-    res = json.load(open(wm / "eval.json"))["results"]
-    assert len(res) == 2 and all("return_pre_mean" in r["c"] for r in res), out
+              str(wm), "--no-progress")
+    res, = json.load(open(wm / "eval.json"))["results"]
+    assert all(np.isfinite(res[k]["return_pre_mean"]) for k in "abc"), out
     # brax's PPO: its env states (MJX Data with empty arrays) in the checkpoint, restored to resume
     wp = tmp_path / "ppo"
     run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "ppo", "--preset", "tiny", "--workdir", str(wp),
