@@ -2,6 +2,7 @@
 
 import threading
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -54,3 +55,26 @@ def test_progress_without_a_terminal_is_one_line_per_step_and_nothing_when_off(c
     with runtime.phase("compiling", enabled=False):
         pass
     assert capsys.readouterr().err == ""
+
+
+def test_a_trainers_shared_programs_are_made_once_per_key_and_trace_settings():
+    """`SeedBatch.shared` makes a program once per key, and again under other jax trace settings (a matmul
+    precision, float64), where the same function traces to another program."""
+    import types
+
+    from gralb_jax.algorithms.base import SeedBatch
+
+    batch = SeedBatch(types.SimpleNamespace(cfg=None, env=None, mesh=None, checkpoint_extra={}), 1)
+    made = []
+
+    def make():
+        made.append(1)
+        return len(made)
+
+    assert batch.shared("evaluator", make) == batch.shared("evaluator", make) == 1
+    assert batch.shared("other", make) == 2
+    with jax.default_matmul_precision("highest"):
+        assert batch.shared("evaluator", make) == batch.shared("evaluator", make) == 3
+    with jax.enable_x64(True):
+        assert batch.shared("evaluator", make) == 4
+    assert batch.shared("evaluator", make) == 1

@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Mapping, Protocol
 
+import jax
+
 from gralb_jax import sharding as shd
 from gralb_jax.errors import GralbError
 from gralb_jax.numerics import over_seeds
@@ -85,6 +87,14 @@ def merge(*layers: dict) -> dict:
     return out
 
 
+def trace_settings() -> tuple:
+    """jax's settings in force here that change what a function traces to (as `jax.default_matmul_precision` or
+    `jax.enable_x64` set them): a program traced under others is another program."""
+    c = jax.config
+    return (c.jax_enable_x64, c.jax_default_matmul_precision, c.jax_numpy_dtype_promotion, c.jax_default_prng_impl,
+            c.jax_threefry_partitionable)
+
+
 class SeedBatch:
     """S seeds of one Trainer as one compiled program: every leaf of the train state (parameters, psi,
     optimiser state, dataset, normaliser, key) carries a leading [S] axis, and init and iteration (and a
@@ -99,9 +109,10 @@ class SeedBatch:
         self.programs: dict = {}  # what `shared` made: the compiled programs of this trainer's runs
 
     def shared(self, key, make: Callable[[], Any]) -> Any:
-        """make(), once per hashable key for this trainer: the programs (training iterations, evaluators) that
-        every run of it in this process reuses, traced and compiled once (`experiment.build` shares a trainer
-        between builds of one config)."""
+        """make(), once per hashable key for this trainer and jax's trace settings (`trace_settings`): the
+        programs (training iterations, evaluators) that every run of it in this process reuses, traced and
+        compiled once (`experiment.build` shares a trainer between builds of one config)."""
+        key = (key, trace_settings())
         if key not in self.programs:
             self.programs[key] = make()
         return self.programs[key]
