@@ -390,8 +390,8 @@ def test_maml_needs_whole_rollouts_per_task_and_a_simulator():
 def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     """`train` with a checkpoint per iteration, `--resume` to more iterations and the evaluation on the test
     tasks; MAML-RL's reports the adaptation rollouts' return as well; PPO's checkpoint holds env states. (A
-    policy's seed axis: the grid's TRPO cell, two seeds, in tests/test_grid.py.) The first run is a real process (what a user runs); the others call the same main in this one,
-    which shares its imports and built envs."""
+    policy's seed axis: the grid's TRPO cell, two seeds, in tests/test_grid.py.) The first run is a real process
+    (what a user runs); the others call the same main in this one, which shares its imports and built envs."""
     def run(*args, process=False):
         if process:
             out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=900)

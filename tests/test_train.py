@@ -33,7 +33,7 @@ def trained(tmp_path_factory):
     return cfg, workdir, state, history
 
 
-def test_iteration_compiles_once(hc):
+def test_iteration_compiles_once(hc, monkeypatch):
     """The driver's iteration program, compiled once, takes the state it returns: each iteration's state has the
     types of the one before (a compiled program refuses other types), and a second run of the config in the
     process reuses the program (`SeedBatch.shared`)."""
@@ -52,6 +52,12 @@ def test_iteration_compiles_once(hc):
     again = experiment.build(cfg.replace(seed=5))
     assert training_programs(again, again.trainer.init(experiment.init_keys(again.cfg)))["iteration"][0] is program
     assert training_programs(experiment.build(cfg, reuse=False), state)["iteration"][0] is not program
+    # a trainer whose method has been replaced since (a monkeypatch, a reload) is built anew
+    from gralb_jax.algorithms.model_based.meta_train import MetaTrainer
+
+    original = MetaTrainer.iteration
+    monkeypatch.setattr(MetaTrainer, "iteration", lambda self, s: original(self, s))
+    assert experiment.build(cfg).trainer is not again.trainer
 
 
 def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
