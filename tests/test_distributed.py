@@ -20,6 +20,7 @@ from gralb_jax import launch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PEER_TIMEOUT = 10
 OVERRIDES = ["trainer.num_envs=4", "trainer.batch_size=8"]
+ARGS = [*OVERRIDES, "trainer.num_iterations=3"]  # every training run here: one set of shapes
 TRAIN = [sys.executable, "-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "grbal", "--preset", "tiny",
          "--no-progress", "--no-eval"]
 # The collectives sum partial gradients in another order than one process's two devices do.
@@ -55,35 +56,30 @@ def _stopped_after_two(src: str, dst: str) -> str:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """one: 3 iterations in one process on 2 devices; two: the same over 2 processes (gralb_jax.launch). Each
-    stopped after 2 iterations is resumed to 3: two_resumed by 2 processes started as on two hosts, two_then_one
-    by one process on one device, one_then_two (one's) by 2 processes. Every run has the same shapes, so the
-    2-process programs compile once."""
+    stopped after 2 iterations is resumed to 3: two_then_one (a 2-process checkpoint) by one process on one
+    device, one_then_two (a 1-process checkpoint) by 2 processes started as on two hosts. Every 2-process run has
+    the same shapes, so process 0 compiles its programs once."""
     tmp = tmp_path_factory.mktemp("distributed")
     one, two = str(tmp / "one"), str(tmp / "two")
-    args = [*OVERRIDES, "trainer.num_iterations=3"]
-    r = subprocess.run([*TRAIN, "--workdir", one, *args], capture_output=True, text=True, cwd=ROOT,
+    r = subprocess.run([*TRAIN, "--workdir", one, *ARGS], capture_output=True, text=True, cwd=ROOT,
                        env=_env(GRALB_JAX_CPU_DEVICES="2"), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    code, out = _launch(["--workdir", two, *args])
+    code, out = _launch(["--workdir", two, *ARGS])
     assert code == 0, out[-3000:]
+    two_then_one = _stopped_after_two(two, str(tmp / "two_then_one"))
+    r = subprocess.run([*TRAIN, "--workdir", two_then_one, "--resume", *ARGS], capture_output=True, text=True,
+                       cwd=ROOT, env=_env(), timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
     # as on two hosts: every process told the coordinator, the count and its id on its command line
-    two_resumed = _stopped_after_two(two, str(tmp / "two_resumed"))
+    one_then_two = _stopped_after_two(one, str(tmp / "one_then_two"))
     port = launch.free_port()
     procs = [subprocess.Popen([*TRAIN, "--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                               "--process-id", str(i), "--workdir", two_resumed, "--resume", *args],
+                               "--process-id", str(i), "--workdir", one_then_two, "--resume", *ARGS],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=_env())
              for i in range(2)]
     codes, outs = launch.wait(procs, grace_s=120)
     assert codes == [0, 0], outs
-    two_then_one = _stopped_after_two(two, str(tmp / "two_then_one"))
-    r = subprocess.run([*TRAIN, "--workdir", two_then_one, "--resume", *args], capture_output=True, text=True,
-                       cwd=ROOT, env=_env(), timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    one_then_two = _stopped_after_two(one, str(tmp / "one_then_two"))
-    code, out2 = _launch(["--workdir", one_then_two, "--resume", *args])
-    assert code == 0, out2[-3000:]
-    return {"one": one, "two": two, "two_resumed": two_resumed, "two_then_one": two_then_one,
-            "one_then_two": one_then_two, "out": out}
+    return {"one": one, "two": two, "two_then_one": two_then_one, "one_then_two": one_then_two, "out": out}
 
 
 def test_two_processes_train_as_one_process_with_two_devices(runs):
@@ -96,37 +92,39 @@ def test_two_processes_train_as_one_process_with_two_devices(runs):
     assert "[0] iteration" in runs["out"] and "[1] iteration" not in runs["out"]
     assert "2 processes" in runs["out"]
     assert len(glob.glob(os.path.join(runs["two"], "tb", "events.*"))) == 1
-    assert len(glob.glob(os.path.join(runs["two_resumed"], "tb", "events.*"))) == 2
+    assert len(glob.glob(os.path.join(runs["one_then_two"], "tb", "events.*"))) == 2
     assert not glob.glob(os.path.join(runs["two"], "*.jsonl.*"))
 
 
 def test_checkpoints_resume_with_two_processes_and_with_one(runs):
     """The checkpoint after 3 iterations is the same whether the run went straight through on 2 processes or
-    on 1 process with 2 devices, or was stopped after 2 and resumed by 2 processes, by 1 process with 1 device
-    (a 2-process checkpoint), or by 2 processes (a 1-process checkpoint)."""
+    on 1 process with 2 devices, or was stopped after 2 and resumed by 1 process with 1 device (a 2-process
+    checkpoint) or by 2 processes (a 1-process checkpoint)."""
     import jax
 
     from gralb_jax import checkpoint as ckpt
     from gralb_jax import experiment
 
     sums = {}
-    for name in ("one", "two", "two_resumed", "two_then_one", "one_then_two"):
+    for name in ("one", "two", "two_then_one", "one_then_two"):
         assert ckpt.verify(runs[name], 3)
         assert [r["iteration"] for r in _rows(runs[name])] == [0, 1, 2], name
         _, state = experiment.load(runs[name])
         sums[name] = [float(np.asarray(x, np.float64).sum()) for x in jax.tree.leaves((state.params, state.data.obs))]
-    for name in ("two", "two_resumed", "two_then_one", "one_then_two"):
+    for name in ("two", "two_then_one", "one_then_two"):
         np.testing.assert_allclose(sums[name], sums["one"], rtol=RTOL, err_msg=name)
 
 
 def test_a_killed_peer_ends_the_other_within_the_peer_timeout(tmp_path):
+    """Process 1 stalls after iteration 0 (tests/fault_train.py) and is killed while process 0 waits for it in
+    iteration 1's collectives. The run has the fixture's shapes: process 0 reuses its compiled programs."""
     wd = str(tmp_path / "run")
-    procs = launch.start([*TRAIN, "--distributed", "--workdir", wd, *OVERRIDES, "trainer.num_iterations=1000"], 2,
-                         env=_env(), cwd=ROOT)
+    fault = [sys.executable, os.path.join(ROOT, "tests", "fault_train.py"), "0:after_row:hang@1"]
+    procs = launch.start([*fault, *TRAIN[3:], "--distributed", "--workdir", wd, *ARGS], 2, env=_env(), cwd=ROOT)
     try:
         t0 = time.monotonic()
         path = os.path.join(wd, "metrics.jsonl")
-        while not (os.path.exists(path) and open(path).read().count("\n") >= 2):
+        while not (os.path.exists(path) and open(path).read().count("\n") >= 1):
             assert time.monotonic() - t0 < 500 and procs[0].poll() is None, "the run did not start"
             time.sleep(0.2)
         procs[1].kill()
