@@ -30,18 +30,16 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
-    rollout = pg.make_policy_rollout(env, policy, T)
+    rollout = pg.make_batched_policy_rollout(env, policy, T, params_axis=None if prepare is None else 0)
     n = len(tasks)
 
-    def one(key, params, obs_norm, task):
-        key_adapt, key_eval = jax.random.split(key)
-        ret_pre = jnp.float32(jnp.nan)
-        if prepare is not None:
-            params, ret_pre = prepare(key_adapt, params, obs_norm, task)
-        return rollout(key_eval, params, obs_norm, task, True), ret_pre
-
     def program(key, params, obs_norm):
-        return jax.vmap(one, in_axes=(0, None, None, 0))(jax.random.split(key, n), params, obs_norm, batch)
+        key_adapt, key_eval = jnp.moveaxis(jax.vmap(jax.random.split)(jax.random.split(key, n)), 1, 0)
+        if prepare is None:
+            ret_pre = jnp.full((n,), jnp.nan, jnp.float32)
+        else:
+            params, ret_pre = jax.vmap(prepare, in_axes=(0, None, None, 0))(key_adapt, params, obs_norm, batch)
+        return rollout(key_eval, params, obs_norm, batch, True), ret_pre
 
     compiled = Program(over_seeds(program), compiler_options)
 

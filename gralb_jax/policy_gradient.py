@@ -107,21 +107,50 @@ class Paths:
     diverged: jax.Array | None = None
 
 
-def make_policy_rollout(env, policy, episode_length: int):
-    """`rollout(key, params, obs_norm, task, deterministic) -> Paths` of one episode (leaves [T, ...]):
-    actions from `policy.act` (a sample, or the mean with `deterministic`), clipped to [-1, 1] for the env."""
+def _policy_rollout_parts(env, policy, episode_length: int):
+    """(start, run) of one episode: start(key, task) -> (reset state, action keys [T]);
+    run(state, keys, params, obs_norm, deterministic) -> Paths."""
 
-    def rollout(key, params, obs_norm, task, deterministic=False):
+    def start(key, task):
         key_reset, key_act = jax.random.split(key)
-        s0 = env.reset(key_reset, task)
+        return env.reset(key_reset, task), jax.random.split(key_act, episode_length)
 
+    def run(s0, keys, params, obs_norm, deterministic):
         def body(s, key_t):
             act = policy.act(params, obs_norm, s.obs, key_t, deterministic)
             s1 = env.step(s, jnp.clip(act, -1.0, 1.0))
             return s1, (s.obs, act, s1.reward, s1.diverged)
 
-        _, (obs, act, rew, diverged) = jax.lax.scan(body, s0, jax.random.split(key_act, episode_length))
+        _, (obs, act, rew, diverged) = jax.lax.scan(body, s0, keys)
         return Paths(obs, act, rew, diverged)
+
+    return start, run
+
+
+def make_policy_rollout(env, policy, episode_length: int):
+    """`rollout(key, params, obs_norm, task, deterministic) -> Paths` of one episode (leaves [T, ...]):
+    actions from `policy.act` (a sample, or the mean with `deterministic`), clipped to [-1, 1] for the env."""
+    start, run = _policy_rollout_parts(env, policy, episode_length)
+
+    def rollout(key, params, obs_norm, task, deterministic=False):
+        s0, keys = start(key, task)
+        return run(s0, keys, params, obs_norm, deterministic)
+
+    return rollout
+
+
+def make_batched_policy_rollout(env, policy, episode_length: int, params_axis: int | None = None):
+    """`make_policy_rollout`'s rollout vmapped over (keys [N], tasks [N]) and, with params_axis 0, params:
+    `rollout(keys, params, obs_norm, tasks, deterministic) -> Paths` (leaves [N, T, ...]). The resets run in one
+    vmap and the episodes in another (`online.make_batched_rollout` says why: vmap then batches the scan's body
+    once)."""
+    start, run = _policy_rollout_parts(env, policy, episode_length)
+
+    def rollout(keys, params, obs_norm, tasks, deterministic=False):
+        s0, step_keys = jax.vmap(start)(keys, tasks)
+        s0 = s0.replace(step=s0.step[0])  # every reset starts at step 0
+        axes = jax.tree.map(lambda _: 0, s0).replace(step=None)
+        return jax.vmap(run, in_axes=(axes, 0, params_axis, None, None))(s0, step_keys, params, obs_norm, deterministic)
 
     return rollout
 

@@ -44,12 +44,16 @@ def ant():
     return envs.make("ant_crippled")
 
 
-# The files with the most work first (seconds of worker time in a full run on the 2-core CPU: model_free
-# 620, train 460, envs 430, seeds 330, faults 310, bench 300, distributed 230, grid 210, workers 200), so the
-# last file to start is a short one and the workers finish together (`make test` keeps this order:
-# --no-loadscope-reorder).
-HEAVY_FIRST = ("test_model_free.py", "test_train.py", "test_envs.py", "test_seeds.py", "test_faults.py",
-               "test_bench.py", "test_distributed.py", "test_grid.py", "test_workers.py")
+# The files by their work, most first (CPU seconds of the test and the processes it starts, in a full run from a
+# cold cache on the 2-core CPU: envs 330, distributed 310, grid 250, model_free 230, train 230, workers 160,
+# faults 140, shifts 110, seeds 100, bench 85, brax_adapter 85, sharding 80, then 40 or less): xdist hands each
+# worker the next file as it finishes one, so the last files to start are short and the workers finish together
+# (`make test` keeps this order: --no-loadscope-reorder).
+HEAVY_FIRST = ("test_envs.py", "test_distributed.py", "test_grid.py", "test_model_free.py", "test_train.py",
+               "test_workers.py", "test_faults.py", "test_shifts.py", "test_seeds.py", "test_bench.py",
+               "test_brax_adapter.py", "test_sharding.py", "test_online.py", "test_adaptation_options.py",
+               "test_gpu_plan.py", "test_instruments.py", "test_planners.py", "test_robot.py",
+               "test_meta_model_defaults.py", "test_architecture.py", "test_update_rules.py", "test_render.py")
 
 
 def pytest_collection_modifyitems(config, items):

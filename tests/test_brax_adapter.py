@@ -21,7 +21,8 @@ def test_adapter_matches_env_and_samples_tasks(hc):
 
 
 def test_brax_ppo_trains_on_our_env(hc):
-    """brax's own PPO, unchanged, runs a few iterations on hc_disabled with per-episode tasks."""
+    """brax's own PPO, unchanged, runs a few iterations on hc_disabled with per-episode tasks, then its one
+    evaluation (num_evals=1: none before training)."""
     from brax.training.agents.ppo import train as ppo
 
     from gralb_jax.brax_adapter import brax_jax_compat
@@ -31,7 +32,7 @@ def test_brax_ppo_trains_on_our_env(hc):
     with brax_jax_compat():
         make_policy, params, metrics = ppo.train(
             environment=BraxAdapter(hc), num_timesteps=640, episode_length=20, num_envs=4, batch_size=4,
-            num_minibatches=2, unroll_length=10, num_updates_per_batch=1, num_evals=2, num_eval_envs=2,
+            num_minibatches=2, unroll_length=10, num_updates_per_batch=1, num_evals=1, num_eval_envs=2,
             seed=0, progress_fn=lambda step, m: progress.append((step, dict(m))))
     assert hasattr(jax, "device_put_replicated") == had_attr  # the shim leaves jax as it found it
     assert progress[-1][0] >= 640  # PPO stepped our env at least num_timesteps times

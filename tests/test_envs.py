@@ -81,26 +81,45 @@ def _mjx_rollout(env, task, key, actions):
 B = 6  # tasks per batched rollout: the most any test below needs (parity + 3 test tasks + a train task)
 
 
+def vmapped_episodes(reset, body):
+    """jit of a vmapped episode: (reset args [N, ...], xs [N, T, ...]) -> (reset states, scan(body) outputs) for
+    reset(*args) -> EnvState. The resets run in one vmap and the scans in another, as
+    `online.make_batched_rollout` runs them: a scan started from a carry batched in every leaf but the step
+    counter is batched once, where one started from a reset in the same vmap is batched twice."""
+
+    def episodes(args, xs):
+        s = jax.vmap(reset)(*args)
+        s = s.replace(step=s.step[0])  # every reset starts at step 0
+        axes = jax.tree.map(lambda _: 0, s).replace(step=None)
+        return s, jax.vmap(lambda s, x: jax.lax.scan(body, s, x)[1], in_axes=(axes, 0))(s, xs)
+
+    return jax.jit(episodes)
+
+
 @functools.lru_cache(maxsize=None)
 def _batched(name):
-    """(jit(vmap(reset + STEPS steps)), trace log, env) for env `name`: one compiled program per env serves
+    """(jitted vmap of reset + STEPS steps, trace log, env) for env `name`: one compiled program per env serves
     every float32 rollout test below. Per element: key, task, a qpos shift applied after reset, actions
     [STEPS, nu]; returns the reset (qpos, qvel) and the per-step (qpos, qvel, obs)."""
     env = envs.make(name)
     traces = []
 
-    def one(key, task, qpos_shift, actions):
+    def reset(key, task, qpos_shift):
         traces.append(1)
         s = env.reset(key, task)
-        s = s.replace(data=s.data.replace(qpos=s.data.qpos + qpos_shift))
+        return s.replace(data=s.data.replace(qpos=s.data.qpos + qpos_shift))
 
-        def body(s, a):
-            s = env.step(s, a)
-            return s, (s.data.qpos, s.data.qvel, s.obs)
+    def body(s, a):
+        s = env.step(s, a)
+        return s, (s.data.qpos, s.data.qvel, s.obs)
 
-        return (s.data.qpos, s.data.qvel), jax.lax.scan(body, s, actions)[1]
+    run = vmapped_episodes(reset, body)
 
-    return jax.jit(jax.vmap(one)), traces, env
+    def f(keys, tasks, shifts, actions):
+        s, outs = run((keys, tasks, shifts), actions)
+        return (s.data.qpos, s.data.qvel), outs
+
+    return f, traces, env
 
 
 def _rollout(name, tasks, actions=None, qpos_shift=None, seed=3):
@@ -482,17 +501,16 @@ def test_ant_far_off_starts_differ_only_by_unconverged_solves():
             env = envs.AntEnv(iterations=it, ls_iterations=ls)
             task = env.constant_task(env.crippled_leg(1))
 
-            def one(shift, env=env, task=task):
+            def reset(shift, env=env, task=task):
                 s = env.reset(jax.random.PRNGKey(3), task)
-                s = s.replace(data=s.data.replace(qpos=s.data.qpos + shift))
+                return s.replace(data=s.data.replace(qpos=s.data.qpos + shift))
 
-                def body(s, a):
-                    s = env.step(s, a)
-                    return s, jnp.concatenate([s.data.qpos, s.data.qvel])
+            def body(s, a, env=env):
+                s = env.step(s, a)
+                return s, jnp.concatenate([s.data.qpos, s.data.qvel])
 
-                return s.data.qpos, s.data.qvel, jax.lax.scan(body, s, jnp.asarray(acts))[1]
-
-            q0, v0, traj = (np.asarray(x) for x in jax.jit(jax.vmap(one))(jnp.asarray(shifts)))
+            s0, traj = vmapped_episodes(reset, body)((jnp.asarray(shifts),), jnp.stack([jnp.asarray(acts)] * len(shifts)))
+            q0, v0, traj = (np.asarray(x) for x in (s0.data.qpos, s0.data.qvel, traj))
             for i in range(len(shifts)):
                 err = np.abs(traj[i] - _c_engine_rollout(env, env.crippled_leg(1), q0[i], v0[i], acts))
                 assert err[:, :15].max() < tq and err[:, 15:].max() < tv, (it, i, err[:, :15].max(), err[:, 15:].max())

@@ -232,6 +232,24 @@ def _train(env, trainer_cls, cfg, policy, iterations, sample_task=None):
     return trainer, state, rows
 
 
+def test_batched_policy_rollout_is_the_single_rollout_vmapped():
+    """`make_batched_policy_rollout` (resets and episodes in two vmaps) against `make_policy_rollout` vmapped, with
+    parameters shared and per env, sampled and mean actions."""
+    env = PointGoal()
+    policy = pg.Policy(pg.PolicyConfig(hidden_sizes=(8,)), env.observation_size, env.action_size)
+    params = policy.init(jax.random.PRNGKey(0))
+    norm = pg.init_state(policy, jax.random.PRNGKey(0)).obs_norm
+    tasks = jax.vmap(env.sample_train_task)(jax.random.split(jax.random.PRNGKey(1), 3))
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    one = pg.make_policy_rollout(env, policy, 5)
+    per_env = jax.tree.map(lambda p: jnp.stack([p, 2 * p, -p]), params)
+    for axis, p in ((None, params), (0, per_env)):
+        batched = pg.make_batched_policy_rollout(env, policy, 5, params_axis=axis)
+        for det in (False, True):
+            want = jax.vmap(one, in_axes=(0, axis, None, 0, None))(keys, p, norm, tasks, det)
+            jax.tree.map(np.testing.assert_array_equal, batched(keys, p, norm, tasks, det), want)
+
+
 def test_trpo_learns_to_reach_a_fixed_goal():
     env = PointGoal()
     task = env.goal_task([0.6, -0.4])
@@ -416,11 +434,16 @@ def test_trpo_and_maml_train_resume_and_evaluate_through_the_cli(tmp_path):
     qpos = render.rollout_qpos(env, task, 6, jax.random.PRNGKey(4), str(wd))
     exp, state = experiment.load(str(wd))
     state = jax.tree.map(lambda x: x[0], state)
-    step, dist = jax.jit(env.step), jax.jit(exp.policy.dist)
-    s = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(4))[0], task)  # committed, as step returns it
-    for t in range(6):
-        s = step(s, jnp.clip(dist(state.params, state.obs_norm, s.obs)[0], -1.0, 1.0))
-        np.testing.assert_allclose(qpos[t + 1], np.asarray(s.data.qpos), rtol=1e-4, atol=1e-5)
+
+    def replay(key):  # each step under the mean action at the observation it reached, in one program
+        def body(s, _):
+            s = env.step(s, jnp.clip(exp.policy.dist(state.params, state.obs_norm, s.obs)[0], -1.0, 1.0))
+            return s, s.data.qpos
+
+        return jax.lax.scan(body, env.reset(key, task), None, length=6)[1]
+
+    want = jax.jit(replay)(jax.random.split(jax.random.PRNGKey(4))[0])
+    np.testing.assert_allclose(qpos[1:], np.asarray(want), rtol=1e-4, atol=1e-5)
     wm = tmp_path / "maml"
     out = run("-m", "gralb_jax.train", "--env", "hc_disabled", "--algo", "maml", "--preset", "tiny", "--workdir",
               str(wm), "--no-progress")

@@ -107,6 +107,11 @@ def test_batched_rollout_compiles_once(hc):
     assert len(traces) == 1
     assert out.reward.shape == (2, T)
     assert np.isfinite(np.asarray(out.err_post)).all()
+    # the batched rollout (resets and episodes in two vmaps) computes what the single-env one vmapped does
+    one = online.make_rollout(hc, learner, cfg.planner, cfg.learner.M, cfg.learner.K, T)
+    want = jax.jit(jax.vmap(one, in_axes=(0, None, None, 0, None)))(jax.random.split(jax.random.PRNGKey(2), 2),
+                                                                   params, norm, batch, jnp.bool_(False))
+    jax.tree.map(np.testing.assert_array_equal, out, want)
 
 
 def test_fused_planner_rollout_drives_the_batch_as_the_scan_one(hc):

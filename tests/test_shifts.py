@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from test_envs import _c_engine_rollout, float64  # the C reference of the env tests
+from test_envs import _c_engine_rollout, float64, vmapped_episodes  # the C reference of the env tests
 
 from experiments import model_check, reproduce
 from experiments.cells import Cell
@@ -53,16 +53,14 @@ def test_shift_extremes_match_c_engine_float64(name):
         tasks = jax.tree.map(lambda *x: jnp.stack(x), *[env.constant_task(p) for p in plist])
         acts = jnp.asarray(_actions(env.action_size))
 
-        def one(task):
-            s = env.reset(jax.random.PRNGKey(3), task)
+        def body(s, a):
+            s = env.step(s, a)
+            return s, jnp.concatenate([s.data.qpos, s.data.qvel])
 
-            def body(s, a):
-                s = env.step(s, a)
-                return s, jnp.concatenate([s.data.qpos, s.data.qvel])
-
-            return s.data.qpos, s.data.qvel, jax.lax.scan(body, s, acts)[1]
-
-        q0, v0, traj = (np.asarray(x) for x in jax.jit(jax.vmap(one))(tasks))
+        n = len(plist)
+        s0, traj = vmapped_episodes(env.reset, body)((jnp.stack([jax.random.PRNGKey(3)] * n), tasks),
+                                                    jnp.stack([acts] * n))
+        q0, v0, traj = (np.asarray(x) for x in (s0.data.qpos, s0.data.qvel, traj))
         assert traj.dtype == np.float64
         nq = env.mj_model.nq
         finals = []
@@ -291,15 +289,12 @@ def test_every_test_task_and_a_training_draw_step_in_float32(name):
     batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
     acts = jnp.asarray(_actions(env.action_size)[:60])
 
-    def one(key, task):
-        s = env.reset(key, task)
-        def body(s, a):
-            s = env.step(s, a)
-            return s, s.obs
+    def body(s, a):
+        s = env.step(s, a)
+        return s, s.obs
 
-        return jax.lax.scan(body, s, acts)[1]
-
-    obs = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), len(tasks)), batch))
+    keys = jax.random.split(jax.random.PRNGKey(0), len(tasks))
+    obs = np.asarray(vmapped_episodes(env.reset, body)((keys, batch), jnp.stack([acts] * len(tasks)))[1])
     assert obs.dtype == np.float32 and np.isfinite(obs).all()
     assert np.abs(obs[:-1, -1] - obs[1:, -1]).max() > 1e-3  # the tasks differ
 

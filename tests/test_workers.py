@@ -150,7 +150,8 @@ def test_a_killed_parent_takes_its_workers_with_it(tmp_path, capsys):
 def test_a_grid_stopped_mid_cell_leaves_no_worker_and_a_rerun_completes_it(tmp_path):
     """A real `experiments.reproduce --jobs 2` stopped with SIGTERM while both cells train: no worker outlives it,
     its lock is gone, no results file is half-written; the same command then completes the grid (each stopped
-    cell resuming from its checkpoints)."""
+    cell resuming from its checkpoints). The cells and sizes are test_grid's (MB and its oracle, two seeds), whose
+    compiled programs the compilation cache may already hold."""
     import json
     import signal
     import subprocess
@@ -161,11 +162,11 @@ def test_a_grid_stopped_mid_cell_leaves_no_worker_and_a_rerun_completes_it(tmp_p
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = str(tmp_path / "grid")
-    cmd = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny", "--seeds", "1", "--envs", "hc_disabled",
-           "--algos", "mb,grbal", "--iteration-episodes", "0", "--eval-episodes", "1", "--jobs", "2", "--no-progress",
+    cmd = [sys.executable, "-m", "experiments.reproduce", "--preset", "tiny", "--seeds", "2", "--cells",
+           "hc_disabled__mb,hc_disabled__mb_oracle_a", "--iteration-episodes", "0", "--jobs", "2", "--no-progress",
            "--out", out]
     p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    rows = [os.path.join(out, "runs", f"hc_disabled__{c}", "metrics.jsonl") for c in ("mb", "grbal")]
+    rows = [os.path.join(out, "runs", f"hc_disabled__{c}", "metrics.jsonl") for c in ("mb", "mb_oracle_a")]
     deadline = time.monotonic() + 400
     while time.monotonic() < deadline and not all(os.path.exists(r) and os.path.getsize(r) for r in rows):
         assert p.poll() is None, p.communicate()
@@ -183,4 +184,4 @@ def test_a_grid_stopped_mid_cell_leaves_no_worker_and_a_rerun_completes_it(tmp_p
     r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert sorted(f for f in os.listdir(out) if f.endswith(".json")) == [
-        "hc_disabled__grbal.json", "hc_disabled__mb.json", "hc_disabled__mbde.json"]
+        "hc_disabled__mb.json", "hc_disabled__mb_oracle_a.json", "hc_disabled__mbde.json"]

@@ -44,6 +44,7 @@ class TRPOTrainer:
         self.sample_task = sample_task if sample_task is not None else env.sample_train_task
         self.mesh = mesh if mesh is not None else shd.data_mesh()
         self.rollout = pg.make_policy_rollout(env, self.policy, cfg.episode_length)
+        self.batched_rollout = pg.make_batched_policy_rollout(env, self.policy, cfg.episode_length)
 
     def init(self, key) -> pg.PolicyState:
         return shd.place(pg.init_state(self.policy, key), key, self.mesh)
@@ -54,7 +55,7 @@ class TRPOTrainer:
         pool = jax.vmap(self.sample_task)(jax.random.split(key_task, cfg.num_tasks))
         tasks = jax.tree.map(lambda x: x[jnp.arange(cfg.num_envs) % cfg.num_tasks], pool)
         keys = jax.random.split(key_roll, cfg.num_envs)
-        paths = jax.vmap(self.rollout, in_axes=(0, None, None, 0))(keys, state.params, state.obs_norm, tasks)
+        paths = self.batched_rollout(keys, state.params, state.obs_norm, tasks)
         # Predict, then fit: an iteration's paths are not scored by a baseline fitted to them.
         adv = pg.centred(pg.baseline_advantages(state.baseline_norm, paths, state.baseline, pcfg.discount,
                                                 pcfg.gae_lambda))

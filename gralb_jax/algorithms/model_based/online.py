@@ -107,22 +107,21 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
     return step
 
 
-def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
-    """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
-
-    explore (a traced bool) replaces the planner by uniform random actions (iteration 0 of Alg. 1)
-    without changing the compiled program. vmap it over (key, task) to run many envs.
-    """
+def _make_rollout_parts(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
+    """(start, run) of one env's rollout: start(key, task) -> (carry, step keys [T]): the reset state, an empty
+    history and the planner's warm start; run(carry, step keys, params, norm, explore) -> Rollout."""
     A, O = env.action_size, env.observation_size
     W = M + K
+    empty = History.create(max(W, 1), O, A)
+    control_step = make_control_step(learner, planner_cfg)
 
-    def rollout(key, params, norm, task, explore) -> Rollout:
+    def start(key, task):
         key_reset, key_steps = jax.random.split(key)
-        state = env.reset(key_reset, task)
-        hist = empty = History.create(max(W, 1), O, A)
-        mean = planners.init_plan(planner_cfg, A)
+        carry = (env.reset(key_reset, task), empty, planners.init_plan(planner_cfg, A))
+        return carry, jax.random.split(key_steps, episode_length)
+
+    def run(carry, keys, params, norm, explore) -> Rollout:
         pre_model = learner.unadapted(params)
-        control_step = make_control_step(learner, planner_cfg)
 
         def body(carry, key_t):
             state, hist, mean = carry
@@ -150,16 +149,45 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
                    pred.astype(jnp.float32), nxt.diverged)
             return (nxt, hist, mean), out
 
-        _, outs = jax.lax.scan(body, (state, hist, mean), jax.random.split(key_steps, episode_length))
+        _, outs = jax.lax.scan(body, carry, keys)
         return Rollout(*outs)
+
+    return start, run
+
+
+def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
+    """Return `rollout(key, params, norm, task, explore) -> Rollout` for one env.
+
+    explore (a traced bool) replaces the planner by uniform random actions (iteration 0 of Alg. 1)
+    without changing the compiled program. vmap it over (key, task) to run many envs, or use
+    `make_batched_rollout`.
+    """
+    start, run = _make_rollout_parts(env, learner, planner_cfg, M, K, episode_length)
+
+    def rollout(key, params, norm, task, explore) -> Rollout:
+        carry, keys = start(key, task)
+        return run(carry, keys, params, norm, explore)
 
     return rollout
 
 
 def make_batched_rollout(env, learner, planner_cfg, M: int, K: int, episode_length: int):
-    """vmapped rollout: (keys [N], params, norm, tasks [N], explore) -> Rollout [N, T, ...]."""
-    one = make_rollout(env, learner, planner_cfg, M, K, episode_length)
-    return jax.vmap(one, in_axes=(0, None, None, 0, None))
+    """vmapped rollout: (keys [N], params, norm, tasks [N], explore) -> Rollout [N, T, ...].
+
+    `make_rollout`'s result, computed as the resets in one vmap and the episodes in another. The episodes' scan
+    then starts from a carry batched in every leaf but the step counter (the same for every env), so vmap
+    batches its body once. Reset inside the same vmap, most of the physics state's leaves start unbatched and
+    become batched in the body, and vmap batches the body a second time: a third of a collection's trace."""
+    start, run = _make_rollout_parts(env, learner, planner_cfg, M, K, episode_length)
+
+    def batched(keys, params, norm, tasks, explore):
+        (state, hist, mean), step_keys = jax.vmap(start)(keys, tasks)
+        carry = (state.replace(step=state.step[0]), hist, mean)  # every reset starts at step 0
+        axes = jax.tree.map(lambda _: 0, carry)
+        axes = (axes[0].replace(step=None), *axes[1:])
+        return jax.vmap(run, in_axes=(axes, 0, None, None, None))(carry, step_keys, params, norm, explore)
+
+    return batched
 
 
 __all__ = ["History", "Rollout", "make_batched_rollout", "make_control_step", "make_rollout", "masked_mean_median",
