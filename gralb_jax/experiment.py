@@ -277,14 +277,19 @@ def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_l
         raise GralbError(f"{exp.cfg.env} is evaluated on its simulated robot: python -m gralb_jax.robot evaluate")
     cfg = exp.cfg
     T = episode_length or eval_episode_length(cfg)
-    make = lambda: exp.algorithm.evaluator(exp.env, exp.agent, cfg.sections(), letters, episodes, T,  # noqa: E731
-                                           compiler_options(cfg), detail)
+    make = lambda d=detail: exp.algorithm.evaluator(exp.env, exp.agent, cfg.sections(), letters, episodes, T,  # noqa: E731
+                                                    compiler_options(cfg), d)
     if isinstance(letters, dict):  # a task table of the caller's own
         return make()
     # One evaluator per (test-time config, tasks, sizes) on the trainer, which a build of the same config shares:
-    # its program is compiled once in a process.
-    key = ("evaluator", cfg.replace(seed=0), id(exp.agent), tuple(letters), episodes, T, detail)
-    return exp.trainer.shared(key, make)
+    # its program is compiled once in a process. detail only changes what the host keeps of the results, so
+    # the evaluators with and without it run one program (`with_detail`, where the algorithm's evaluator has it).
+    key = ("evaluator", cfg.replace(seed=0), id(exp.agent), tuple(letters), episodes, T)
+    plain = exp.trainer.shared(key, make if not detail else lambda: make(False))
+    if not detail:
+        return plain
+    return exp.trainer.shared((*key, "detail"), lambda: plain.with_detail(True) if hasattr(plain, "with_detail")
+                              else make(True))
 
 
 def table_title(cfg: Config) -> str:

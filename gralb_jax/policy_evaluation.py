@@ -25,7 +25,8 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
 
     prepare(key, params, obs_norm, task) -> (params, return_pre): what the algorithm does on the task before
     the episode (MAML-RL: rollouts and its inner step; "return_pre_mean" is their return); None acts with
-    the trained params."""
+    the trained params. `evaluate_fn.with_detail(d)` is the same evaluator with detail d, on the same compiled
+    program."""
     T = episode_length
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
@@ -43,15 +44,21 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
 
     compiled = Program(over_seeds(program), compiler_options)
 
-    def evaluate_fn(keys, params, obs_norm):
-        t0 = time.perf_counter()
-        paths, ret_pre = jax.device_get(compiled(keys, params, obs_norm))
-        seconds = time.perf_counter() - t0
-        return [{**summarise_paths(env, per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
-                 "_seconds": seconds} for s in range(paths.reward.shape[0])]
+    def with_detail(detail: bool):
+        """The evaluator with or without detail, on the same program (detail is what the host keeps)."""
 
-    evaluate_fn.precompile = compiled.precompile
-    return evaluate_fn
+        def evaluate_fn(keys, params, obs_norm):
+            t0 = time.perf_counter()
+            paths, ret_pre = jax.device_get(compiled(keys, params, obs_norm))
+            seconds = time.perf_counter() - t0
+            return [{**summarise_paths(env, per_seed(paths, s), ret_pre[s], table, episodes, T, detail),
+                     "_seconds": seconds} for s in range(paths.reward.shape[0])]
+
+        evaluate_fn.precompile = compiled.precompile
+        evaluate_fn.with_detail = with_detail
+        return evaluate_fn
+
+    return with_detail(detail)
 
 
 def policy_evaluate(fn):
@@ -61,6 +68,7 @@ def policy_evaluate(fn):
         return fn(keys, state.params, state.obs_norm)
 
     evaluate.precompile = lambda keys, state, explore=False: fn.precompile(keys, state.params, state.obs_norm)
+    evaluate.with_detail = lambda detail: policy_evaluate(fn.with_detail(detail))
     return evaluate
 
 

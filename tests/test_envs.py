@@ -154,7 +154,9 @@ def _parity(env, params):
     return err[:, :nq].max(), err[:, nq:].max(), traj.dtype
 
 
-@pytest.mark.parametrize("name,cls,params_fn", CASES)
+# The ant's float64 parity case is the unshifted start of `test_ant_far_off_starts_differ_only_by_unconverged_solves`,
+# in that test's program.
+@pytest.mark.parametrize("name,cls,params_fn", [c for c in CASES if c[0] != "ant_crippled"])
 def test_matches_c_engine_float64(name, cls, params_fn):
     with jax.enable_x64(True):
         env = cls()
@@ -491,10 +493,11 @@ def test_ant_far_off_starts_differ_only_by_unconverged_solves():
     """From far-off starts (hips beyond their limits, the torso dropped from up to 0.5 m higher) the ant's float64
     trajectories agree with C to 1e-6 at the env's 4 Newton iterations, and to rounding (1e-11) at 50: the
     difference is the two engines' unconverged iterates at contact events, not the physics. (The 1.3e-5 seen
-    before came from the C reference's action map computed partly in float32: `_c_engine_rollout`.)"""
+    before came from the C reference's action map computed partly in float32: `_c_engine_rollout`.) Beside them,
+    the unshifted start is the ant's float64 parity case of `test_matches_c_engine_float64` (TOL64)."""
     rng = np.random.default_rng(0)
-    shifts = np.zeros((6, 15))
-    shifts[:, 7:], shifts[:, 2] = rng.normal(0, 0.4, (6, 8)), rng.uniform(0, 0.5, 6)
+    shifts = np.zeros((7, 15))  # row 0: no shift
+    shifts[1:, 7:], shifts[1:, 2] = rng.normal(0, 0.4, (6, 8)), rng.uniform(0, 0.5, 6)
     acts = _actions(8)
     with float64():
         for (it, ls), (tq, tv) in (((4, 10), (1e-6, 5e-6)), ((50, 50), (1e-11, 1e-11))):
@@ -511,6 +514,11 @@ def test_ant_far_off_starts_differ_only_by_unconverged_solves():
 
             s0, traj = vmapped_episodes(reset, body)((jnp.asarray(shifts),), jnp.stack([jnp.asarray(acts)] * len(shifts)))
             q0, v0, traj = (np.asarray(x) for x in (s0.data.qpos, s0.data.qvel, traj))
+            assert traj.dtype == np.float64
             for i in range(len(shifts)):
-                err = np.abs(traj[i] - _c_engine_rollout(env, env.crippled_leg(1), q0[i], v0[i], acts))
-                assert err[:, :15].max() < tq and err[:, 15:].max() < tv, (it, i, err[:, :15].max(), err[:, 15:].max())
+                ref = _c_engine_rollout(env, env.crippled_leg(1), q0[i], v0[i], acts)
+                assert np.abs(ref[-1] - ref[0]).max() > 0.1  # the trajectory is not trivially at rest
+                err = np.abs(traj[i] - ref)
+                want = TOL64["ant_crippled"] if (i, it) == (0, 4) else (tq, tv)
+                assert err[:, :15].max() < want[0] and err[:, 15:].max() < want[1], (
+                    it, i, err[:, :15].max(), err[:, 15:].max())

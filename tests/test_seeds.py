@@ -97,6 +97,17 @@ def test_evaluation_of_every_seed_in_one_program(runs):
             np.testing.assert_allclose(res[i][letter]["returns"], alone[letter]["returns"], rtol=2e-3, atol=2e-3)
             np.testing.assert_allclose(res[i][letter]["err_post"], alone[letter]["err_post"], rtol=2e-3, atol=1e-5)
             assert len(res[i][letter]["err_pre_t"]) == 24 and sum(res[i][letter]["hist_post"]) > 0
+    # Without detail, the same evaluation from the same program: nothing traced again, the host keeps less.
+    traced, listening = [], [True]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, s, **kw: traced.append(kw.get("fun_name")) if listening[0] and event.endswith("trace_duration") else None)
+    plain = experiment.evaluate(batch, state, ["a", "c"], 2, keys, 24)
+    listening[0] = False
+    assert "program" not in traced, traced
+    for i in range(SEEDS):
+        for letter in ("a", "c"):
+            assert plain[i][letter]["return_mean"] == res[i][letter]["return_mean"]
+            assert "err_pre_t" not in plain[i][letter] and "_episodes" not in plain[i]
 
 
 def test_one_seed_is_the_single_seed_trainer_with_the_axis_added():

@@ -62,7 +62,7 @@ def test_iteration_compiles_once(hc, monkeypatch):
 
 def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
     """The GPU compile options (`cuda_graph_loops`, an autotune level) are compile options only: XLA accepts them
-    here and an iteration gives the same state as without them; the CPU's programs get none."""
+    here and a meta-training step gives the same state as without them; the CPU's programs get none."""
     cfg = get_config("hc_disabled", "mb", "tiny", **{"trainer.num_iterations": 3})  # test_iteration_compiles_once's
     on = cfg.replace(**{"execution.cuda_graph_loops": True})
     assert experiment.compiler_options(on) == {} == runtime.compiler_options(True, backend="cpu")
@@ -83,10 +83,13 @@ def test_gpu_compile_options_compile_and_change_no_result(hc, monkeypatch):
     assert runtime.compiler_options(False, backend="gpu") == {}  # the user's flag is left to rule
     exp = experiment.build(cfg)
     state = exp.trainer.init(experiment.init_keys(cfg))
-    # the driver's program (shared with test_iteration_compiles_once), and the same one compiled with gpu's options;
-    # each donates its argument
-    with_gpu = Program(exp.trainer.iteration, gpu, donate_argnums=0)(jax.tree.map(jnp.copy, state))
-    plain = training_programs(exp, state)["iteration"][0](state)
+    # an iteration's data from the driver's program (shared with test_iteration_compiles_once); then its
+    # meta-training compiled with gpu's options and without (the physics-free part: a short compile), each
+    # donating its argument
+    state, _ = training_programs(exp, state)["iteration"][0](state)
+    with_gpu = Program(exp.trainer.meta_train, gpu, donate_argnums=0)(jax.tree.map(jnp.copy, state))
+    plain = Program(exp.trainer.meta_train, donate_argnums=0)(state)
+    assert int(plain[1]["train_steps"][0]) > 0  # the step trained on data
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), plain, with_gpu)
 
 

@@ -45,7 +45,7 @@ class Algorithm:
       distribution), arrays / num_paths an offline env's data or its size.
     evaluator(env, agent, sections, letters, episodes, episode_length, compiler_options, detail) ->
       fn(keys [S, 2], state, explore) -> a list of S {letter: stats}: Algorithm 2 (model-based), or the
-      policy's episodes, on test tasks.
+      policy's episodes, on test tasks; fn.with_detail(d), where it has one, is fn with detail d on fn's program.
     model_based: a dynamics model and a planner (Algorithm 1), or a policy.
     takes_data: the run chooses its training tasks or data (the `data` section: train_task,
       train_force_range, an offline env's dataset).

@@ -43,10 +43,16 @@ def _build(env, sections, mesh=None, sample_task=None, arrays=None, num_paths=No
 def _evaluator(env, learner, sections, letters, episodes, episode_length, compiler_options=None, detail=False):
     fn = model_evaluation.make_model_evaluator(env, learner, sections["planner"], learner.M, learner.K, letters, episodes,
                                    episode_length, compiler_options, detail)
+    return _on_state(fn)
+
+
+def _on_state(fn):
+    """`evaluate(keys, state, explore=False)` of a `make_model_evaluator` fn on a training state."""
     def evaluate(keys, state, explore=False):
         return fn(keys, state.params, state.norm, explore)
 
     evaluate.precompile = lambda keys, state, explore=False: fn.precompile(keys, state.params, state.norm, explore)
+    evaluate.with_detail = lambda detail: _on_state(fn.with_detail(detail))
     return evaluate
 
 

@@ -61,25 +61,32 @@ def make_model_evaluator(env: Env, learner, planner_cfg: planners.PlannerConfig,
                    episodes: int, episode_length: int, compiler_options: dict | None = None, detail: bool = False):
     """`evaluate_fn(keys, params, norm, explore=False)`: the results of `evaluate` from one program compiled
     once, for evaluating a run after every iteration. With detail, each seed's results also hold
-    `_episodes`: {EPISODE_FIELDS: [len(letters) * episodes, T, ...]} host arrays of its episodes."""
+    `_episodes`: {EPISODE_FIELDS: [len(letters) * episodes, T, ...]} host arrays of its episodes.
+    `evaluate_fn.with_detail(d)` is the same evaluator with detail d, on the same compiled program."""
     T = episode_length
     table = letters if isinstance(letters, dict) else task_table(env, letters, T)
     tasks = [task for _, task in table.values() for _ in range(episodes)]
     run = make_rollouts(env, learner, planner_cfg, M, K, tasks, T, compiler_options)
 
-    def evaluate_fn(keys, params, norm, explore: bool = False):
-        t0 = time.perf_counter()
-        roll = run(keys, params, norm, explore)
-        seconds = time.perf_counter() - t0
-        out = [{**summarise(env, per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
-                "_seconds": seconds} for s in range(roll.reward.shape[0])]
-        if detail:  # the episodes themselves, [len(table) * episodes, T, ...] in (task, episode) order
-            for s, r in enumerate(out):
-                r["_episodes"] = {k: np.asarray(getattr(roll, k)[s]) for k in EPISODE_FIELDS}
-        return out
+    def with_detail(detail: bool):
+        """The evaluator with or without detail, on the same program (detail is what the host keeps)."""
 
-    evaluate_fn.precompile = run.precompile
-    return evaluate_fn
+        def evaluate_fn(keys, params, norm, explore: bool = False):
+            t0 = time.perf_counter()
+            roll = run(keys, params, norm, explore)
+            seconds = time.perf_counter() - t0
+            out = [{**summarise(env, per_seed(roll, s), table, episodes, T, detail, M, K, planner_cfg.horizon),
+                    "_seconds": seconds} for s in range(roll.reward.shape[0])]
+            if detail:  # the episodes themselves, [len(table) * episodes, T, ...] in (task, episode) order
+                for s, r in enumerate(out):
+                    r["_episodes"] = {k: np.asarray(getattr(roll, k)[s]) for k in EPISODE_FIELDS}
+            return out
+
+        evaluate_fn.precompile = run.precompile
+        evaluate_fn.with_detail = with_detail
+        return evaluate_fn
+
+    return with_detail(detail)
 
 
 def _masked_per_step(e, w):
