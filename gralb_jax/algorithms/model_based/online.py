@@ -112,15 +112,15 @@ def _make_rollout_parts(env, learner, planner_cfg: planners.PlannerConfig, M: in
     history and the planner's warm start; run(carry, step keys, params, norm, explore) -> Rollout."""
     A, O = env.action_size, env.observation_size
     W = M + K
-    empty = History.create(max(W, 1), O, A)
     control_step = make_control_step(learner, planner_cfg)
 
     def start(key, task):
         key_reset, key_steps = jax.random.split(key)
-        carry = (env.reset(key_reset, task), empty, planners.init_plan(planner_cfg, A))
+        carry = (env.reset(key_reset, task), History.create(max(W, 1), O, A), planners.init_plan(planner_cfg, A))
         return carry, jax.random.split(key_steps, episode_length)
 
     def run(carry, keys, params, norm, explore) -> Rollout:
+        empty = History.create(max(W, 1), O, A)
         pre_model = learner.unadapted(params)
 
         def body(carry, key_t):
