@@ -285,7 +285,7 @@ def make_evaluator(exp: Experiment, letters: list[str], episodes: int, episode_l
     # its program is compiled once in a process. detail only changes what the host keeps of the results, so
     # the evaluators with and without it run one program (`with_detail`, where the algorithm's evaluator has it).
     key = ("evaluator", cfg.replace(seed=0), id(exp.agent), tuple(letters), episodes, T)
-    plain = exp.trainer.shared(key, make if not detail else lambda: make(False))
+    plain = exp.trainer.shared(key, lambda: make(False))
     if not detail:
         return plain
     return exp.trainer.shared((*key, "detail"), lambda: plain.with_detail(True) if hasattr(plain, "with_detail")

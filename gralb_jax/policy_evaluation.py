@@ -35,7 +35,8 @@ def make_policy_evaluator(env: envs.Env, policy, letters, episodes: int, episode
     n = len(tasks)
 
     def program(key, params, obs_norm):
-        key_adapt, key_eval = jnp.moveaxis(jax.vmap(jax.random.split)(jax.random.split(key, n)), 1, 0)
+        pairs = jax.vmap(jax.random.split)(jax.random.split(key, n))  # [n, 2]: each episode's two keys
+        key_adapt, key_eval = pairs[:, 0], pairs[:, 1]
         if prepare is None:
             ret_pre = jnp.full((n,), jnp.nan, jnp.float32)
         else:

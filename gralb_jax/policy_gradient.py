@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
+from gralb_jax.envs import vmap_episodes
 from gralb_jax.fields import Checked, setting
 from gralb_jax.models import policy as pol
 from gralb_jax.numerics import all_finite
@@ -109,13 +110,15 @@ class Paths:
 
 def _policy_rollout_parts(env, policy, episode_length: int):
     """(start, run) of one episode: start(key, task) -> (reset state, action keys [T]);
-    run(state, keys, params, obs_norm, deterministic) -> Paths."""
+    run(start's output, params, obs_norm, deterministic) -> Paths."""
 
     def start(key, task):
         key_reset, key_act = jax.random.split(key)
         return env.reset(key_reset, task), jax.random.split(key_act, episode_length)
 
-    def run(s0, keys, params, obs_norm, deterministic):
+    def run(started, params, obs_norm, deterministic):
+        s0, keys = started
+
         def body(s, key_t):
             act = policy.act(params, obs_norm, s.obs, key_t, deterministic)
             s1 = env.step(s, jnp.clip(act, -1.0, 1.0))
@@ -133,24 +136,19 @@ def make_policy_rollout(env, policy, episode_length: int):
     start, run = _policy_rollout_parts(env, policy, episode_length)
 
     def rollout(key, params, obs_norm, task, deterministic=False):
-        s0, keys = start(key, task)
-        return run(s0, keys, params, obs_norm, deterministic)
+        return run(start(key, task), params, obs_norm, deterministic)
 
     return rollout
 
 
 def make_batched_policy_rollout(env, policy, episode_length: int, params_axis: int | None = None):
     """`make_policy_rollout`'s rollout vmapped over (keys [N], tasks [N]) and, with params_axis 0, params:
-    `rollout(keys, params, obs_norm, tasks, deterministic) -> Paths` (leaves [N, T, ...]). The resets run in one
-    vmap and the episodes in another (`online.make_batched_rollout` says why: vmap then batches the scan's body
-    once)."""
-    start, run = _policy_rollout_parts(env, policy, episode_length)
+    `rollout(keys, params, obs_norm, tasks, deterministic) -> Paths` (leaves [N, T, ...]), its resets and episodes
+    in two vmaps (`envs.vmap_episodes`: vmap then batches the episode's body once)."""
+    episodes = vmap_episodes(*_policy_rollout_parts(env, policy, episode_length), (params_axis, None, None))
 
     def rollout(keys, params, obs_norm, tasks, deterministic=False):
-        s0, step_keys = jax.vmap(start)(keys, tasks)
-        s0 = s0.replace(step=s0.step[0])  # every reset starts at step 0
-        axes = jax.tree.map(lambda _: 0, s0).replace(step=None)
-        return jax.vmap(run, in_axes=(axes, 0, params_axis, None, None))(s0, step_keys, params, obs_norm, deterministic)
+        return episodes((keys, tasks), params, obs_norm, deterministic)
 
     return rollout
 

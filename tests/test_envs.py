@@ -82,18 +82,9 @@ B = 6  # tasks per batched rollout: the most any test below needs (parity + 3 te
 
 
 def vmapped_episodes(reset, body):
-    """jit of a vmapped episode: (reset args [N, ...], xs [N, T, ...]) -> (reset states, scan(body) outputs) for
-    reset(*args) -> EnvState. The resets run in one vmap and the scans in another, as
-    `online.make_batched_rollout` runs them: a scan started from a carry batched in every leaf but the step
-    counter is batched once, where one started from a reset in the same vmap is batched twice."""
-
-    def episodes(args, xs):
-        s = jax.vmap(reset)(*args)
-        s = s.replace(step=s.step[0])  # every reset starts at step 0
-        axes = jax.tree.map(lambda _: 0, s).replace(step=None)
-        return s, jax.vmap(lambda s, x: jax.lax.scan(body, s, x)[1], in_axes=(axes, 0))(s, xs)
-
-    return jax.jit(episodes)
+    """jit of vmapped episodes: (reset args [N, ...], xs [N, T, ...]) -> (reset states, scan(body) outputs) for
+    reset(*args) -> EnvState, its resets and scans in two vmaps as the rollouts run them (`envs.vmap_episodes`)."""
+    return jax.jit(envs.vmap_episodes(reset, lambda s, xs: (s, jax.lax.scan(body, s, xs)[1]), (0,)))
 
 
 @functools.lru_cache(maxsize=None)

@@ -105,6 +105,26 @@ class EnvState:
     diverged: jax.Array
 
 
+def vmap_episodes(start, run, run_axes=()):
+    """`jax.vmap` of `run(start(*args), *rest)` over args [N, ...] (and `rest` by `run_axes`), computed in two vmaps:
+    start (a reset, with whatever else begins an episode), then run on its outputs; the same results.
+
+    An episode's `lax.scan` that starts from a reset inside the same vmap has most of the physics state's leaves
+    unbatched, which become batched in its body, and vmap batches the body twice to find that out (a third of a
+    training collection's trace). From start's outputs every leaf is batched but each `EnvState`'s step counter
+    (0 after a reset, for every env), and vmap batches the body once. Returns `episodes(args, *rest)`."""
+    is_state = lambda x: isinstance(x, EnvState)  # noqa: E731
+
+    def episodes(args, *rest):
+        out = jax.vmap(start)(*args)
+        started = jax.tree.map(lambda x: x.replace(step=x.step[0]) if is_state(x) else x, out, is_leaf=is_state)
+        axes = jax.tree.map(lambda x: jax.tree.map(lambda _: 0, x).replace(step=None) if is_state(x) else 0, out,
+                            is_leaf=is_state)
+        return jax.vmap(run, in_axes=(axes, *run_axes))(started, *rest)
+
+    return episodes
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvFacts:
     """What the presets read of an env: facts of the env, not settings of an algorithm (those sit in each

@@ -14,6 +14,7 @@ from flax import struct
 
 from gralb_jax import planners
 from gralb_jax.algorithms.model_based.update_rules import adapt_or_keep
+from gralb_jax.envs import vmap_episodes
 from gralb_jax.errors import GralbError
 from gralb_jax.transitions import Transitions
 
@@ -108,8 +109,8 @@ def make_control_step(learner, planner_cfg: planners.PlannerConfig):
 
 
 def _make_rollout_parts(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: int, episode_length: int):
-    """(start, run) of one env's rollout: start(key, task) -> (carry, step keys [T]): the reset state, an empty
-    history and the planner's warm start; run(carry, step keys, params, norm, explore) -> Rollout."""
+    """(start, run) of one env's rollout: start(key, task) -> (carry, step keys [T]), the carry the reset state, an
+    empty history and the planner's warm start; run(start's output, params, norm, explore) -> Rollout."""
     A, O = env.action_size, env.observation_size
     W = M + K
     control_step = make_control_step(learner, planner_cfg)
@@ -119,7 +120,8 @@ def _make_rollout_parts(env, learner, planner_cfg: planners.PlannerConfig, M: in
         carry = (env.reset(key_reset, task), History.create(max(W, 1), O, A), planners.init_plan(planner_cfg, A))
         return carry, jax.random.split(key_steps, episode_length)
 
-    def run(carry, keys, params, norm, explore) -> Rollout:
+    def run(started, params, norm, explore) -> Rollout:
+        carry, keys = started
         empty = History.create(max(W, 1), O, A)
         pre_model = learner.unadapted(params)
 
@@ -165,29 +167,16 @@ def make_rollout(env, learner, planner_cfg: planners.PlannerConfig, M: int, K: i
     start, run = _make_rollout_parts(env, learner, planner_cfg, M, K, episode_length)
 
     def rollout(key, params, norm, task, explore) -> Rollout:
-        carry, keys = start(key, task)
-        return run(carry, keys, params, norm, explore)
+        return run(start(key, task), params, norm, explore)
 
     return rollout
 
 
 def make_batched_rollout(env, learner, planner_cfg, M: int, K: int, episode_length: int):
-    """vmapped rollout: (keys [N], params, norm, tasks [N], explore) -> Rollout [N, T, ...].
-
-    `make_rollout`'s result, computed as the resets in one vmap and the episodes in another. The episodes' scan
-    then starts from a carry batched in every leaf but the step counter (the same for every env), so vmap
-    batches its body once. Reset inside the same vmap, most of the physics state's leaves start unbatched and
-    become batched in the body, and vmap batches the body a second time: a third of a collection's trace."""
-    start, run = _make_rollout_parts(env, learner, planner_cfg, M, K, episode_length)
-
-    def batched(keys, params, norm, tasks, explore):
-        (state, hist, mean), step_keys = jax.vmap(start)(keys, tasks)
-        carry = (state.replace(step=state.step[0]), hist, mean)  # every reset starts at step 0
-        axes = jax.tree.map(lambda _: 0, carry)
-        axes = (axes[0].replace(step=None), *axes[1:])
-        return jax.vmap(run, in_axes=(axes, 0, None, None, None))(carry, step_keys, params, norm, explore)
-
-    return batched
+    """vmapped rollout: (keys [N], params, norm, tasks [N], explore) -> Rollout [N, T, ...]: `make_rollout`'s,
+    its resets and episodes in two vmaps (`envs.vmap_episodes`: vmap then batches the episode's body once)."""
+    episodes = vmap_episodes(*_make_rollout_parts(env, learner, planner_cfg, M, K, episode_length), (None, None, None))
+    return lambda keys, params, norm, tasks, explore: episodes((keys, tasks), params, norm, explore)
 
 
 __all__ = ["History", "Rollout", "make_batched_rollout", "make_control_step", "make_rollout", "masked_mean_median",
